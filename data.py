@@ -1,0 +1,327 @@
+"""Demonstrations and the windowed dataset every training stage reads.
+
+Idea: roll a noisy scripted expert in each task, keep the successful episodes, and store them
+flat (all frames of all episodes one after another, with episode boundaries) so that a training
+sample is just a handful of integer indices into those flat arrays.
+
+    python data.py --task lh_aloha --episodes 100      # -> runs/lh_aloha/demos.npz (+ demo.gif)
+
+Reads nothing; writes runs/<task>/demos.npz and runs/<task>/demo.gif. Measured time: see README.
+
+The file also holds the small artefact helpers every stage shares (config -> argparse, one-line
+CLI errors, atomic saves, file hashes), so that no stage writes them again.
+
+The window of one sample at time t (history To, subsample s, F future tokens, H = To + F):
+
+    frames seen      o[t-(To-1)s] ... o[t-2s] o[t-s] o[t]
+    action tokens    a[t-(To-1)s] ... a[t-2s] a[t-s] a[t] a[t+1] ... a[t+F]
+                     |<---- past tokens (To-1) ---->|cur|<-- future (F) -->|
+    before the episode start: index clamped to the first frame, flagged  *_pad / act_pad_before
+    after the episode end:    index clamped to the last frame, flagged   act_pad_after
+"""
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import hashlib
+import io
+import os
+import sys
+import tempfile
+import time
+import zipfile
+from dataclasses import dataclass, field
+
+import numpy as np
+
+# Seeds: demonstrations and evaluation never share an initial state.
+DEMO_SEED_BASE = 0            # demo episode i is reset with seed DEMO_SEED_BASE + i (tried in order)
+EVAL_SEED_BASE = 1_000_000    # evaluation episode i uses EVAL_SEED_BASE + i
+MAX_DEMO_TRIES = 100_000      # demos may skip failed seeds, but never reach the evaluation range
+
+# The paper's context-length table (appendix, "Settings for different context lengths"):
+# observation steps To -> future tokens F; horizon H = To + F = 16, 20, 24, 32.
+FUTURE_TOKENS = {2: 14, 4: 16, 8: 16, 16: 16}
+
+
+# ----------------------------------------------------------------------------------------------
+# Artefact and CLI helpers shared by every stage
+
+class UserError(Exception):
+    """A mistake the user can fix (bad flag, missing artefact): reported as one line, exit 2."""
+
+
+def cli_error(msg: str):
+    print(f"error: {msg}", file=sys.stderr)
+    sys.exit(2)
+
+
+def run_main(main, cfg):
+    """Run a stage's main(cfg), turning UserError into a one-line message and exit code 2."""
+    try:
+        return main(cfg)
+    except UserError as e:
+        cli_error(str(e))
+
+
+def parse_config(cls, argv=None, description=None):
+    """Turn a @dataclass into argparse flags: field `history_len` -> `--history-len`.
+
+    Each field's metadata={"help": ...} becomes the flag's help; bool fields become switches.
+    """
+    parser = argparse.ArgumentParser(description=description or (cls.__doc__ or "").strip())
+    for f in dataclasses.fields(cls):
+        flag = "--" + f.name.replace("_", "-")
+        default = f.default if f.default is not dataclasses.MISSING else f.default_factory()
+        help_ = f.metadata.get("help", "") + f" (default: {default})"
+        if f.type in (bool, "bool"):
+            parser.add_argument(flag, dest=f.name, action="store_true", default=default, help=help_)
+        else:
+            typ = {"int": int, "float": float, "str": str}.get(f.type, f.type)
+            kw = {"choices": f.metadata["choices"]} if "choices" in f.metadata else {}
+            parser.add_argument(flag, dest=f.name, type=typ, default=default, help=help_, **kw)
+    return cls(**vars(parser.parse_args(argv)))
+
+
+def _atomic_write(path: str, write_fn):
+    """Write through a temporary file in the same folder, then rename: a crash mid-write never
+    leaves a half-written file in place of the last good one."""
+    folder = os.path.dirname(os.path.abspath(path))
+    try:
+        os.makedirs(folder, exist_ok=True)
+        fd, tmp = tempfile.mkstemp(dir=folder, prefix=".tmp_", suffix=os.path.basename(path))
+    except OSError as e:
+        raise UserError(f"cannot write to {folder} ({e.strerror}); pass a writable --runs folder")
+    try:
+        with os.fdopen(fd, "wb") as fh:
+            write_fn(fh)
+            fh.flush()
+            os.fsync(fh.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.remove(tmp)
+        raise
+
+
+def atomic_save(obj, path: str):
+    """torch.save, atomically."""
+    import torch
+    _atomic_write(path, lambda fh: torch.save(obj, fh))
+
+
+def atomic_savez(path: str, **arrays):
+    _atomic_write(path, lambda fh: np.savez(fh, **arrays))
+
+
+def atomic_write_bytes(path: str, data: bytes):
+    _atomic_write(path, lambda fh: fh.write(data))
+
+
+def file_hash(path: str) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as fh:
+        for chunk in iter(lambda: fh.read(1 << 20), b""):
+            h.update(chunk)
+    return h.hexdigest()[:16]
+
+
+def task_dir(runs: str, task: str) -> str:
+    return os.path.join(runs, task)
+
+
+def demos_path(runs: str, task: str) -> str:
+    return os.path.join(runs, task, "demos.npz")
+
+
+def load_torch(path: str, what: str, make_cmd: str):
+    """torch.load(weights_only=True) with user-facing errors for missing or damaged files."""
+    import torch
+    if not os.path.exists(path):
+        raise UserError(f"{what} not found at {path}; make it with: {make_cmd}")
+    try:
+        return torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as e:  # truncated zip, wrong format, ...
+        raise UserError(f"{what} at {path} is damaged ({type(e).__name__}); rebuild it with: {make_cmd}")
+
+
+# ----------------------------------------------------------------------------------------------
+# Normalisation: every action / proprio dimension to [-1, 1] from the dataset's min and max.
+# PITFALL: the statistics travel inside each checkpoint; never recompute them at inference.
+
+def minmax_stats(x) -> dict:
+    x = np.asarray(x, dtype=np.float32)
+    return {"min": x.min(axis=0), "max": x.max(axis=0)}
+
+
+def _scale(stats, like):
+    lo, hi = stats["min"], stats["max"]
+    if not isinstance(like, np.ndarray):      # torch tensor
+        import torch
+        lo = torch.as_tensor(np.asarray(lo), dtype=like.dtype, device=like.device)
+        hi = torch.as_tensor(np.asarray(hi), dtype=like.dtype, device=like.device)
+    rng = hi - lo
+    # constant dimensions (e.g. an idle gripper) would divide by zero: give them unit range
+    rng = rng + (rng < 1e-6) * 1.0
+    return lo, rng
+
+
+def normalize(x, stats):
+    lo, rng = _scale(stats, x)
+    return (x - lo) / rng * 2.0 - 1.0
+
+
+def unnormalize(x, stats):
+    lo, rng = _scale(stats, x)
+    return (x + 1.0) / 2.0 * rng + lo
+
+
+# ----------------------------------------------------------------------------------------------
+# The windowed dataset: one sample per frame, described by integer indices and padding masks.
+
+def window_indices(episode_ends, To: int, s: int, F: int) -> dict:
+    """Indices of the frames and action targets of every sample (see the timeline above).
+
+    episode_ends: (E,) exclusive cumulative ends. Returns, with N = total frames, H = To + F:
+      obs_idx (N, To), obs_pad (N, To), act_idx (N, H), act_pad_before (N, H), act_pad_after (N, H)
+    """
+    ends = np.asarray(episode_ends, dtype=np.int64)
+    starts = np.concatenate([[0], ends[:-1]])
+    lengths = ends - starts
+    N = int(ends[-1])
+    t = np.arange(N)                                                     # (N,) flat frame index
+    ep = np.repeat(np.arange(len(ends)), lengths)                        # (N,) episode of each frame
+    start, end = starts[ep][:, None], ends[ep][:, None]                  # (N, 1)
+
+    past = -(np.arange(To)[::-1] * s)                                    # (To,) -(To-1)s ... -s, 0
+    obs_raw = t[:, None] + past[None, :]                                 # (N, To)
+    act_off = np.concatenate([past, np.arange(1, F + 1)])                # (H,) past, current, future
+    act_raw = t[:, None] + act_off[None, :]                              # (N, H)
+    return {
+        "obs_idx": np.clip(obs_raw, start, end - 1),
+        "obs_pad": obs_raw < start,
+        "act_idx": np.clip(act_raw, start, end - 1),
+        "act_pad_before": act_raw < start,
+        "act_pad_after": act_raw >= end,
+    }
+
+
+# ----------------------------------------------------------------------------------------------
+# Demonstrations on disk
+
+def load_demos(path: str, images: bool = False, task: str | None = None) -> dict:
+    """Read demos.npz. images=False skips the (large) image array: npz members load lazily."""
+    make = f"python data.py --task {task or '<task>'}"
+    if not os.path.exists(path):
+        raise UserError(f"demos not found at {path}; make them with: {make}")
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            keys = ["proprio", "action", "episode_ends", "seeds"] + (["image"] if images else [])
+            out = {k: z[k] for k in keys}
+            out["task"] = str(z["task"])
+            out["settings"] = str(z["settings"])
+    except (zipfile.BadZipFile, KeyError, ValueError, OSError, EOFError) as e:
+        raise UserError(f"demos at {path} are damaged or incomplete ({type(e).__name__}); "
+                        f"remake them with: {make}")
+    if task is not None and out["task"] != task:
+        raise UserError(f"{path} holds demos of task {out['task']!r}, not {task!r}")
+    out["hash"] = file_hash(path)
+    return out
+
+
+def write_gif(path: str, frames, fps: int = 10):
+    """Frames (T, S, S, 3) uint8 -> an animated GIF, written atomically."""
+    from PIL import Image
+    ims = [Image.fromarray(np.asarray(f)) for f in frames]
+    buf = io.BytesIO()
+    ims[0].save(buf, format="GIF", save_all=True, append_images=ims[1:], duration=int(1000 / fps), loop=0)
+    atomic_write_bytes(path, buf.getvalue())
+
+
+def replay(env, seed: int, actions, size: int | None = None):
+    """Reset with `seed` and play `actions`; return (success, frames at `size` or the obs size)."""
+    obs, _ = env.reset(seed=seed)
+    frames = [obs["image"] if size is None else env.render(size)]
+    for a in actions:
+        obs, _, terminated, truncated, _ = env.step(a)
+        frames.append(obs["image"] if size is None else env.render(size))
+        if terminated or truncated:
+            break
+    return env.success, np.stack(frames)
+
+
+# ----------------------------------------------------------------------------------------------
+# The demo-collection command
+
+@dataclass
+class DataConfig:
+    """Collect noisy scripted-expert demonstrations of one task."""
+    task: str = field(default="lh_aloha", metadata={"help": "task: lh_aloha, lh_square or square"})
+    episodes: int = field(default=100, metadata={"help": "number of successful demos to keep"})
+    image_size: int = field(default=64, metadata={"help": "policy image size in pixels"})
+    runs: str = field(default="runs", metadata={"help": "root folder of all artefacts"})
+    gif_size: int = field(default=192, metadata={"help": "size of the demo GIF frames"})
+
+
+def collect(cfg: DataConfig, quiet: bool = False) -> str:
+    """Roll the expert on seeds DEMO_SEED_BASE, +1, ... keeping successes; write demos.npz."""
+    import json
+    import envs
+    from tqdm import tqdm
+    if cfg.task not in envs.TASKS:
+        raise UserError(f"unknown --task {cfg.task!r}; choose one of: {', '.join(sorted(envs.TASKS))}")
+    if not 1 <= cfg.episodes <= 10_000:
+        raise UserError(f"--episodes must be between 1 and 10000, got {cfg.episodes}")
+    if not 16 <= cfg.image_size <= 256:
+        raise UserError(f"--image-size must be between 16 and 256 pixels, got {cfg.image_size}")
+    path = demos_path(cfg.runs, cfg.task)
+    env = envs.make(cfg.task, image_size=cfg.image_size)
+    t0 = time.time()
+    episodes, seeds, tried = [], [], 0
+    bar = tqdm(total=cfg.episodes, desc=f"demos {cfg.task}", disable=quiet)
+    while len(episodes) < cfg.episodes:
+        if tried >= MAX_DEMO_TRIES:
+            raise UserError(f"only {len(episodes)} of {tried} expert episodes succeeded; the expert is broken")
+        seed = DEMO_SEED_BASE + tried
+        tried += 1
+        ok, arrays = envs.run_expert(env, seed)
+        if ok:
+            episodes.append(arrays)
+            seeds.append(seed)
+            bar.update(1)
+        bar.set_postfix(kept=f"{len(episodes)}/{tried}")
+    bar.close()
+    settings = {"image_size": cfg.image_size, "control_dt": envs.CONTROL_DT, "tried": tried,
+                "kept": len(episodes), "action_low": env.action_low.tolist(),
+                "action_high": env.action_high.tolist(), "max_steps": env.max_steps}
+    cat = {k: np.concatenate([e[k] for e in episodes]) for k in ("image", "proprio", "action")}
+    atomic_savez(path, **cat, episode_ends=np.cumsum([len(e["action"]) for e in episodes]),
+                 seeds=np.array(seeds, dtype=np.int64), task=np.array(cfg.task),
+                 settings=np.array(json.dumps(settings)))
+    elapsed = time.time() - t0
+    # a GIF of the first demo, replayed from its seed at a human-friendly size
+    _, frames = replay(env, seeds[0], episodes[0]["action"], size=cfg.gif_size)
+    write_gif(os.path.join(task_dir(cfg.runs, cfg.task), "demo.gif"), frames)
+    steps = len(cat["action"])
+    if not quiet:
+        print(f"kept {len(episodes)} of {tried} expert episodes ({steps} steps, "
+              f"{steps / elapsed:.0f} steps/s) in {elapsed:.1f} s -> {path}")
+    env.close()
+    return path
+
+
+def ensure_demos(runs: str, task: str, episodes: int = 100) -> str:
+    """Demos are cheap and deterministic: build them when missing (with the default settings)."""
+    path = demos_path(runs, task)
+    if not os.path.exists(path):
+        print(f"{path} is missing: collecting {episodes} demos first")
+        collect(DataConfig(task=task, episodes=episodes, runs=runs))
+    return path
+
+
+def main(cfg: DataConfig):
+    collect(cfg)
+
+
+if __name__ == "__main__":
+    run_main(main, parse_config(DataConfig))

@@ -1,0 +1,374 @@
+"""Hand-written MuJoCo tasks, each with a noisy scripted expert.
+
+Idea: history-critical tasks made of primitive shapes (fast on a software renderer), where the
+current frame alone does not tell the robot what to do next - only memory does.
+
+    lh_aloha   two grippers, one cube. Gripper A picks the cube from the left or the right start
+               region, carries it to the meeting point at the centre, gripper B comes to meet it and
+               leaves, then A must put the cube back where it started. At the meeting point the scene
+               looks the same whichever side the cube came from.
+    lh_square  one gripper, a square nut, two square pegs. The nut must go onto the peg FARTHEST
+               from where it started; the expert lifts it to a central staging pose and lingers first.
+    square     one gripper, one peg: the Markovian control task (no memory needed).
+
+Interface (gymnasium's shape, without the dependency):
+    env = make("lh_aloha");  obs, info = env.reset(seed=0)
+    obs, reward, terminated, truncated, info = env.step(action);  info["success"]
+    obs = {"image": (S, S, 3) uint8, "proprio": (P,) float32};  env.render(size) -> (size, size, 3)
+    env.expert(rng) -> (T, A) planned expert actions for the episode just reset.
+
+Action: per arm [x, y, z, grip] - the absolute target of the tool-centre point (between the finger
+pads) in metres in the world frame (table top at z = 0) and the gripper command (1 open, 0 closed).
+Targets are clipped to the workspace; the hand moves toward its target at most MAX_SPEED.
+Proprio: per arm [x, y, z, opening] - the measured tool-centre point and finger opening (metres).
+Control runs at 10 Hz (50 physics steps of 2 ms per control step).
+"""
+from __future__ import annotations
+
+import os
+
+os.environ.setdefault("MUJOCO_GL", "egl")   # headless rendering; must be set before importing mujoco
+
+import mujoco
+import numpy as np
+
+CONTROL_DT = 0.1                  # seconds per control step (10 Hz)
+PHYSICS_DT = 0.004
+SUBSTEPS = round(CONTROL_DT / PHYSICS_DT)
+MAX_SPEED = 0.4                   # m/s: a target farther than MAX_SPEED * CONTROL_DT is approached over several steps
+FINGER_OPEN = 0.035               # half-gap between the finger pads when open (m)
+WORKSPACE_LO = np.array([-0.35, -0.30, 0.018])
+WORKSPACE_HI = np.array([0.35, 0.30, 0.30])
+
+
+# ----------------------------------------------------------------------------------------------
+# MJCF building blocks
+
+def hand_xml(name: str, pos, rgba: str) -> str:
+    """A floating parallel gripper: a free body (gravity-compensated) welded to a mocap target.
+
+    PITFALL: fingers attached to a mocap body slip - mocap bodies are kinematic, so their contacts
+    carry no relative velocity. The hand is a real free body pulled along by a weld instead.
+    The body origin is the tool-centre point (TCP): the middle of the finger pads.
+    """
+    x, y, z = pos
+    finger = ('<geom type="box" size="0.012 0.005 0.035" pos="0 {s}0.005 0.025" mass="0.02" '
+              'condim="4" friction="1.5 0.02 0.001" rgba="{rgba}"/>')
+    return f"""
+    <body name="{name}_target" mocap="true" pos="{x} {y} {z}"/>
+    <body name="{name}" pos="{x} {y} {z}" gravcomp="1">
+      <freejoint name="{name}_free"/>
+      <geom type="box" size="0.02 0.05 0.012" pos="0 0 0.072" mass="0.3" rgba="{rgba}"/>
+      <geom type="cylinder" size="0.008 0.05" pos="0 0 0.13" mass="0.05" rgba="{rgba}"/>
+      <body name="{name}_fl" gravcomp="1">
+        <joint name="{name}_fl" type="slide" axis="0 1 0" range="0 0.04" damping="2"/>
+        {finger.format(s="", rgba=rgba)}
+      </body>
+      <body name="{name}_fr" gravcomp="1">
+        <joint name="{name}_fr" type="slide" axis="0 -1 0" range="0 0.04" damping="2"/>
+        {finger.format(s="-", rgba=rgba)}
+      </body>
+    </body>"""
+
+
+def hand_extras(name: str) -> str:
+    """Weld to the mocap target, coupled fingers, one position actuator (inside <mujoco>)."""
+    return f"""
+  <equality>
+    <weld body1="{name}_target" body2="{name}" solref="0.01 1" relpose="0 0 0 1 0 0 0"/>
+    <joint joint1="{name}_fr" joint2="{name}_fl" polycoef="0 1 0 0 0"/>
+  </equality>
+  <contact><exclude body1="{name}_fl" body2="{name}_fr"/></contact>
+  <actuator><position name="{name}_grip" joint="{name}_fl" kp="200" ctrlrange="0 0.04"/></actuator>"""
+
+
+def scene_xml(body: str, extras: str, size: int = 256) -> str:
+    # Shadows and multisampling dominate software-rendering cost: both off (0.4 ms instead of 30 ms).
+    return f"""
+<mujoco>
+  <option timestep="{PHYSICS_DT}" integrator="implicitfast" cone="elliptic" impratio="10"/>
+  <visual>
+    <quality shadowsize="0" offsamples="0"/>
+    <global offwidth="{size}" offheight="{size}"/>
+    <headlight ambient="0.45 0.45 0.45" diffuse="0.5 0.5 0.5"/>
+  </visual>
+  <worldbody>
+    <light pos="0 0 1.5" dir="0 0 -1" castshadow="false" diffuse="0.4 0.4 0.4"/>
+    <geom name="table" type="box" size="0.42 0.36 0.02" pos="0 0 -0.02" rgba="0.55 0.52 0.48 1"/>
+    <camera name="main" pos="0 -0.4 0.9" xyaxes="1 0 0 0 0.906 0.423" fovy="42"/>
+    {body}
+  </worldbody>
+  {extras}
+</mujoco>"""
+
+
+# ----------------------------------------------------------------------------------------------
+# The shared environment machinery
+
+class Env:
+    """Base class: physics stepping, hands, rendering, success bookkeeping. Subclasses define the
+    scene (`xml`), the reset distribution (`_reset_objects`), `_check_success` and `expert`."""
+
+    hands: tuple = ()
+    max_steps = 200
+    name = "env"
+
+    def __init__(self, image_size: int = 64):
+        self.image_size = image_size
+        self.model = mujoco.MjModel.from_xml_string(self.xml())
+        self.data = mujoco.MjData(self.model)
+        self._renderers = {}
+        m = self.model
+        self._mocap = [m.body(f"{h}_target").mocapid[0] for h in self.hands]
+        self._hand_body = [m.body(h).id for h in self.hands]
+        self._finger_qadr = [m.jnt_qposadr[m.joint(f"{h}_fl").id] for h in self.hands]
+        self._grip_act = [m.actuator(f"{h}_grip").id for h in self.hands]
+        self.action_dim = 4 * len(self.hands)
+        self.proprio_dim = 4 * len(self.hands)
+        self.action_low = np.tile(np.r_[WORKSPACE_LO, 0.0], len(self.hands)).astype(np.float32)
+        self.action_high = np.tile(np.r_[WORKSPACE_HI, 1.0], len(self.hands)).astype(np.float32)
+
+    # -- subclass hooks
+    def xml(self) -> str: raise NotImplementedError
+    def _reset_objects(self, rng): raise NotImplementedError
+    def _check_success(self) -> bool: raise NotImplementedError
+    def _track(self): pass                                   # per-step bookkeeping (e.g. "visited centre")
+    def expert(self, rng) -> np.ndarray: raise NotImplementedError
+
+    # -- gymnasium-like API
+    def reset(self, seed: int):
+        self.rng = np.random.default_rng(seed)
+        mujoco.mj_resetData(self.model, self.data)
+        self.home = self._home_poses()
+        for i, p in enumerate(self.home):
+            self._set_hand(i, p)
+        self._reset_objects(self.rng)
+        self.data.ctrl[self._grip_act] = FINGER_OPEN
+        mujoco.mj_forward(self.model, self.data)
+        # let the objects settle on the table before the first observation
+        for _ in range(SUBSTEPS):
+            mujoco.mj_step(self.model, self.data)
+        self.t = 0
+        self.success = False
+        return self._obs(), self._info()
+
+    def step(self, action):
+        a = np.clip(np.asarray(action, dtype=np.float64).reshape(len(self.hands), 4),
+                    self.action_low.reshape(-1, 4), self.action_high.reshape(-1, 4))
+        d = self.data
+        start = d.mocap_pos[self._mocap].copy()                        # (n_hands, 3)
+        delta = a[:, :3] - start
+        dist = np.linalg.norm(delta, axis=1, keepdims=True)
+        step_max = MAX_SPEED * CONTROL_DT
+        end = start + delta * np.minimum(1.0, step_max / np.maximum(dist, 1e-9))
+        d.ctrl[self._grip_act] = a[:, 3] * FINGER_OPEN
+        for k in range(SUBSTEPS):                                       # move the targets smoothly
+            d.mocap_pos[self._mocap] = start + (end - start) * (k + 1) / SUBSTEPS
+            mujoco.mj_step(self.model, d)
+        self.t += 1
+        self._track()
+        self.success = self.success or self._check_success()
+        terminated = self.success
+        truncated = self.t >= self.max_steps and not terminated
+        return self._obs(), float(self.success), terminated, truncated, self._info()
+
+    def render(self, size: int = 192, camera: str = "main") -> np.ndarray:
+        if size not in self._renderers:
+            self._renderers[size] = mujoco.Renderer(self.model, size, size)
+        r = self._renderers[size]
+        r.update_scene(self.data, camera=camera)
+        return r.render()
+
+    def close(self):
+        for r in self._renderers.values():
+            r.close()
+        self._renderers = {}
+
+    # -- helpers
+    def _home_poses(self):
+        raise NotImplementedError
+
+    def _set_hand(self, i, pos):
+        m, d = self.model, self.data
+        d.mocap_pos[self._mocap[i]] = pos
+        qadr = m.jnt_qposadr[m.body_jntadr[self._hand_body[i]]]
+        d.qpos[qadr:qadr + 3] = pos
+        d.qpos[qadr + 3:qadr + 7] = [1, 0, 0, 0]
+        d.qpos[self._finger_qadr[i]] = FINGER_OPEN
+        d.qpos[self._finger_qadr[i] + 1] = FINGER_OPEN
+
+    def tcp(self, i) -> np.ndarray:
+        return self.data.xpos[self._hand_body[i]].copy()
+
+    def opening(self, i) -> float:
+        return float(self.data.qpos[self._finger_qadr[i]])
+
+    def _obs(self):
+        proprio = np.concatenate([np.r_[self.tcp(i), self.opening(i)] for i in range(len(self.hands))])
+        return {"image": self.render(self.image_size), "proprio": proprio.astype(np.float32)}
+
+    def _info(self):
+        return {"success": self.success, "t": self.t}
+
+    def body_pos(self, name) -> np.ndarray:
+        return self.data.body(name).xpos.copy()
+
+
+# ----------------------------------------------------------------------------------------------
+# Expert plans: waypoints joined by smooth (smoothstep) segments, with noise on every waypoint,
+# every segment duration, and a little smooth jitter on top.
+
+class Plan:
+    """Accumulates per-arm keyframes; `actions()` returns the dense (T, A) action sequence."""
+
+    def __init__(self, starts, grips, rng):
+        self.rng = rng
+        self.keys = [[(0, np.asarray(p, float), g)] for p, g in zip(starts, grips)]
+        self.t = 0
+
+    def move(self, arm, target, steps, grip=None, others_hold=True):
+        """Arm `arm` goes to `target` over `steps` (+-1 random) control steps; others hold."""
+        steps = max(1, steps + int(self.rng.integers(-1, 2)))
+        self.t += steps
+        last = self.keys[arm][-1]
+        self.keys[arm].append((self.t, np.asarray(target, float), last[2] if grip is None else grip))
+        return self
+
+    def wait(self, steps):
+        self.t += max(1, steps + int(self.rng.integers(-1, 2)))
+        return self
+
+    def sync(self):
+        """Align every arm's last keyframe time with the plan's clock (they hold still meanwhile)."""
+        for keys in self.keys:
+            if keys[-1][0] < self.t:
+                keys.append((self.t, keys[-1][1], keys[-1][2]))
+        return self
+
+    def actions(self, tail=10, jitter=0.002) -> np.ndarray:
+        self.sync()
+        T = self.t + tail
+        out = []
+        for keys in self.keys:
+            arm = np.zeros((T, 4))
+            for (t0, p0, g0), (t1, p1, g1) in zip(keys[:-1], keys[1:]):
+                u = (np.arange(t0, t1) + 1 - t0) / max(1, t1 - t0)
+                u = u * u * (3 - 2 * u)                                  # smoothstep: no jerks at waypoints
+                arm[t0:t1, :3] = p0 + (p1 - p0) * u[:, None]
+                arm[t0:t1, 3] = g1
+            arm[keys[-1][0]:, :3] = keys[-1][1]
+            arm[keys[-1][0]:, 3] = keys[-1][2]
+            # smooth jitter: low-pass filtered noise so the route varies without shaking the grasp
+            n = self.rng.normal(0, jitter, (T, 3))
+            for k in range(1, T):
+                n[k] = 0.7 * n[k - 1] + 0.3 * n[k]
+            arm[:, :3] += n * 3
+            out.append(arm)
+        return np.concatenate(out, axis=1).astype(np.float32)
+
+
+# ----------------------------------------------------------------------------------------------
+# lh_aloha
+
+CUBE_HALF = 0.02
+
+
+class LhAloha(Env):
+    """Pick the cube, carry it to the centre, let the other gripper meet it, put it back."""
+
+    name = "lh_aloha"
+    hands = ("a", "b")
+    max_steps = 160
+    START_X = -0.08
+    START_Y = 0.16                      # the two start regions: y = +-START_Y (+- START_JITTER)
+    START_JITTER = 0.02
+    MEET = np.array([0.0, 0.0, 0.12])   # the meeting point (cube centre while held there)
+    TOL = 0.03                          # success: cube within 3 cm of its start, on the table, released
+
+    def xml(self):
+        body = (hand_xml("a", (-0.22, 0, 0.15), "0.25 0.45 0.85 1")
+                + hand_xml("b", (0.22, 0, 0.15), "0.25 0.7 0.35 1")
+                + f"""
+    <body name="cube" pos="{self.START_X} {self.START_Y} {CUBE_HALF}">
+      <freejoint name="cube_free"/>
+      <geom type="box" size="{CUBE_HALF} {CUBE_HALF} {CUBE_HALF}" mass="0.05" condim="4"
+            friction="1.5 0.02 0.001" rgba="0.85 0.2 0.2 1"/>
+    </body>""")
+        return scene_xml(body, hand_extras("a") + hand_extras("b"))
+
+    def _home_poses(self):
+        return [np.array([-0.22, 0.0, 0.15]), np.array([0.22, 0.0, 0.15])]
+
+    def _reset_objects(self, rng):
+        side = rng.choice([-1.0, 1.0])
+        j = rng.uniform(-self.START_JITTER, self.START_JITTER, 2)
+        self.cube_start = np.array([self.START_X + j[0], side * self.START_Y + j[1], CUBE_HALF])
+        self.side = side
+        qadr = self.model.jnt_qposadr[self.model.joint("cube_free").id]
+        self.data.qpos[qadr:qadr + 7] = np.r_[self.cube_start, 1, 0, 0, 0]
+        self.visited_centre = False
+
+    def _track(self):
+        c = self.body_pos("cube")
+        if np.linalg.norm(c[:2] - self.MEET[:2]) < 0.05:
+            self.visited_centre = True
+
+    def _check_success(self):
+        c = self.body_pos("cube")
+        placed = np.linalg.norm(c[:2] - self.cube_start[:2]) < self.TOL and c[2] < CUBE_HALF + 0.005
+        released = self.opening(0) > CUBE_HALF + 0.006 and self.tcp(0)[2] > c[2] + 0.03
+        return bool(self.visited_centre and placed and released)
+
+    def expert(self, rng):
+        home_a, home_b = self._home_poses()
+        home_a = home_a + rng.uniform(-0.01, 0.01, 3)
+        cx, cy = self.cube_start[:2] + rng.uniform(-0.004, 0.004, 2)    # grasp point, few mm off
+        meet = self.MEET + rng.uniform(-0.012, 0.012, 3)                # independent of the side
+        back = self.cube_start[:2] + rng.uniform(-0.006, 0.006, 2)
+        hover = 0.09 + rng.uniform(-0.015, 0.015)
+        p = Plan([home_a, home_b], [1.0, 1.0], rng)
+        p.wait(2)
+        p.move(0, [cx, cy, hover], 9).move(0, [cx, cy, CUBE_HALF], 5).sync()
+        p.move(0, [cx, cy, CUBE_HALF], 3, grip=0.0)                      # close on the cube
+        p.move(0, [cx, cy, meet[2]], 5)
+        p.move(0, meet, 9 + int(rng.integers(0, 3)))                     # carry to the meeting point
+        p.sync().wait(int(rng.integers(0, 3)))
+        b_meet = meet + np.array([0.075, 0.0, 0.0]) + rng.uniform(-0.008, 0.008, 3)
+        p.move(1, b_meet, 6).sync().wait(2 + int(rng.integers(0, 3)))    # B meets the cube ...
+        p.move(1, home_b + rng.uniform(-0.01, 0.01, 3), 6).sync()        # ... and leaves
+        p.move(0, [back[0], back[1], meet[2]], 9 + int(rng.integers(0, 3)))
+        p.move(0, [back[0], back[1], CUBE_HALF + 0.003], 5).sync()
+        p.move(0, [back[0], back[1], CUBE_HALF + 0.003], 3, grip=1.0)    # release
+        p.move(0, [back[0], back[1], 0.11], 5)
+        return p.actions()
+
+
+TASKS = {"lh_aloha": LhAloha}
+
+
+def make(task: str, **options) -> Env:
+    if task not in TASKS:
+        raise ValueError(f"unknown task {task!r}; choose one of: {', '.join(sorted(TASKS))}")
+    return TASKS[task](**options)
+
+
+def run_expert(env: Env, seed: int, record: bool = True):
+    """Reset with `seed`, play the expert's plan until success or the plan/time runs out.
+
+    Returns (success, dict of stacked image / proprio / action arrays, one row per control step).
+    """
+    obs, _ = env.reset(seed=seed)
+    plan = env.expert(np.random.default_rng([seed, 1]))
+    images, proprio, actions = [], [], []
+    for a in plan[:env.max_steps]:
+        if record:
+            images.append(obs["image"])
+        proprio.append(obs["proprio"])
+        actions.append(a)
+        obs, _, terminated, truncated, _ = env.step(a)
+        if terminated or truncated:
+            break
+    arrays = {"proprio": np.stack(proprio), "action": np.stack(actions)}
+    if record:
+        arrays["image"] = np.stack(images)
+    return env.success, arrays
