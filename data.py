@@ -111,7 +111,15 @@ def atomic_save(obj, path: str):
 
 
 def atomic_savez(path: str, **arrays):
-    _atomic_write(path, lambda fh: np.savez(fh, **arrays))
+    """np.savez-compatible (np.load reads it), atomic, and byte-reproducible: np.savez stamps each
+    member with the current time, so the same data saved twice would hash differently."""
+    def write(fh):
+        with zipfile.ZipFile(fh, "w", zipfile.ZIP_STORED, allowZip64=True) as zf:
+            for name, arr in arrays.items():
+                info = zipfile.ZipInfo(name + ".npy", date_time=(1980, 1, 1, 0, 0, 0))
+                with zf.open(info, "w", force_zip64=True) as member:
+                    np.lib.format.write_array(member, np.asanyarray(arr), allow_pickle=False)
+    _atomic_write(path, write)
 
 
 def atomic_write_bytes(path: str, data: bytes):
@@ -150,7 +158,7 @@ def load_torch(path: str, what: str, make_cmd: str):
 # PITFALL: the statistics travel inside each checkpoint; never recompute them at inference.
 
 def minmax_stats(x) -> dict:
-    x = np.asarray(x, dtype=np.float32)
+    x = np.asarray(x, dtype=np.float32)           # stats are float32 so normalised arrays stay float32
     return {"min": x.min(axis=0), "max": x.max(axis=0)}
 
 
@@ -162,7 +170,7 @@ def _scale(stats, like):
         hi = torch.as_tensor(np.asarray(hi), dtype=like.dtype, device=like.device)
     rng = hi - lo
     # constant dimensions (e.g. an idle gripper) would divide by zero: give them unit range
-    rng = rng + (rng < 1e-6) * 1.0
+    rng = rng + (rng < 1e-6).astype(rng.dtype) if isinstance(rng, np.ndarray) else rng + (rng < 1e-6).to(rng.dtype)
     return lo, rng
 
 
@@ -325,3 +333,14 @@ def main(cfg: DataConfig):
 
 if __name__ == "__main__":
     run_main(main, parse_config(DataConfig))
+
+
+def pick_device(name: str) -> str:
+    """'cpu' or 'cuda'; CUDA requested but absent falls back to the CPU with a note."""
+    if name not in ("cpu", "cuda"):
+        raise UserError(f"--device must be cpu or cuda, got {name!r}")
+    import torch
+    if name == "cuda" and not torch.cuda.is_available():
+        print("note: CUDA is not available, using the CPU")
+        return "cpu"
+    return name

@@ -7,9 +7,18 @@ current frame alone does not tell the robot what to do next - only memory does.
                region, carries it to the meeting point at the centre, gripper B comes to meet it and
                leaves, then A must put the cube back where it started. At the meeting point the scene
                looks the same whichever side the cube came from.
-    lh_square  one gripper, a square nut, two square pegs. The nut must go onto the peg FARTHEST
-               from where it started; the expert lifts it to a central staging pose and lingers first.
-    square     one gripper, one peg: the Markovian control task (no memory needed).
+    lh_square  one gripper, a square nut (robosuite's: a ring with a handle), two identical square
+               pegs at y = +-0.15. The paper's appendix variant: the nut must go onto the peg FARTHEST
+               from where it started (it starts on one side of the mid-line, x in [-0.18, -0.04],
+               |y| in [0.04, 0.14]). The expert grasps the handle, lifts the nut to a central staging
+               pose (fixed point + noise independent of the goal), holds it there 3-13 steps, then
+               slides it down the far peg and lets go. At the staging pose the scene looks the same
+               whichever peg is the goal: a frame-only policy is at chance there.
+    square     one gripper, one peg at a fixed spot, the nut anywhere in a start region (x in
+               [-0.18, -0.04], |y| < 0.14, yaw +-15 degrees): pick it, put it on the peg. The
+               Markovian control task (no memory needed).
+    Both square tasks use robosuite's success rule: nut centre within 3 cm of the (right) peg's axis
+    in x and y, low on the peg, the fingers open and the hand at least 3 cm above the nut.
 
 Interface (gymnasium's shape, without the dependency):
     env = make("lh_aloha");  obs, info = env.reset(seed=0)
@@ -21,7 +30,7 @@ Action: per arm [x, y, z, grip] - the absolute target of the tool-centre point (
 pads) in metres in the world frame (table top at z = 0) and the gripper command (1 open, 0 closed).
 Targets are clipped to the workspace; the hand moves toward its target at most MAX_SPEED.
 Proprio: per arm [x, y, z, opening] - the measured tool-centre point and finger opening (metres).
-Control runs at 10 Hz (50 physics steps of 2 ms per control step).
+Control runs at 10 Hz (25 physics steps of 4 ms per control step).
 """
 from __future__ import annotations
 
@@ -44,12 +53,13 @@ WORKSPACE_HI = np.array([0.35, 0.30, 0.30])
 # ----------------------------------------------------------------------------------------------
 # MJCF building blocks
 
-def hand_xml(name: str, pos, rgba: str) -> str:
+def hand_xml(name: str, pos, rgba: str, finger_damping: float = 2.0) -> str:
     """A floating parallel gripper: a free body (gravity-compensated) welded to a mocap target.
 
     PITFALL: fingers attached to a mocap body slip - mocap bodies are kinematic, so their contacts
     carry no relative velocity. The hand is a real free body pulled along by a weld instead.
     The body origin is the tool-centre point (TCP): the middle of the finger pads.
+    `finger_damping` sets how fast the fingers close: fast fingers can ride over a thin object.
     """
     x, y, z = pos
     finger = ('<geom type="box" size="0.012 0.005 0.035" pos="0 {s}0.005 0.025" mass="0.02" '
@@ -61,11 +71,11 @@ def hand_xml(name: str, pos, rgba: str) -> str:
       <geom type="box" size="0.02 0.05 0.012" pos="0 0 0.072" mass="0.3" rgba="{rgba}"/>
       <geom type="cylinder" size="0.008 0.05" pos="0 0 0.13" mass="0.05" rgba="{rgba}"/>
       <body name="{name}_fl" gravcomp="1">
-        <joint name="{name}_fl" type="slide" axis="0 1 0" range="0 0.04" damping="2"/>
+        <joint name="{name}_fl" type="slide" axis="0 1 0" range="0 0.04" damping="{finger_damping}"/>
         {finger.format(s="", rgba=rgba)}
       </body>
       <body name="{name}_fr" gravcomp="1">
-        <joint name="{name}_fr" type="slide" axis="0 -1 0" range="0 0.04" damping="2"/>
+        <joint name="{name}_fr" type="slide" axis="0 -1 0" range="0 0.04" damping="{finger_damping}"/>
         {finger.format(s="-", rgba=rgba)}
       </body>
     </body>"""
@@ -213,6 +223,15 @@ class Env:
     def body_pos(self, name) -> np.ndarray:
         return self.data.body(name).xpos.copy()
 
+    def set_object_pose(self, name, pos, yaw=0.0):
+        """Put free body `name` at `pos` with rotation `yaw` about z, at rest (resets, tests)."""
+        m, d = self.model, self.data
+        j = m.body(name).jntadr[0]
+        qadr, vadr = m.jnt_qposadr[j], m.jnt_dofadr[j]
+        d.qpos[qadr:qadr + 7] = np.r_[pos, np.cos(yaw / 2), 0, 0, np.sin(yaw / 2)]
+        d.qvel[vadr:vadr + 6] = 0
+        mujoco.mj_forward(m, d)
+
 
 # ----------------------------------------------------------------------------------------------
 # Expert plans: waypoints joined by smooth (smoothstep) segments, with noise on every waypoint,
@@ -235,6 +254,8 @@ class Plan:
         return self
 
     def wait(self, steps):
+        """Advance the clock by `steps` (+-1). PITFALL: an arm holds still only once `sync()` gives it
+        a keyframe at the new time; otherwise its next `move` is stretched over the wait."""
         self.t += max(1, steps + int(self.rng.integers(-1, 2)))
         return self
 
@@ -246,6 +267,7 @@ class Plan:
         return self
 
     def actions(self, tail=10, jitter=0.002) -> np.ndarray:
+        """`jitter`: scale of the smooth route noise, one number or one per axis (x, y, z)."""
         self.sync()
         T = self.t + tail
         out = []
@@ -259,7 +281,7 @@ class Plan:
             arm[keys[-1][0]:, :3] = keys[-1][1]
             arm[keys[-1][0]:, 3] = keys[-1][2]
             # smooth jitter: low-pass filtered noise so the route varies without shaking the grasp
-            n = self.rng.normal(0, jitter, (T, 3))
+            n = self.rng.normal(0, 1, (T, 3)) * jitter
             for k in range(1, T):
                 n[k] = 0.7 * n[k - 1] + 0.3 * n[k]
             arm[:, :3] += n * 3
@@ -304,8 +326,7 @@ class LhAloha(Env):
         j = rng.uniform(-self.START_JITTER, self.START_JITTER, 2)
         self.cube_start = np.array([self.START_X + j[0], side * self.START_Y + j[1], CUBE_HALF])
         self.side = side
-        qadr = self.model.jnt_qposadr[self.model.joint("cube_free").id]
-        self.data.qpos[qadr:qadr + 7] = np.r_[self.cube_start, 1, 0, 0, 0]
+        self.set_object_pose("cube", self.cube_start)
         self.visited_centre = False
 
     def _track(self):
@@ -343,7 +364,170 @@ class LhAloha(Env):
         return p.actions()
 
 
-TASKS = {"lh_aloha": LhAloha}
+# ----------------------------------------------------------------------------------------------
+# square and lh_square: a square nut (robosuite's geometry) onto a square peg
+
+NUT_HOLE = 0.0455 / 2             # half-sizes (m): the ring's hole, outside, thickness
+NUT_OUT = 0.0875 / 2
+NUT_THICK = 0.02 / 2
+NUT_WALL = (NUT_OUT - NUT_HOLE) / 2
+HANDLE_LEN = 0.05 / 2             # the handle sticks out of the ring along the nut's +x axis
+GRASP_D = 0.07                    # grasp point on the handle: this far from the nut's centre
+PEG_HALF = 0.032 / 2
+PEG_H = 0.10
+GRASP_Z = 0.019                   # TCP height when grasping the handle (pads stay 9 mm above the table)
+CARRY_Z = 0.17                    # TCP height while carrying: the nut clears the peg tops
+
+
+def nut_xml(pos, rgba: str) -> str:
+    """robosuite's square nut from primitives: a ring of 4 boxes plus a handle box along +x.
+
+    Light (36 g) with a third of the mass in the handle, where it is grasped. The handle has a high
+    torsional friction (only the finger pads' contacts, condim 4, use it): the nut hangs 7 cm beside
+    the fingers, and with the default it slowly pitched down ~10 degrees in the grasp.
+    """
+    w, h, t, o = NUT_WALL, NUT_HOLE, NUT_THICK, NUT_OUT
+    ring = f'type="box" mass="0.006" friction="0.6 0.005 0.0001" rgba="{rgba}"'
+    handle = f'type="box" mass="0.012" friction="0.6 0.05 0.0001" rgba="{rgba}"'
+    x, y, z = pos
+    return f"""
+    <body name="nut" pos="{x} {y} {z}">
+      <freejoint name="nut_free"/>
+      <geom {ring} size="{o} {w} {t}" pos="0 {h + w} 0"/>
+      <geom {ring} size="{o} {w} {t}" pos="0 {-(h + w)} 0"/>
+      <geom {ring} size="{w} {h} {t}" pos="{h + w} 0 0"/>
+      <geom {ring} size="{w} {h} {t}" pos="{-(h + w)} 0 0"/>
+      <geom name="handle" {handle} size="{HANDLE_LEN} {w} {t}" pos="{o + HANDLE_LEN} 0 0"/>
+    </body>"""
+
+
+def peg_xml(name: str, x: float, y: float, rgba: str) -> str:
+    return (f'<geom name="{name}" type="box" size="{PEG_HALF} {PEG_HALF} {PEG_H / 2}" '
+            f'pos="{x} {y} {PEG_H / 2}" friction="0.3 0.005 0.0001" rgba="{rgba}"/>')
+
+
+NUT_RGBA = "0.95 0.6 0.1 1"        # orange: stands out from the grey table and the blue gripper
+PEG_RGBA = "0.35 0.2 0.5 1"        # purple; in lh_square both pegs look the same, so the goal is not visible
+
+
+class Square(Env):
+    """One peg at a fixed spot; pick the nut by its handle and drop it over the peg (Markovian)."""
+
+    name = "square"
+    hands = ("a",)
+    max_steps = 120                               # the expert needs 50-65 steps
+    PEGS = np.array([[0.12, 0.0]])                # peg axes (x, y)
+    START_LO = np.array([-0.18, -0.14])           # nut start region (centre x, y), uniform
+    START_HI = np.array([-0.04, 0.14])
+    YAW = np.deg2rad(15)                          # nut yaw at the start: uniform in +-YAW
+    HOME = np.array([0.05, 0.0, 0.18])
+    TOL = 0.03                                    # robosuite: within 3 cm of the peg's axis in x and y ...
+    LOW = NUT_THICK + 0.03                        # ... and low on the peg: centre below 4 cm (resting: 1 cm)
+    JITTER = np.array([0.0006, 0.0006, 0.0004])   # smooth route noise, small: the hole leaves
+                                                  # 6.75 mm around the peg, the handle is 2 cm tall
+
+    def xml(self):
+        # slow fingers (damping 8: ~50 ms to close): at 2 a pad sometimes rode over the 2 cm handle
+        body = (hand_xml("a", self.HOME, "0.25 0.45 0.85 1", finger_damping=8.0)
+                + nut_xml((-0.1, 0, NUT_THICK), NUT_RGBA)
+                + "".join(peg_xml(f"peg{i}", x, y, PEG_RGBA) for i, (x, y) in enumerate(self.PEGS)))
+        return scene_xml(body, hand_extras("a"))
+
+    def _home_poses(self):
+        return [self.HOME.copy()]
+
+    def _sample_start(self, rng):
+        return rng.uniform(self.START_LO, self.START_HI)
+
+    def _reset_objects(self, rng):
+        self.nut_start = np.r_[self._sample_start(rng), NUT_THICK]
+        self.nut_yaw = rng.uniform(-self.YAW, self.YAW)
+        self.set_object_pose("nut", self.nut_start, yaw=self.nut_yaw)
+        self.goal = 0                                 # index of the peg the nut must go onto
+
+    def on_peg(self, i) -> bool:
+        """robosuite's rule: nut centre within TOL of peg i's axis in x and y, and low on the peg."""
+        c = self.body_pos("nut")
+        return bool(np.all(np.abs(c[:2] - self.PEGS[i]) < self.TOL) and c[2] < self.LOW)
+
+    def _check_success(self):
+        c = self.body_pos("nut")
+        released = self.opening(0) > NUT_WALL + 0.006 and self.tcp(0)[2] > c[2] + 0.03
+        return self.on_peg(self.goal) and released
+
+    # -- the expert
+    def _pick(self, p, rng) -> float:
+        """Hover over the handle, go down, close, lift to the carrying height. Returns the planned
+        grasp point's distance from the nut's centre along the handle (the expert knows its plan)."""
+        along = GRASP_D + rng.uniform(-0.003, 0.003)
+        across = rng.uniform(-0.003, 0.003)               # the closing fingers centre the handle anyway
+        c, s = np.cos(self.nut_yaw), np.sin(self.nut_yaw)
+        g = self.nut_start[:2] + along * np.array([c, s]) + across * np.array([-s, c])
+        hover = 0.08 + rng.uniform(-0.015, 0.015)
+        p.move(0, [g[0], g[1], hover], 10).move(0, [g[0], g[1], GRASP_Z], 6)
+        p.move(0, [g[0], g[1], GRASP_Z], 3, grip=0.0)                      # close on the handle
+        p.move(0, [g[0], g[1], CARRY_Z], 6)
+        return along
+
+    def _place(self, p, rng, peg, along):
+        """Carry the nut over `peg`, slide it down, release, go up. Closing turns the handle parallel
+        to the fingers (nut yaw ~ 0, measured within 0.2 degrees), so the nut's centre hangs `along`
+        metres from the TCP in -x. The hole leaves 6.75 mm per side around the peg."""
+        x, y = self.PEGS[peg] + np.array([along, 0.0]) + rng.uniform(-0.0015, 0.0015, 2)
+        p.move(0, [x, y, CARRY_Z], 13 + int(rng.integers(0, 3)))
+        p.move(0, [x, y, GRASP_Z + PEG_H + 0.01], 4)                       # nut just above the peg top
+        p.move(0, [x, y, GRASP_Z + 0.01], 8)                               # slide down the peg
+        p.move(0, [x, y, GRASP_Z + 0.01], 3, grip=1.0)                     # release
+        p.move(0, [x, y, 0.10], 5)
+
+    def expert(self, rng):
+        p = Plan([self.HOME + rng.uniform(-0.01, 0.01, 3)], [1.0], rng)
+        p.wait(2)
+        along = self._pick(p, rng)
+        self._place(p, rng, self.goal, along)
+        return p.actions(jitter=self.JITTER)
+
+
+class LhSquare(Square):
+    """Two identical pegs; the nut must go onto the one FARTHEST from where it started. The expert
+    lingers at a central staging pose on the way, where the scene looks the same for either goal."""
+
+    name = "lh_square"
+    max_steps = 160                               # the expert needs 65-90 steps
+    PEGS = np.array([[0.12, -0.15], [0.12, 0.15]])
+    START_X = (-0.18, -0.04)                      # nut start: x uniform here, y = side * |y|, side = +-1
+    START_ABS_Y = (0.04, 0.14)                    # |y| >= 4 cm: the farthest peg is never in doubt
+    STAGE = np.array([0.0, 0.0, 0.0])             # nut centre at the staging pose, relative to (0, 0, carry)
+    STAGE_NOISE = 0.015                           # +- per axis, drawn independently of the goal
+    LINGER = (4, 12)                              # control steps held at the staging pose (+-1)
+    STAGE_DROP = 0.03                             # the last leg to the staging pose: straight down
+
+    def _sample_start(self, rng):
+        side = rng.choice([-1.0, 1.0])
+        return np.array([rng.uniform(*self.START_X), side * rng.uniform(*self.START_ABS_Y)])
+
+    def _reset_objects(self, rng):
+        super()._reset_objects(rng)
+        self.goal = int(np.argmax(np.linalg.norm(self.PEGS - self.nut_start[:2], axis=1)))
+
+    def expert(self, rng):
+        p = Plan([self.HOME + rng.uniform(-0.01, 0.01, 3)], [1.0], rng)
+        p.wait(2)
+        along = self._pick(p, rng)
+        # staging: a fixed point plus goal-independent noise, so that the frames held there do not
+        # tell where the nut came from. The nut arrives from above: the sideways move from the start
+        # leaves a tiny side-dependent transient (finger opening, ~10 um) that a linear probe on
+        # proprio read at the first held frame; the vertical last leg lets it die out first.
+        stage = self.STAGE + rng.uniform(-self.STAGE_NOISE, self.STAGE_NOISE, 3)
+        x, y, z = stage[0] + along, stage[1], CARRY_Z + stage[2]
+        p.move(0, [x, y, z + self.STAGE_DROP], 10 + int(rng.integers(0, 3)))
+        p.move(0, [x, y, z], 4)
+        p.wait(int(rng.integers(self.LINGER[0], self.LINGER[1] + 1))).sync()     # hold there
+        self._place(p, rng, self.goal, along)
+        return p.actions(jitter=self.JITTER)
+
+
+TASKS = {"lh_aloha": LhAloha, "lh_square": LhSquare, "square": Square}
 
 
 def make(task: str, **options) -> Env:

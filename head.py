@@ -9,7 +9,7 @@ Reads   runs/<task>/demos.npz, runs/<task>/cache.npz (one embedding per frame, c
         with --no-cache: runs/<task>/encoder.pt and the raw frames instead of the cache
 Writes  runs/<task>/head_<name>.pt     name = h16_ptp_s0, h16_noptp_s0, h2_ptp_s0, h16_reg_ptp_s0, ...
 
-    python head.py --history 16                    # full PTP      (TIME_TBD on 2 CPU cores)
+    python head.py --history 16                    # full PTP, ~8 min on 2 idle CPU cores (6000 steps)
     python head.py --history 16 --past-tokens 0    # no-PTP baseline
     python head.py --history 2                     # no-history baseline
     python head.py --history 16 --regression       # regression PTP baseline
@@ -35,8 +35,11 @@ Notable choices
 - The observation memory is computed ONCE per query (encode_obs) and shared by the B candidates and all
   denoising steps; only the diffusion-time token changes per step.
 - Causal self-attention over action tokens, no memory mask (every action token sees every observation).
-- DDIM with 10 steps at inference (DDPM's 100 steps are available): ~10x cheaper per query on a CPU,
-  at the cost of slightly less diverse samples; both use the same trained network.
+- DDIM with 10 steps at inference: 10x fewer network calls per query than DDPM's 100 stochastic steps (also
+  available, same network), at the price of a coarser reverse process; DDIM maps the start noise
+  deterministically, so the B candidates differ only through their start noise.
+- A token the loss ignores (no-PTP past tokens, padding before the episode start) gets NO input, in training
+  and sampling alike, and comes back as NaN: see the PITFALL in head_loss.
 - lr 1e-3, not DP's 1e-4: at this CPU scale the learning rate decided whether the head learned in minutes.
 - Embeddings are used at the encoder's scale; actions and proprio are min-max scaled to [-1, 1] with
   dataset stats stored in the checkpoint (NEVER recompute them at inference).
@@ -62,40 +65,47 @@ class Config:
     # ---- data and the PTP timeline
     task: str = field(default="lh_aloha", metadata={"help": "task: reads and writes runs/<task>/"})
     runs: str = field(default="runs", metadata={"help": "folder holding every stage's artefacts"})
-    history: int = field(default=16, metadata={"help": "To: observation steps in the context (paper: 2, 4, 8, 16)"})
+    history: int = field(default=16, metadata={"help": "To: observation steps (paper: 2, 4, 8, 16)"})
     subsample: int = field(default=3, metadata={"help": "s: control steps between two observation steps"})
-    future: int = field(default=-1, metadata={"help": "F: future action tokens (-1 = paper's table: 14 for To=2, else 16)"})
-    past_tokens: int = field(default=-1, metadata={"help": "c: supervise the c most recent past tokens (-1 = all To-1 = PTP, 0 = no-PTP)"})
-    regression: bool = field(default=False, metadata={"help": "regression baseline: same transformer, MSE on actions, one pass"})
-    no_cache: bool = field(default=False, metadata={"help": "run the frozen encoder on raw frames every step (times the cache's speed-up)"})
-    # ---- model (measured, 1 / 2 threads: see MODEL_SIZES_TBD)
+    future: int = field(default=-1, metadata={"help": "F: future tokens (-1: paper's table, 14 at To=2, else 16)"})
+    past_tokens: int = field(default=-1, metadata={"help": "c: supervise the c latest past tokens (-1 all, 0 no-PTP)"})
+    regression: bool = field(default=False, metadata={"help": "regression baseline: MSE on actions, one pass"})
+    no_cache: bool = field(default=False, metadata={"help": "run the frozen encoder on raw frames in the loop"})
+    # ---- model. Measured, idle box, To=16 (H=32, E+P=78), 2 threads / 1 thread: training samples/s at batch 128
+    # (step only) | query latency for B=5 candidates x 10 DDIM steps:
+    #   D=32  L=2 0.05M: 4150 / 2870 |  8 /  9 ms      D=96  L=3 0.54M: 1240 /  770 | 24 / 26 ms
+    #   D=64  L=3 0.24M: 1850 / 1250 | 16 / 19 ms      D=128 L=3 0.95M:  880 /  490 | 28 / 42 ms
+    #   D=64  L=4 0.31M: 1450 /  970 | 20 / 24 ms      (To=2, D=64 L=3: 3610 / 2490 | 12 / 15 ms)
+    # D=64 L=3 learned NOTES' toy memory task in minutes; D=128 would fit only ~2.5k steps in 10 minutes.
     width: int = field(default=64, metadata={"help": "D: transformer width"})
     layers: int = field(default=3, metadata={"help": "transformer decoder blocks"})
     heads: int = field(default=4, metadata={"help": "attention heads"})
-    # ---- optimisation
-    steps: int = field(default=5000, metadata={"help": "optimiser steps (STEPS_TBD)"})
+    # ---- optimisation. The whole loop (batches, EMA) runs ~8.3 steps/s at To=16 on 1 thread, ~12 on 2 threads:
+    # 6000 steps ~ 8 minutes on 2 idle cores (To=2: about twice as fast).
+    steps: int = field(default=6000, metadata={"help": "optimiser steps"})
     batch_size: int = field(default=128, metadata={"help": "samples per step"})
     lr: float = field(default=1e-3, metadata={"help": "peak AdamW learning rate"})
     weight_decay: float = field(default=1e-6, metadata={"help": "AdamW weight decay"})
     warmup: int = field(default=200, metadata={"help": "linear warm-up steps before the cosine decay"})
-    ema_power: float = field(default=0.75, metadata={"help": "EMA warm-up power: decay = 1 - (1+step)^-power (DP's EMAModel)"})
-    grad_clip: float = field(default=1.0, metadata={"help": "clip the gradient norm (guards lr 1e-3 against spikes)"})
+    ema_power: float = field(default=0.75, metadata={"help": "EMA decay = 1 - (1+step)^-power (DP's EMAModel)"})
+    grad_clip: float = field(default=1.0, metadata={"help": "gradient-norm clip (guards lr 1e-3 against spikes)"})
     # ---- misc
     seed: int = field(default=0, metadata={"help": "seed for init, batches and diffusion noise"})
-    device: str = field(default="cpu", metadata={"help": "cpu or cuda (used if available)"})
+    device: str = field(default="cpu", metadata={"help": "cpu or cuda (falls back to cpu when absent)"})
     log_every: int = field(default=250, metadata={"help": "print a plain log line every N steps"})
-    name: str = field(default="", metadata={"help": "checkpoint name override (default: derived from the variant)"})
+    name: str = field(default="", metadata={"help": "checkpoint name (default: from the variant, e.g. h16_ptp_s0)"})
 
 
 @dataclass
 class HeadConfig:
-    obs_dim: int = field(default=64, metadata={"help": "E+P: features of one observation step"})
-    action_dim: int = field(default=7, metadata={"help": "A: action dim"})
+    obs_dim: int = field(default=72, metadata={"help": "E+P: features of one observation step"})
+    action_dim: int = field(default=8, metadata={"help": "A: action dim"})
     n_obs: int = field(default=16, metadata={"help": "To: observation tokens"})
     horizon: int = field(default=32, metadata={"help": "H = To + F: action tokens"})
     width: int = field(default=64, metadata={"help": "D: transformer width"})
     layers: int = field(default=3, metadata={"help": "decoder blocks"})
     heads: int = field(default=4, metadata={"help": "attention heads"})
+    past_tokens: int = field(default=-1, metadata={"help": "c: supervised past tokens (-1: all To-1)"})
     regression: bool = field(default=False, metadata={"help": "predict actions in one pass instead of epsilon"})
 
 
@@ -126,7 +136,8 @@ class DiffusionSchedule:
         """x_t -> x_{t-1} ~ q(x_{t-1} | x_t, x0_hat): posterior mean and variance of DDPM eqs. 6-7."""
         a, a_prev = float(self.abar[t]), float(self.abar[t - 1]) if t > 0 else 1.0
         beta = 1 - a / a_prev
-        mean = (a_prev ** 0.5 * beta / (1 - a)) * self.predict_x0(x, eps, t) + ((1 - beta) ** 0.5 * (1 - a_prev) / (1 - a)) * x
+        mean = (a_prev ** 0.5 * beta / (1 - a)) * self.predict_x0(x, eps, t) \
+            + ((1 - beta) ** 0.5 * (1 - a_prev) / (1 - a)) * x  # eq. 7's mu-tilde with x0_hat in place of x_0
         if t == 0:
             return mean
         var = max((1 - a_prev) / (1 - a) * beta, 1e-20)  # beta-tilde_t ("fixed_small")
@@ -155,6 +166,15 @@ class DiffusionSchedule:
 
 
 # ----------------------------------------------------------------------------------------- DENOISER
+def token_loss_mask(To, F, c):
+    """(H,) float, 1 on supervised tokens: the c most recent past tokens (c < 0: all To-1), current, future."""
+    c = To - 1 if c < 0 else c
+    assert 0 <= c <= To - 1, f"past tokens c={c} must lie in [0, To-1={To - 1}]"
+    mask = torch.zeros(To + F)
+    mask[To - 1 - c:] = 1.0
+    return mask
+
+
 def sinusoidal(t, dim):  # transformer position encoding of the diffusion step, as in DP
     freqs = torch.exp(-math.log(10000) * torch.arange(dim // 2, device=t.device) / (dim // 2 - 1))  # (D/2,)
     angles = t.float()[:, None] * freqs[None]  # (B, D/2)
@@ -164,7 +184,8 @@ def sinusoidal(t, dim):  # transformer position encoding of the diffusion step, 
 class Attention(nn.Module):
     def __init__(self, dim, heads):
         super().__init__()
-        self.heads, self.q, self.kv, self.proj = heads, nn.Linear(dim, dim), nn.Linear(dim, 2 * dim), nn.Linear(dim, dim)
+        self.heads, self.q, self.kv = heads, nn.Linear(dim, dim), nn.Linear(dim, 2 * dim)
+        self.proj = nn.Linear(dim, dim)
 
     def forward(self, x, context, causal):
         (B, T, D), S, h = x.shape, context.shape[1], self.heads
@@ -201,6 +222,8 @@ class Denoiser(nn.Module):
         self.time_mlp = nn.Sequential(nn.Linear(D, 4 * D), nn.Mish(), nn.Linear(4 * D, D))
         self.blocks = nn.ModuleList(Block(D, cfg.heads) for _ in range(cfg.layers))
         self.ln_out, self.out = nn.LayerNorm(D), nn.Linear(D, cfg.action_dim)
+        mask = token_loss_mask(cfg.n_obs, cfg.horizon - cfg.n_obs, cfg.past_tokens)  # (H,)
+        self.register_buffer("supervised", mask, persistent=False)
 
     def encode_obs(self, obs):
         """obs (B, To, E+P) -> the observation part of the memory (B, To, D); once per policy query."""
@@ -217,71 +240,78 @@ class Denoiser(nn.Module):
 
 
 # ------------------------------------------------------------------------------- ALGO LOGIC: PTP
-def token_loss_mask(To, F, c):
-    """(H,) float, 1 on supervised tokens: the c most recent past tokens (c < 0: all To-1), current, future."""
-    c = To - 1 if c < 0 else c
-    assert 0 <= c <= To - 1, f"past tokens c={c} must lie in [0, To-1={To - 1}]"
-    mask = torch.zeros(To + F)
-    mask[To - 1 - c:] = 1.0
-    return mask
-
-
-def head_loss(model, sched, obs, act, weight, generator):
-    """Masked MSE, mean over valid entries. obs (B,To,E+P), act (B,H,A) in [-1,1], weight (B,H) =
-    token mask * (not padded before the episode start)."""
+def head_loss(model, sched, obs, act, pad_before, generator):
+    """Masked MSE, mean over valid entries. obs (B,To,E+P), act (B,H,A) in [-1,1], pad_before (B,H) bool.
+    Weights = token mask * (not padded before the episode start); hold-last-action targets DO count."""
     B, t_dev = act.shape[0], generator.device
+    weight = model.supervised * ~pad_before  # (B, H): supervised tokens inside the episode
     memory = model.encode_obs(obs)  # (B, To, D)
     if model.cfg.regression:  # zero action tokens at t = 0 act as learned queries; target = the actions
         pred, target = model(torch.zeros_like(act), torch.zeros(B, dtype=torch.long, device=act.device), memory), act
     else:
         eps = torch.randn(act.shape, generator=generator, device=t_dev)  # (B, H, A)
         t = torch.randint(0, sched.T, (B,), generator=generator, device=t_dev)  # (B,)
-        pred, target = model(sched.add_noise(act, eps, t), t, memory), eps
+        # PITFALL: a token the loss ignores gets NO input (zeros), here and in sample_actions. Otherwise training
+        # feeds it the noised TRUE action (a no-PTP past token, a padded one), which causal attention hands on
+        # to the future tokens, while sampling feeds it the model's own untrained output: a train/test gap.
+        pred, target = model(sched.add_noise(act, eps, t) * weight[..., None], t, memory), eps
     err = ((pred - target) ** 2).mean(-1)  # (B, H)
     return (err * weight).sum() / weight.sum()
 
 
 @torch.no_grad()
-def sample_actions(model, sched, obs, n_samples, generator, method="ddim", steps=10, noise=None):
-    """obs (N, To, E+P) -> candidates (N, B, H, A), all N*B in ONE batched denoising loop."""
-    N, B, H, A = obs.shape[0], n_samples, model.cfg.horizon, model.cfg.action_dim
+def sample_actions(model, sched, obs, n_samples, generator, method="ddim", steps=10, noise=None,
+                   past_valid=None):
+    """obs (N, To, E+P) -> candidates (N, B, H, A), all N*B in ONE batched denoising loop. past_valid
+    (N, To-1) bool, False before the episode start (None: all valid). Tokens without a loss in training
+    (no-PTP past tokens, padded ones) get no input, as in training, and come back as NaN."""
+    N, B, H, A, To = obs.shape[0], n_samples, model.cfg.horizon, model.cfg.action_dim, model.cfg.n_obs
+    keep = model.supervised.expand(N, H).clone()  # (N, H): the tokens head_loss gives an input and a loss
+    if past_valid is not None:
+        keep[:, :To - 1] *= past_valid
     memory = model.encode_obs(obs)  # (N, To, D): once per query, not per candidate nor per step
     if model.cfg.regression:  # deterministic: one pass, the B "candidates" are copies
         t0 = torch.zeros(N, dtype=torch.long, device=obs.device)
-        return model(torch.zeros(N, H, A, device=obs.device), t0, memory).clamp(-1, 1)[:, None].expand(N, B, H, A)
-    memory = memory.repeat_interleave(B, dim=0)  # (N*B, To, D), candidate-major within each query
-    x = sched.sample(lambda x, t: model(x, t, memory), (N * B, H, A), generator, method, steps, noise)
-    return x.view(N, B, H, A)
+        x = model(torch.zeros(N, H, A, device=obs.device), t0, memory).clamp(-1, 1)[:, None].expand(N, B, H, A)
+    else:
+        memory = memory.repeat_interleave(B, dim=0)  # (N*B, To, D), the B candidates of a query side by side
+        keep_b = keep.repeat_interleave(B, dim=0)[..., None]  # (N*B, H, 1)
+        denoise = lambda x, t: model(x * keep_b, t, memory)  # (N*B, H, A)
+        x = sched.sample(denoise, (N * B, H, A), generator, method, steps, noise)
+    return x.view(N, B, H, A).masked_fill(keep[:, None, :, None] == 0, float("nan"))  # (N, B, H, A)
 
 
 def verify_select(candidates, executed_past, past_valid):
     """PTP self-verification (paper eq. 3): argmin over B of sum over valid past positions of
-    ||a_hat_tau - a_tau||^2. candidates (N,B,H,A), executed_past (N,To-1,A), past_valid (N,To-1) -> (N,)."""
+    ||a_hat_tau - a_tau||^2 (normalised actions). candidates (N,B,H,A), executed_past (N,To-1,A) at the
+    subsampled past times, past_valid (N,To-1) bool (False before the episode start) -> index (N,).
+    NaN candidate tokens (never trained: no-PTP) are skipped too, so no-PTP always keeps candidate 0."""
     k = executed_past.shape[1]  # To-1 past tokens
-    err = ((candidates[:, :, :k] - executed_past[:, None]) ** 2).sum(-1)  # (N, B, To-1)
-    err = torch.where(past_valid[:, None], err, torch.zeros_like(err))  # where, not *: padding may hold NaN
+    past = candidates[:, :, :k]  # (N, B, To-1, A)
+    valid = past_valid[:, None] & past.isfinite().all(-1)  # (N, B, To-1)
+    err = ((past - executed_past[:, None]) ** 2).sum(-1)  # (N, B, To-1)
+    err = torch.where(valid, err, torch.zeros_like(err))  # where, not *: padding may hold NaN
     return err.sum(-1).argmin(dim=1)  # (N,); no valid past -> all ties -> candidate 0 (argmin takes the first)
 
 
 # -------------------------------------------------------------------------------------- TRAINING
-def train(cfg, model, sched, obs_fn, actions, win, token_mask):
+def train(cfg, model, sched, obs_fn, actions, win):
     """AdamW + warm-up/cosine lr + EMA. obs_fn(obs_idx (B,To)) -> (B,To,E+P); actions (N,A) in [-1,1];
-    win: data.window_indices as tensors; token_mask (H,). Returns (ema model, curve, seconds)."""
+    win: data.window_indices as tensors. Returns (ema model, curve [(step, mean loss, seconds)], seconds)."""
     rng = np.random.default_rng(cfg.seed)  # which samples make each batch
     gen = torch.Generator(actions.device).manual_seed(cfg.seed)  # diffusion noise and steps
     ema = copy.deepcopy(model).requires_grad_(False)
     opt = torch.optim.AdamW(model.parameters(), lr=cfg.lr, betas=(0.9, 0.95), weight_decay=cfg.weight_decay)
     warm = max(1, min(cfg.warmup, cfg.steps // 10))
-    lr_at = lambda s: (s + 1) / warm if s < warm else 0.5 * (1 + math.cos(math.pi * (s - warm) / max(1, cfg.steps - warm)))
-    lr_sched = torch.optim.lr_scheduler.LambdaLR(opt, lr_at)
+    cosine = lambda s: 0.5 * (1 + math.cos(math.pi * (s - warm) / max(1, cfg.steps - warm)))
+    lr_sched = torch.optim.lr_scheduler.LambdaLR(opt, lambda s: (s + 1) / warm if s < warm else cosine(s))
     n, curve, running, t0 = win["obs_idx"].shape[0], [], 0.0, time.time()
     bar = tqdm(range(cfg.steps), desc=f"head To={model.cfg.n_obs}", mininterval=1.0)
     for step in bar:
         idx = torch.from_numpy(rng.integers(0, n, cfg.batch_size)).to(actions.device)  # (B,)
         obs = obs_fn(win["obs_idx"][idx])  # (B, To, E+P)
         act = actions[win["act_idx"][idx]]  # (B, H, A)
-        weight = token_mask * ~win["act_pad_before"][idx]  # (B, H): pad_after targets stay in
-        loss = head_loss(model, sched, obs, act, weight, gen)
+        loss = head_loss(model, sched, obs, act, win["act_pad_before"][idx], gen)
         opt.zero_grad(set_to_none=True)
         loss.backward()
         nn.utils.clip_grad_norm_(model.parameters(), cfg.grad_clip)
@@ -292,11 +322,12 @@ def train(cfg, model, sched, obs_fn, actions, win, token_mask):
             for p_ema, p in zip(ema.parameters(), model.parameters()):
                 p_ema.lerp_(p, 1 - decay)
         running += loss.item()
-        bar.set_postfix(loss=f"{loss.item():.4f}")
+        bar.set_postfix(loss=f"{loss.item():.4f}", refresh=False)
         if (step + 1) % cfg.log_every == 0 or step + 1 == cfg.steps:
             k = (step % cfg.log_every) + 1  # steps since the last log line
             curve.append((step + 1, running / k, time.time() - t0))
-            tqdm.write(f"step {step + 1:6d} | loss {running / k:.4f} | lr {lr_sched.get_last_lr()[0]:.2e} | {curve[-1][2]:.0f} s")
+            tqdm.write(f"step {step + 1:6d} | loss {running / k:.4f} | lr {lr_sched.get_last_lr()[0]:.2e} "
+                       f"| {curve[-1][2]:.0f} s")
             running = 0.0
     return ema, curve, time.time() - t0
 
@@ -311,7 +342,7 @@ def variant_name(cfg):  # h16_ptp_s0, h16_noptp_s0, h16_reg_ptp_c8_s0, h16_ptp_s
 
 def load_head(path, device="cpu"):
     """Rebuild the head from its checkpoint -> (EMA model in eval mode, schedule, checkpoint dict)."""
-    ckpt = torch.load(path, map_location=device, weights_only=True)
+    ckpt = data.load_torch(path, "head checkpoint", "python head.py --task <task> ...")
     model = Denoiser(HeadConfig(**ckpt["model_config"])).to(device)
     model.load_state_dict(ckpt["model"])
     return model.eval(), DiffusionSchedule(), ckpt
@@ -320,31 +351,25 @@ def load_head(path, device="cpu"):
 def main(cfg):
     To = cfg.history
     if To < 2:
-        data.cli_error(f"--history must be >= 2 (got {To}): PTP needs at least one past step")
+        raise data.UserError(f"--history must be >= 2 (got {To}): PTP needs at least one past step")
     if cfg.future < 0 and To not in data.FUTURE_TOKENS:
-        data.cli_error(f"--history {To} is not in the paper's table {sorted(data.FUTURE_TOKENS)}: give --future")
+        raise data.UserError(f"--history {To} is not in the paper's table {sorted(data.FUTURE_TOKENS)}; give --future")
     F = cfg.future if cfg.future >= 0 else data.FUTURE_TOKENS[To]
     c = To - 1 if cfg.past_tokens < 0 else cfg.past_tokens
     if c > To - 1:
-        data.cli_error(f"--past-tokens {c} > To-1 = {To - 1} past tokens")
-    device = "cuda" if cfg.device == "cuda" and torch.cuda.is_available() else "cpu"
-    if device != cfg.device:
-        print(f"note: --device {cfg.device} is not available, using cpu")
+        raise data.UserError(f"--past-tokens {c} is more than the To-1 = {To - 1} past tokens")
+    if cfg.subsample < 1 or cfg.steps < 1 or cfg.batch_size < 1:
+        raise data.UserError("--subsample, --steps and --batch-size must be >= 1")
+    device = data.pick_device(cfg.device)
     cfg = replace(cfg, future=F, past_tokens=c, device=device)  # the checkpoint stores resolved values
-    task_dir, name = os.path.join(cfg.runs, cfg.task), cfg.name or variant_name(cfg)
-    demos_path = os.path.join(task_dir, "demos.npz")
-    if not os.path.exists(demos_path):
-        data.cli_error(f"no demos at {demos_path}: record them first (envs.py)")
-
-    demos = data.load_demos(demos_path, images=cfg.no_cache)
+    task_dir, name = data.task_dir(cfg.runs, cfg.task), cfg.name or variant_name(cfg)
+    demos = data.load_demos(data.demos_path(cfg.runs, cfg.task), images=cfg.no_cache, task=cfg.task)
     stats = {"action": data.minmax_stats(demos["action"]), "proprio": data.minmax_stats(demos["proprio"])}
-    actions = torch.as_tensor(data.normalize(demos["action"], stats["action"]), dtype=torch.float32).to(device)  # (N, A)
-    proprio = torch.as_tensor(data.normalize(demos["proprio"], stats["proprio"]), dtype=torch.float32).to(device)  # (N, P)
+    to_unit = lambda k: torch.as_tensor(data.normalize(demos[k], stats[k]), dtype=torch.float32).to(device)
+    actions, proprio = to_unit("action"), to_unit("proprio")  # (N, A), (N, P) in [-1, 1]
     if cfg.no_cache:  # the frozen encoder in the loop: the cache's inputs, recomputed for every batch
         enc_path = os.path.join(task_dir, "encoder.pt")
-        if not os.path.exists(enc_path):
-            data.cli_error(f"no encoder at {enc_path}: run encoder.py --task {cfg.task} first")
-        enc, _ = encoder.load_encoder(enc_path, device)
+        enc, _ = encoder.load_encoder(enc_path, device, cfg.task)
         images, cache_hash, src_hash = torch.from_numpy(demos["image"]), None, data.file_hash(enc_path)
 
         @torch.no_grad()
@@ -353,30 +378,31 @@ def main(cfg):
             return torch.cat([emb, proprio[oi]], dim=-1)  # (B, To, E+P)
         obs_dim = obs_fn(torch.zeros(1, 1, dtype=torch.long, device=device)).shape[-1]
     else:
-        cache_path = cache.ensure_cache(cfg.runs, cfg.task, device)
-        z = np.load(cache_path)
-        if str(z["demos_hash"]) != demos["hash"]:
-            data.cli_error(f"{cache_path} was built from other demos: delete it and rerun")
-        feats = torch.cat([torch.from_numpy(z["emb"]).float().to(device), proprio], dim=-1)  # (N, E+P)
+        cache_path = cache.ensure_cache(cfg.runs, cfg.task, device)  # (re)built if missing or stale
+        with np.load(cache_path) as z:
+            emb, cache_hash, src_hash = torch.from_numpy(z["emb"]), data.file_hash(cache_path), str(z["encoder_hash"])
+        feats = torch.cat([emb.float().to(device), proprio], dim=-1)  # (N, E+P): one row per demo frame
         obs_fn, obs_dim = (lambda oi: feats[oi]), feats.shape[1]  # (B, To) -> (B, To, E+P)
-        cache_hash, src_hash = data.file_hash(cache_path), str(z["encoder_hash"])
 
-    win = {k: torch.from_numpy(v).to(device) for k, v in data.window_indices(demos["episode_ends"], To, cfg.subsample, F).items()}
-    mcfg = HeadConfig(obs_dim, actions.shape[1], To, To + F, cfg.width, cfg.layers, cfg.heads, cfg.regression)
+    win = data.window_indices(demos["episode_ends"], To, cfg.subsample, F)  # one sample per frame
+    win = {k: torch.from_numpy(v).to(device) for k, v in win.items()}  # (N, To) / (N, H) indices and masks
+    mcfg = HeadConfig(obs_dim, actions.shape[1], To, To + F, cfg.width, cfg.layers, cfg.heads, c, cfg.regression)
     torch.manual_seed(cfg.seed)
     model, sched = Denoiser(mcfg).to(device), DiffusionSchedule()
     n_params = sum(p.numel() for p in model.parameters())
-    print(f"head {name}: {len(win['obs_idx'])} samples, {len(demos['episode_ends'])} episodes | To={To} s={cfg.subsample} "
-          f"F={F} H={To + F} c={c} | {n_params / 1e6:.2f}M params | hold-last-action targets "
-          f"{win['act_pad_after'].float().mean():.1%} (kept), before-start {win['act_pad_before'].float().mean():.1%} (masked)")
-    ema, curve, seconds = train(cfg, model, sched, obs_fn, actions, win, token_loss_mask(To, F, c).to(device))
+    print(f"head {name}: {len(win['obs_idx'])} samples, {len(demos['episode_ends'])} episodes | To={To} "
+          f"s={cfg.subsample} F={F} H={To + F} c={c} | {n_params / 1e6:.2f}M params | action targets: "
+          f"{win['act_pad_after'].float().mean():.1%} hold-last-action (kept), "
+          f"{win['act_pad_before'].float().mean():.1%} before the start (masked)")
+    ema, curve, seconds = train(cfg, model, sched, obs_fn, actions, win)
     stats = {k: {m: np.asarray(v, dtype=np.float32).tolist() for m, v in s.items()} for k, s in stats.items()}
     path = os.path.join(task_dir, f"head_{name}.pt")
-    data.atomic_save({"config": asdict(cfg), "model_config": asdict(mcfg), "model": ema.state_dict(), "stats": stats,
-                      "cache_hash": cache_hash, "encoder_hash": src_hash, "demos_hash": demos["hash"],
+    data.atomic_save({"config": asdict(cfg), "model_config": asdict(mcfg), "model": ema.state_dict(),
+                      "stats": stats, "cache_hash": cache_hash, "encoder_hash": src_hash, "demos_hash": demos["hash"],
                       "step": cfg.steps, "curve": curve, "train_seconds": seconds}, path)
-    print(f"done {name}: {cfg.steps} steps in {seconds / 60:.1f} min, final loss {curve[-1][1]:.4f} -> {path}")
+    print(f"done {name}: {cfg.steps} steps in {seconds:.0f} s ({seconds / 60:.1f} min), "
+          f"final loss {curve[-1][1]:.4f} -> {path}")
 
 
 if __name__ == "__main__":
-    main(data.parse_config(Config, description=__doc__.split("\n")[0]))
+    data.run_main(main, data.parse_config(Config, description=__doc__.split("\n")[0]))

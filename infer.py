@@ -1,0 +1,196 @@
+"""Inference and evaluation: roll out a trained head with the ORIGINAL encoder and PTP self-verification.
+
+Idea: at every query the policy draws B candidate action sequences in one batched call; each one
+also reconstructs the past actions (PTP), and the candidate whose reconstruction best matches the
+actions the robot really executed is the one run (paper eq. 3). `--select random` is the control.
+
+Reads   runs/<task>/head_<name>.pt, runs/<task>/encoder.pt (the head records which one it used)
+Writes  runs/<task>/eval_<name>_<B>.json  (config; per episode: seed, success, steps)
+        runs/<task>/eval_<name>_<B>.npz   (executed actions of every episode, for the diagnostics)
+        runs/<task>/eval_<name>_<B>_ep<i>_<success|fail>.gif  (the first --gifs episodes)
+
+    python infer.py --samples 5                   # default head: runs/lh_aloha/head_h16_ptp_s0.pt
+    python infer.py --samples 1 --head runs/lh_aloha/head_h2_ptp_s0.pt
+
+One query at time t (To = 4, s = 3 drawn), then `chunk` actions are executed open loop:
+
+    time        t-9    t-6    t-3    t      t+1 ... t+7   t+8 ...
+    frames      o      o      o      o                         embeddings from the history buffer
+    candidate   a^     a^     a^     a^     a^  ... a^    a^   (B of them, one batched call)
+    verify      |<- vs executed a ->|                          argmin of the squared error
+    executed                         a      a   ... a          chunk = 8; next query at t+8
+
+All N evaluation episodes run in lockstep, so one policy call serves every live episode; each
+control step encodes only the newest frame of each episode (a history buffer holds the rest).
+"""
+from __future__ import annotations
+
+import json
+import math
+import os
+import time
+from dataclasses import asdict, dataclass, field
+
+import numpy as np
+import torch
+from tqdm import tqdm
+
+import data
+import encoder as encoder_lib
+import envs
+import head
+
+
+@dataclass
+class Config:
+    """Evaluate a trained head on held-out seeds, with PTP self-verification."""
+    task: str = field(default="lh_aloha", metadata={"help": "task: lh_aloha, lh_square or square"})
+    runs: str = field(default="runs", metadata={"help": "root folder of all artefacts"})
+    head: str = field(default="", metadata={"help": "head checkpoint (default runs/<task>/head_h16_ptp_s0.pt)"})
+    samples: int = field(default=5, metadata={"help": "B: candidates per query (1 = plain sampling)"})
+    select: str = field(default="ptp", metadata={"help": "ptp: verify past tokens; random: control",
+                                                  "choices": ["ptp", "random"]})
+    chunk: int = field(default=8, metadata={"help": "actions executed per query (1 = closed loop)"})
+    episodes: int = field(default=50, metadata={"help": "held-out episodes (seeds EVAL_SEED_BASE + i)"})
+    method: str = field(default="ddim", metadata={"help": "sampler", "choices": ["ddim", "ddpm"]})
+    denoise_steps: int = field(default=10, metadata={"help": "DDIM steps (DDPM always uses 100)"})
+    seed: int = field(default=0, metadata={"help": "seed of the diffusion noise and random picks"})
+    gifs: int = field(default=4, metadata={"help": "write GIFs of the first N episodes"})
+    gif_size: int = field(default=160, metadata={"help": "GIF frame size"})
+    device: str = field(default="cpu", metadata={"help": "cpu or cuda"})
+
+
+def wilson(k: int, n: int, z: float = 1.96):
+    """95% Wilson score interval of a success rate k/n (sound near 0 and 1, unlike p +- 2 sd)."""
+    if n == 0:
+        return 0.0, 1.0
+    p = k / n
+    mid = (p + z * z / (2 * n)) / (1 + z * z / n)
+    half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / (1 + z * z / n)
+    return max(0.0, mid - half), min(1.0, mid + half)
+
+
+def output_stem(cfg: Config, head_name: str) -> str:
+    extra = "" if cfg.select == "ptp" else f"_{cfg.select}"
+    extra += "" if cfg.chunk == 8 else f"_chunk{cfg.chunk}"
+    extra += "" if (cfg.method, cfg.denoise_steps) == ("ddim", 10) else f"_{cfg.method}{cfg.denoise_steps}"
+    extra += "" if cfg.seed == 0 else f"_seed{cfg.seed}"
+    return os.path.join(cfg.runs, cfg.task, f"eval_{head_name}_{cfg.samples}{extra}")
+
+
+def load_policy(cfg: Config, device):
+    """Head + the encoder it was trained with; refuses a head of another task or encoder."""
+    path = cfg.head or os.path.join(cfg.runs, cfg.task, "head_h16_ptp_s0.pt")
+    ckpt = data.load_torch(path, "head", f"python head.py --task {cfg.task} --history 16")
+    hc = ckpt["config"]
+    if hc["task"] != cfg.task:
+        raise data.UserError(f"{path} is a head for task {hc['task']!r}, not --task {cfg.task!r}")
+    model, sched, ckpt = head.load_head(path, device)
+    enc_path = os.path.join(cfg.runs, cfg.task, "encoder.pt")
+    enc, _ = encoder_lib.load_encoder(enc_path, device, cfg.task)
+    if ckpt.get("encoder_hash") != data.file_hash(enc_path):
+        raise data.UserError(f"{path} was trained on features of another encoder than {enc_path}; retrain it "
+                             f"with: python head.py --task {cfg.task} --history {hc['history']}")
+    return path, model, sched, ckpt, enc
+
+
+@torch.no_grad()
+def evaluate(cfg: Config, quiet: bool = False) -> dict:
+    device = data.pick_device(cfg.device)
+    path, model, sched, ckpt, enc = load_policy(cfg, device)
+    hc, stats = ckpt["config"], ckpt["stats"]
+    To, s, F = hc["history"], hc["subsample"], hc["future"]
+    if not 1 <= cfg.chunk <= F + 1:
+        raise data.UserError(f"--chunk must be between 1 and {F + 1} (the current + {F} future tokens), got {cfg.chunk}")
+    if not 1 <= cfg.samples <= 256 or not 1 <= cfg.episodes <= 10_000 or cfg.denoise_steps < 1:
+        raise data.UserError("--samples must be in 1..256, --episodes in 1..10000, --denoise-steps >= 1")
+    gen = torch.Generator(device).manual_seed(cfg.seed)
+    N = cfg.episodes
+    pool = [envs.make(cfg.task, image_size=enc.cfg.image_size) for _ in range(N)]
+    seeds = [data.EVAL_SEED_BASE + i for i in range(N)]
+    obs = [env.reset(seed=sd)[0] for env, sd in zip(pool, seeds)]
+    T = pool[0].max_steps
+    E, P, A = enc.cfg.emb_dim, len(obs[0]["proprio"]), model.cfg.action_dim
+    emb = torch.zeros(N, T + 1, E, device=device)      # history buffer: one embedding per step and episode
+    prop = torch.zeros(N, T + 1, P, device=device)     # normalised proprio, same layout
+    done_act = torch.zeros(N, T, A, device=device)     # normalised actions actually executed
+    chosen = torch.zeros(N, cfg.chunk, A, device=device)
+    live = np.ones(N, bool)
+    result = [None] * N
+    frames = {i: [pool[i].render(cfg.gif_size)] for i in range(min(cfg.gifs, N))}
+    offsets = torch.arange(To, device=device) * s - (To - 1) * s      # (To,) -(To-1)s ... 0
+    query_s, n_queries, episode_queries = 0.0, 0, 0
+    bar = tqdm(range(T), desc=f"eval {os.path.basename(path)} B={cfg.samples}", disable=quiet, mininterval=1.0)
+    for t in bar:
+        idx = np.flatnonzero(live)
+        if len(idx) == 0:
+            break
+        ti = torch.as_tensor(idx, device=device)
+        imgs = torch.from_numpy(np.stack([obs[i]["image"] for i in idx])).to(device)        # (n, S, S, 3)
+        emb[ti, t] = enc(imgs)                                                               # only the new frames
+        prop[ti, t] = data.normalize(torch.as_tensor(np.stack([obs[i]["proprio"] for i in idx]),
+                                                     device=device), stats["proprio"])
+        if t % cfg.chunk == 0:
+            times = t + offsets                                                              # (To,)
+            ct = times.clamp(min=0)                                     # before the start: the first frame
+            tokens = torch.cat([emb[ti][:, ct], prop[ti][:, ct]], dim=-1)                   # (n, To, E+P)
+            valid = (times[:-1] >= 0).expand(len(idx), -1)             # (n, To-1) past tokens that exist
+            q0 = time.perf_counter()
+            cand = head.sample_actions(model, sched, tokens, cfg.samples, gen, cfg.method,
+                                       cfg.denoise_steps, past_valid=valid)                 # (n, B, H, A)
+            if cfg.select == "ptp":
+                pick = head.verify_select(cand, done_act[ti][:, ct[:-1]], valid)             # (n,)
+            else:
+                pick = torch.randint(0, cfg.samples, (len(idx),), generator=gen, device=device)
+            query_s += time.perf_counter() - q0
+            n_queries += 1
+            episode_queries += len(idx)
+            chosen[ti] = cand[torch.arange(len(idx), device=device), pick, To - 1:To - 1 + cfg.chunk]
+        a_norm = chosen[ti, t % cfg.chunk]                                                   # (n, A)
+        done_act[ti, t] = a_norm
+        act = data.unnormalize(a_norm, stats["action"]).cpu().numpy()
+        for j, i in enumerate(idx):
+            obs[i], _, terminated, truncated, info = pool[i].step(act[j])
+            if i in frames:
+                frames[i].append(pool[i].render(cfg.gif_size))
+            if terminated or truncated:
+                live[i] = False
+                result[i] = {"seed": seeds[i], "success": bool(info["success"]), "steps": t + 1}
+        k = sum(r["success"] for r in result if r)
+        bar.set_postfix(success=f"{k}/{sum(r is not None for r in result)}", live=int(live.sum()))
+    for i in np.flatnonzero(live):                                      # the time limit ends the rest
+        result[i] = {"seed": seeds[i], "success": bool(pool[i].success), "steps": T}
+    for env in pool:
+        env.close()
+
+    k = sum(r["success"] for r in result)
+    lo, hi = wilson(k, N)
+    head_name = os.path.basename(path)[len("head_"):-len(".pt")] if os.path.basename(path).startswith("head_") \
+        else os.path.splitext(os.path.basename(path))[0]
+    stem = output_stem(cfg, head_name)
+    summary = {"config": asdict(cfg), "head": path, "head_config": hc, "success_rate": k / N,
+               "ci95": [lo, hi], "episodes": result,
+               "query_ms_batched": 1000 * query_s / max(1, n_queries),
+               "query_ms_per_episode": 1000 * query_s / max(1, episode_queries)}
+    data.atomic_write_bytes(stem + ".json", json.dumps(summary, indent=1).encode())
+    ends = np.cumsum([r["steps"] for r in result])
+    data.atomic_savez(stem + ".npz", action=np.concatenate(
+        [data.unnormalize(done_act[i, :r["steps"]], stats["action"]).cpu().numpy() for i, r in enumerate(result)]),
+        episode_ends=ends, success=np.array([r["success"] for r in result]))
+    for i, fr in frames.items():
+        data.write_gif(f"{stem}_ep{i}_{'success' if result[i]['success'] else 'fail'}.gif", fr)
+    if not quiet:
+        print(f"{cfg.task} {head_name} B={cfg.samples} select={cfg.select} chunk={cfg.chunk}: success "
+              f"{k}/{N} = {k / N:.0%} (95% CI {lo:.0%}-{hi:.0%}) | policy query {summary['query_ms_batched']:.1f} ms "
+              f"per batched call ({summary['query_ms_per_episode']:.1f} ms per episode-query) -> {stem}.json")
+    return summary
+
+
+def main(cfg: Config):
+    if cfg.task not in envs.TASKS:
+        raise data.UserError(f"unknown --task {cfg.task!r}; choose one of: {', '.join(sorted(envs.TASKS))}")
+    evaluate(cfg)
+
+
+if __name__ == "__main__":
+    data.run_main(main, data.parse_config(Config))
