@@ -407,7 +407,7 @@ def peg_xml(name: str, x: float, y: float, rgba: str) -> str:
 
 
 NUT_RGBA = "0.95 0.6 0.1 1"        # orange: stands out from the grey table and the blue gripper
-PEG_RGBA = "0.35 0.2 0.5 1"        # purple; in lh_square both pegs look the same, so the goal is not visible
+PEG_RGBA = "0.35 0.2 0.5 1"        # purple; both lh_square pegs alike, so the goal is not visible
 
 
 class Square(Env):
@@ -421,8 +421,8 @@ class Square(Env):
     START_HI = np.array([-0.04, 0.14])
     YAW = np.deg2rad(15)                          # nut yaw at the start: uniform in +-YAW
     HOME = np.array([0.05, 0.0, 0.18])
-    TOL = 0.03                                    # robosuite: within 3 cm of the peg's axis in x and y ...
-    LOW = NUT_THICK + 0.03                        # ... and low on the peg: centre below 4 cm (resting: 1 cm)
+    TOL = 0.03                                    # robosuite: within 3 cm of the peg axis in x, y ...
+    LOW = NUT_THICK + 0.03                        # ... and low: centre below 4 cm (resting: 1 cm)
     JITTER = np.array([0.0006, 0.0006, 0.0004])   # smooth route noise, small: the hole leaves
                                                   # 6.75 mm around the peg, the handle is 2 cm tall
 
@@ -493,11 +493,11 @@ class LhSquare(Square):
     lingers at a central staging pose on the way, where the scene looks the same for either goal."""
 
     name = "lh_square"
-    max_steps = 160                               # the expert needs 65-90 steps
+    max_steps = 160                               # the expert needs 70-95 steps
     PEGS = np.array([[0.12, -0.15], [0.12, 0.15]])
-    START_X = (-0.18, -0.04)                      # nut start: x uniform here, y = side * |y|, side = +-1
+    START_X = (-0.18, -0.04)                      # nut start: x uniform here, y = side * |y|
     START_ABS_Y = (0.04, 0.14)                    # |y| >= 4 cm: the farthest peg is never in doubt
-    STAGE = np.array([0.0, 0.0, 0.0])             # nut centre at the staging pose, relative to (0, 0, carry)
+    STAGE = np.array([0.0, 0.0, 0.0])             # staging nut centre, relative to (0, 0, carry)
     STAGE_NOISE = 0.015                           # +- per axis, drawn independently of the goal
     LINGER = (4, 12)                              # control steps held at the staging pose (+-1)
     STAGE_DROP = 0.03                             # the last leg to the staging pose: straight down
