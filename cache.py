@@ -50,11 +50,9 @@ def embed_frames(enc, images, batch_size: int = 512, device="cpu") -> np.ndarray
 
 def build_cache(runs: str, task: str, device="cpu", batch_size: int = 512) -> str:
     enc_path = os.path.join(runs, task, "encoder.pt")
-    enc, ckpt = encoder_lib.load_encoder(enc_path, device, task)
     demos = data.load_demos(data.demos_path(runs, task), images=True, task=task)
-    if ckpt["demos_hash"] != demos["hash"]:
-        raise data.UserError(f"{enc_path} was trained on other demos than {data.demos_path(runs, task)}; "
-                             f"retrain it with: python encoder.py --task {task}")
+    enc, ckpt = encoder_lib.load_encoder(enc_path, device, task, demos_hash=demos["hash"])
+    data.check_writable(data.task_dir(runs, task))
     t0 = time.time()
     emb = embed_frames(enc, demos["image"], batch_size, device)                 # (N, E)
     path = cache_path(runs, task)
@@ -70,7 +68,7 @@ def check_cache(runs: str, task: str) -> str | None:
     if not os.path.exists(path):
         return "missing"
     try:
-        with np.load(path) as z:
+        with np.load(path) as z:  # reading emb in full also checks its CRC: a damaged cache gets rebuilt
             enc_hash, demos_hash = str(z["encoder_hash"]), str(z["demos_hash"])
             n = z["emb"].shape[0]
     except Exception as e:
@@ -95,8 +93,7 @@ def ensure_cache(runs: str, task: str, device="cpu") -> str:
 
 
 def main(cfg: Config):
-    if cfg.batch_size < 1:
-        raise data.UserError(f"--batch-size must be positive, got {cfg.batch_size}")
+    data.check_range("--batch-size", cfg.batch_size, 1)
     build_cache(cfg.runs, cfg.task, data.pick_device(cfg.device), cfg.batch_size)
 
 

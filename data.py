@@ -9,7 +9,7 @@ sample is just a handful of integer indices into those flat arrays.
 Reads nothing; writes runs/<task>/demos.npz and runs/<task>/demo.gif. Measured time: see README.
 
 The file also holds the small artefact helpers every stage shares (config -> argparse, one-line
-CLI errors, atomic saves, file hashes), so that no stage writes them again.
+CLI errors, flag checks, atomic saves, checked loads, file hashes), so that no stage writes them again.
 
 The window of one sample at time t (history To, subsample s, F future tokens, H = To + F):
 
@@ -49,11 +49,17 @@ FUTURE_TOKENS = {2: 14, 4: 16, 8: 16, 16: 16}
 
 class UserError(Exception):
     """A mistake the user can fix (bad flag, missing artefact): reported as one line, exit 2."""
+    exit_code = 2
 
 
-def cli_error(msg: str):
+class Interrupted(UserError):
+    """Ctrl-C during training, after the progress was saved: one line, and Ctrl-C's usual exit code."""
+    exit_code = 130
+
+
+def cli_error(msg: str, code: int = 2):
     print(f"error: {msg}", file=sys.stderr)
-    sys.exit(2)
+    sys.exit(code)
 
 
 def run_main(main, cfg):
@@ -61,7 +67,9 @@ def run_main(main, cfg):
     try:
         return main(cfg)
     except UserError as e:
-        cli_error(str(e))
+        cli_error(str(e), e.exit_code)
+    except KeyboardInterrupt:  # outside training (which saves first): every write is atomic, so no half files
+        cli_error("interrupted; files on disk are either complete or as they were", 130)
 
 
 def parse_config(cls, argv=None, description=None):
@@ -83,6 +91,53 @@ def parse_config(cls, argv=None, description=None):
     return cls(**vars(parser.parse_args(argv)))
 
 
+# Flag checks. Every stage checks all its flags BEFORE it reads or writes anything, so that a typo costs
+# one line of stderr and never a file (nor an hour of training that then fails to save).
+
+def check_range(flag: str, value, lo, hi=None):
+    """UserError unless lo <= value (<= hi); NaN fails too."""
+    if not (lo <= value and (hi is None or value <= hi)):
+        raise UserError(f"{flag} must be {f'>= {lo}' if hi is None else f'between {lo} and {hi}'}, got {value}")
+
+
+def check_task(task: str):
+    import envs
+    if task not in envs.TASKS:
+        raise UserError(f"unknown --task {task!r}; choose one of: {', '.join(sorted(envs.TASKS))}")
+
+
+def check_window(To: int, s: int, episode_ends, fix="lower --subsample"):
+    """A history longer than every demo would be all padding: legal tensors, a silently useless policy."""
+    longest = int(np.diff(np.r_[0, episode_ends]).max())
+    if (To - 1) * s >= longest:
+        raise UserError(f"the past frames reach (To-1)*s = {(To - 1) * s} control steps back, but the longest "
+                        f"demo has {longest}: they would all be padding; {fix}")
+
+
+def check_writable(folder: str):
+    """Create `folder` and a scratch file in it now, rather than fail at the final save."""
+    try:
+        os.makedirs(folder, exist_ok=True)
+        with tempfile.TemporaryFile(dir=folder):
+            pass
+    except OSError as e:
+        raise UserError(f"cannot write to {folder} ({e.strerror}); pass a writable --runs folder")
+
+
+def pick_device(name: str) -> str:
+    """'cpu' or 'cuda'; CUDA requested but absent falls back to the CPU with a note."""
+    if name not in ("cpu", "cuda"):
+        raise UserError(f"--device must be cpu or cuda, got {name!r}")
+    import torch
+    if name == "cuda" and not torch.cuda.is_available():
+        print("note: CUDA is not available, using the CPU")
+        return "cpu"
+    return name
+
+
+# Artefacts on disk. Every file is written through a temporary file and a rename (a crash or a kill
+# mid-write leaves the previous version, never half a file) and records the hash of its inputs.
+
 def _atomic_write(path: str, write_fn):
     """Write through a temporary file in the same folder, then rename: a crash mid-write never
     leaves a half-written file in place of the last good one."""
@@ -94,13 +149,23 @@ def _atomic_write(path: str, write_fn):
         raise UserError(f"cannot write to {folder} ({e.strerror}); pass a writable --runs folder")
     try:
         with os.fdopen(fd, "wb") as fh:
+            umask = os.umask(0)
+            os.umask(umask)
+            os.fchmod(fh.fileno(), 0o666 & ~umask)  # mkstemp's 0600 would make every artefact private
             write_fn(fh)
             fh.flush()
             os.fsync(fh.fileno())
         os.replace(tmp, path)
-    except BaseException:
+        dir_fd = os.open(folder, os.O_RDONLY)      # make the rename itself durable (power loss)
+        try:
+            os.fsync(dir_fd)
+        finally:
+            os.close(dir_fd)
+    except BaseException as e:
         if os.path.exists(tmp):
             os.remove(tmp)
+        if isinstance(e, OSError):                 # disk full, a folder where the file should go, ...
+            raise UserError(f"cannot write {path} ({e.strerror or e}); the previous version is unchanged")
         raise
 
 
@@ -142,15 +207,27 @@ def demos_path(runs: str, task: str) -> str:
     return os.path.join(runs, task, "demos.npz")
 
 
-def load_torch(path: str, what: str, make_cmd: str):
-    """torch.load(weights_only=True) with user-facing errors for missing or damaged files."""
+def load_torch(path: str, what: str, make_cmd: str, keys=()):
+    """torch.load(weights_only=True) with user-facing errors for missing, damaged or wrong files.
+
+    torch.load itself does not check the zip's CRCs (a flipped byte in a tensor loads silently as a
+    different weight): zipfile.testzip does, so a corrupted checkpoint is refused, not used."""
     import torch
-    if not os.path.exists(path):
+    if not os.path.isfile(path):
         raise UserError(f"{what} not found at {path}; make it with: {make_cmd}")
     try:
-        return torch.load(path, map_location="cpu", weights_only=True)
-    except Exception as e:  # truncated zip, wrong format, ...
-        raise UserError(f"{what} at {path} is damaged ({type(e).__name__}); rebuild it with: {make_cmd}")
+        with zipfile.ZipFile(path) as zf:
+            bad = zf.testzip()
+        if bad is not None:
+            raise ValueError(f"bad CRC in {bad}")
+        ckpt = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as e:  # truncated zip, flipped bytes, not a checkpoint at all, ...
+        raise UserError(f"{what} at {path} is damaged or not a valid {what} ({type(e).__name__}); "
+                        f"rebuild it with: {make_cmd}")
+    missing = [k for k in keys if not isinstance(ckpt, dict) or k not in ckpt]
+    if missing:
+        raise UserError(f"{path} is not a valid {what} (it lacks {', '.join(missing)}); make one with: {make_cmd}")
+    return ckpt
 
 
 # ----------------------------------------------------------------------------------------------
@@ -221,6 +298,8 @@ def load_demos(path: str, images: bool = False, task: str | None = None) -> dict
     """Read demos.npz. images=False skips the (large) image array: npz members load lazily."""
     make = f"python data.py --task {task or '<task>'}"
     if not os.path.exists(path):
+        if task is not None:
+            check_task(task)  # a typo in --task reads better as such than as missing demos
         raise UserError(f"demos not found at {path}; make them with: {make}")
     try:
         with np.load(path, allow_pickle=False) as z:
@@ -276,12 +355,11 @@ def collect(cfg: DataConfig, quiet: bool = False) -> str:
     import json
     import envs
     from tqdm import tqdm
-    if cfg.task not in envs.TASKS:
-        raise UserError(f"unknown --task {cfg.task!r}; choose one of: {', '.join(sorted(envs.TASKS))}")
-    if not 1 <= cfg.episodes <= 10_000:
-        raise UserError(f"--episodes must be between 1 and 10000, got {cfg.episodes}")
-    if not 16 <= cfg.image_size <= 256:
-        raise UserError(f"--image-size must be between 16 and 256 pixels, got {cfg.image_size}")
+    check_task(cfg.task)
+    check_range("--episodes", cfg.episodes, 1, 10_000)
+    check_range("--image-size", cfg.image_size, 16, 256)
+    check_range("--gif-size", cfg.gif_size, 16, 1024)
+    check_writable(task_dir(cfg.runs, cfg.task))
     path = demos_path(cfg.runs, cfg.task)
     env = envs.make(cfg.task, image_size=cfg.image_size)
     t0 = time.time()
@@ -334,13 +412,3 @@ def main(cfg: DataConfig):
 if __name__ == "__main__":
     run_main(main, parse_config(DataConfig))
 
-
-def pick_device(name: str) -> str:
-    """'cpu' or 'cuda'; CUDA requested but absent falls back to the CPU with a note."""
-    if name not in ("cpu", "cuda"):
-        raise UserError(f"--device must be cpu or cuda, got {name!r}")
-    import torch
-    if name == "cuda" and not torch.cuda.is_available():
-        print("note: CUDA is not available, using the CPU")
-        return "cpu"
-    return name

@@ -7,8 +7,10 @@ embeddings, never touching pixels again.
 
 Reads   runs/<task>/demos.npz (made on the way by data.py's defaults when missing)
 Writes  runs/<task>/encoder.pt = {config, model_config, encoder (EMA weights), stats, demos_hash, curve}
+        runs/<task>/encoder.resume.pt while training (every --save-every steps and on Ctrl-C; removed at the end)
 
     python encoder.py --task lh_aloha          # measured time: see README
+    python encoder.py --task lh_aloha --resume # continue an interrupted run, bit-identically
 
 Shapes: B batch, To = 2 observation steps, S image side, C crop side, E embedding dim.
 
@@ -108,9 +110,16 @@ class Encoder(nn.Module):
         return self.proj(self.pool(self.keypoints(x)))                         # (N, E)
 
 
-def load_encoder(path: str, device="cpu", task: str | None = None):
-    """Rebuild the frozen encoder from encoder.pt -> (Encoder in eval mode, checkpoint dict)."""
-    ckpt = data.load_torch(path, "encoder", f"python encoder.py --task {task or '<task>'}")
+def load_encoder(path: str, device="cpu", task: str | None = None, demos_hash: str | None = None):
+    """Rebuild the frozen encoder from encoder.pt -> (Encoder in eval mode, checkpoint dict).
+    With demos_hash: refuse an encoder trained on other demos (its features would not match them)."""
+    make = f"python encoder.py --task {task or '<task>'}"
+    ckpt = data.load_torch(path, "encoder checkpoint", make, keys=("model_config", "encoder", "demos_hash"))
+    if task is not None and ckpt.get("config", {}).get("task", task) != task:
+        raise data.UserError(f"{path} is an encoder for task {ckpt['config']['task']!r}, not {task!r}; "
+                             f"make one with: {make}")
+    if demos_hash is not None and ckpt["demos_hash"] != demos_hash:
+        raise data.UserError(f"{path} was trained on other demos than the current ones; retrain it with: {make}")
     mc = dict(ckpt["model_config"])
     mc["channels"] = tuple(mc["channels"])
     enc = Encoder(EncoderModelConfig(**mc)).to(device)
@@ -133,6 +142,8 @@ class Config:
     emb_dim: int = field(default=64, metadata={"help": "E: embedding size"})
     seed: int = field(default=0, metadata={"help": "seed for init, batches, crops and noise"})
     device: str = field(default="cpu", metadata={"help": "cpu or cuda"})
+    save_every: int = field(default=1000, metadata={"help": "save a resumable state every N steps (0: only on Ctrl-C)"})
+    resume: bool = field(default=False, metadata={"help": "continue the interrupted run from encoder.resume.pt"})
 
 
 class ShortContextPolicy(nn.Module):
@@ -157,11 +168,17 @@ def main(cfg: Config):
     import head
     To = 2
     F = data.FUTURE_TOKENS[To]                     # horizon 16 = 1 past + current + 14 future
-    if cfg.steps < 1 or cfg.batch_size < 1:
-        raise data.UserError("--steps and --batch-size must be positive")
+    for flag, value in [("--subsample", cfg.subsample), ("--steps", cfg.steps), ("--batch-size", cfg.batch_size),
+                        ("--emb-dim", cfg.emb_dim)]:
+        data.check_range(flag, value, 1)
+    data.check_range("--lr", cfg.lr, 1e-8, 1.0)
+    data.check_range("--save-every", cfg.save_every, 0)
+    data.check_range("--seed", cfg.seed, 0)
     device = data.pick_device(cfg.device)
     path_demos = data.ensure_demos(cfg.runs, cfg.task)
     demos = data.load_demos(path_demos, images=True, task=cfg.task)
+    data.check_window(To, cfg.subsample, demos["episode_ends"])
+    data.check_writable(data.task_dir(cfg.runs, cfg.task))
     stats = {"action": data.minmax_stats(demos["action"]), "proprio": data.minmax_stats(demos["proprio"])}
     actions = torch.as_tensor(data.normalize(demos["action"], stats["action"])).to(device)     # (N, A)
     proprio = torch.as_tensor(data.normalize(demos["proprio"], stats["proprio"])).to(device)   # (N, P)
@@ -170,10 +187,12 @@ def main(cfg: Config):
            for k, v in data.window_indices(demos["episode_ends"], To, cfg.subsample, F).items()}
 
     torch.manual_seed(cfg.seed)
-    mcfg = EncoderModelConfig(image_size=images.shape[1], emb_dim=cfg.emb_dim)
+    S = images.shape[1]                            # crop S - S/16 pixels: 60 of 64, and any --image-size works
+    mcfg = EncoderModelConfig(image_size=S, crop=S - S // 16, emb_dim=cfg.emb_dim)
     enc = Encoder(mcfg).to(device)
     hcfg = head.Config(task=cfg.task, runs=cfg.runs, history=To, subsample=cfg.subsample, future=F,
-                       steps=cfg.steps, batch_size=cfg.batch_size, lr=cfg.lr, seed=cfg.seed)
+                       steps=cfg.steps, batch_size=cfg.batch_size, lr=cfg.lr, seed=cfg.seed,
+                       save_every=cfg.save_every, resume=cfg.resume)
     den = head.Denoiser(head.HeadConfig(obs_dim=cfg.emb_dim + proprio.shape[1], action_dim=actions.shape[1],
                                         n_obs=To, horizon=To + F, width=hcfg.width, layers=hcfg.layers,
                                         heads=hcfg.heads, past_tokens=To - 1))
@@ -187,12 +206,16 @@ def main(cfg: Config):
     n_params = sum(p.numel() for p in enc.parameters())
     print(f"encoder {cfg.task}: {len(images)} frames, {len(demos['episode_ends'])} episodes | "
           f"{n_params / 1e3:.0f}k encoder params | short-context policy To={To} s={cfg.subsample} H={To + F} PTP")
-    ema, curve, seconds = head.train(hcfg, policy, head.DiffusionSchedule(), obs_fn, actions, win)
     path = os.path.join(data.task_dir(cfg.runs, cfg.task), "encoder.pt")
-    data.atomic_save({"config": asdict(cfg), "model_config": asdict(mcfg),
-                      "encoder": ema.encoder.state_dict(), "demos_hash": demos["hash"],
-                      "stats": {k: {m: np.asarray(v).tolist() for m, v in s.items()} for k, s in stats.items()},
-                      "curve": curve, "train_seconds": seconds, "step": cfg.steps}, path)
+    resume_path = path[:-len(".pt")] + ".resume.pt"
+    # the crop generator is part of the training state: a resumed run must draw the same crops
+    ema, curve, seconds = head.train(hcfg, policy, head.DiffusionSchedule(), obs_fn, actions, win, resume_path,
+                                     run_config={**asdict(cfg), "demos_hash": demos["hash"]},
+                                     generators={"crop": crop_gen})
+    head.save_final({"config": asdict(cfg), "model_config": asdict(mcfg),
+                     "encoder": ema.encoder.state_dict(), "demos_hash": demos["hash"],
+                     "stats": {k: {m: np.asarray(v).tolist() for m, v in s.items()} for k, s in stats.items()},
+                     "curve": curve, "train_seconds": seconds, "step": cfg.steps}, path, resume_path)
     print(f"done encoder {cfg.task}: {cfg.steps} steps in {seconds / 60:.1f} min, "
           f"final loss {curve[-1][1]:.4f} -> {path}")
 

@@ -8,11 +8,13 @@ best match the actions really executed is kept (verify_select, called by infer.p
 Reads   runs/<task>/demos.npz, runs/<task>/cache.npz (one embedding per frame, cache.py builds it);
         with --no-cache: runs/<task>/encoder.pt and the raw frames instead of the cache
 Writes  runs/<task>/head_<name>.pt     name = h16_ptp_s0, h16_noptp_s0, h2_ptp_s0, h16_reg_ptp_s0, ...
+        runs/<task>/head_<name>.resume.pt while training (every --save-every steps and on Ctrl-C; removed at the end)
 
     python head.py --history 16                    # full PTP, ~8 min on 2 idle CPU cores (6000 steps)
     python head.py --history 16 --past-tokens 0    # no-PTP baseline
     python head.py --history 2                     # no-history baseline
     python head.py --history 16 --regression       # regression PTP baseline
+    python head.py --history 16 --resume           # continue an interrupted run (ends bit-identical)
 
 Letters: B batch (or candidates), N queries, To observation steps, s subsample stride, F future tokens,
 H = To + F action tokens, A action dim, P proprio dim, E embedding dim, D transformer width.
@@ -47,6 +49,9 @@ Notable choices
 import copy
 import math
 import os
+import re
+import signal
+import threading
 import time
 from dataclasses import asdict, dataclass, field, replace
 
@@ -94,6 +99,8 @@ class Config:
     device: str = field(default="cpu", metadata={"help": "cpu or cuda (falls back to cpu when absent)"})
     log_every: int = field(default=250, metadata={"help": "print a plain log line every N steps"})
     name: str = field(default="", metadata={"help": "checkpoint name (default: from the variant, e.g. h16_ptp_s0)"})
+    save_every: int = field(default=1000, metadata={"help": "save a resumable state every N steps (0: only on Ctrl-C)"})
+    resume: bool = field(default=False, metadata={"help": "continue the interrupted run from head_<name>.resume.pt"})
 
 
 @dataclass
@@ -295,41 +302,134 @@ def verify_select(candidates, executed_past, past_valid):
 
 
 # -------------------------------------------------------------------------------------- TRAINING
-def train(cfg, model, sched, obs_fn, actions, win):
+def train(cfg, model, sched, obs_fn, actions, win, resume_path=None, run_config=None, generators=None):
     """AdamW + warm-up/cosine lr + EMA. obs_fn(obs_idx (B,To)) -> (B,To,E+P); actions (N,A) in [-1,1];
-    win: data.window_indices as tensors. Returns (ema model, curve [(step, mean loss, seconds)], seconds)."""
+    win: data.window_indices as tensors. Returns (ema model, curve [(step, mean loss, seconds)], seconds).
+
+    Faults (encoder.py trains through here too): a NaN/inf loss or gradient stops training BEFORE the step is
+    applied, and nothing is saved, so an older checkpoint stays as it was. With resume_path, the whole training
+    state is saved there every cfg.save_every steps and on Ctrl-C / SIGTERM, and cfg.resume restores it: model,
+    EMA, AdamW, lr schedule, the batch RNG, the noise generator and `generators` (e.g. the encoder's crops),
+    so a resumed run ends BIT-IDENTICAL to an uninterrupted one. run_config (default: cfg, plus whatever
+    the caller adds, e.g. input hashes) must equal the saved one for a resume."""
     rng = np.random.default_rng(cfg.seed)  # which samples make each batch
     gen = torch.Generator(actions.device).manual_seed(cfg.seed)  # diffusion noise and steps
+    gens = {"noise": gen, **(generators or {})}
     ema = copy.deepcopy(model).requires_grad_(False)
     opt = torch.optim.AdamW(model.parameters(), lr=cfg.lr, betas=(0.9, 0.95), weight_decay=cfg.weight_decay)
     warm = max(1, min(cfg.warmup, cfg.steps // 10))
     cosine = lambda s: 0.5 * (1 + math.cos(math.pi * (s - warm) / max(1, cfg.steps - warm)))
     lr_sched = torch.optim.lr_scheduler.LambdaLR(opt, lambda s: (s + 1) / warm if s < warm else cosine(s))
-    n, curve, running, t0 = win["obs_idx"].shape[0], [], 0.0, time.time()
-    bar = tqdm(range(cfg.steps), desc=f"head To={model.cfg.n_obs}", mininterval=1.0)
-    for step in bar:
-        idx = torch.from_numpy(rng.integers(0, n, cfg.batch_size)).to(actions.device)  # (B,)
-        obs = obs_fn(win["obs_idx"][idx])  # (B, To, E+P)
-        act = actions[win["act_idx"][idx]]  # (B, H, A)
-        loss = head_loss(model, sched, obs, act, win["act_pad_before"][idx], gen)
-        opt.zero_grad(set_to_none=True)
-        loss.backward()
-        nn.utils.clip_grad_norm_(model.parameters(), cfg.grad_clip)
-        opt.step()
-        lr_sched.step()
-        with torch.no_grad():  # EMA with DP's warm-up: early on the average follows the raw weights closely
-            decay = min(1 - (1 + step) ** -cfg.ema_power, 0.9999)
-            for p_ema, p in zip(ema.parameters(), model.parameters()):
-                p_ema.lerp_(p, 1 - decay)
-        running += loss.item()
-        bar.set_postfix(loss=f"{loss.item():.4f}", refresh=False)
-        if (step + 1) % cfg.log_every == 0 or step + 1 == cfg.steps:
-            k = (step % cfg.log_every) + 1  # steps since the last log line
-            curve.append((step + 1, running / k, time.time() - t0))
-            tqdm.write(f"step {step + 1:6d} | loss {running / k:.4f} | lr {lr_sched.get_last_lr()[0]:.2e} "
-                       f"| {curve[-1][2]:.0f} s")
-            running = 0.0
+    run_config = run_config or asdict(cfg)
+    n, start, curve, running, spent = win["obs_idx"].shape[0], 0, [], 0.0, 0.0
+    if resume_path and cfg.resume:
+        st = load_resume(resume_path, run_config)
+        for obj, key in ((model, "model"), (ema, "ema"), (opt, "opt"), (lr_sched, "lr_sched")):
+            obj.load_state_dict(st[key])
+        rng.bit_generator.state = st["batch_rng"]
+        for k, g in gens.items():
+            g.set_state(st["generators"][k])
+        start, curve, running, spent = st["step"], [tuple(c) for c in st["curve"]], st["running"], st["seconds"]
+        print(f"resuming at step {start} of {cfg.steps} from {resume_path}")
+    elif resume_path and os.path.exists(resume_path):  # never silently overwrite an interrupted run's progress
+        raise data.UserError(f"{resume_path} holds an interrupted run: add --resume to continue it, or delete it "
+                             f"to start over")
+
+    def save_resume(done):  # the state after `done` complete steps: all a resume needs to continue identically
+        data.atomic_save({"config": run_config, "step": done, "model": model.state_dict(), "ema": ema.state_dict(),
+                          "opt": opt.state_dict(), "lr_sched": lr_sched.state_dict(),
+                          "batch_rng": rng.bit_generator.state, "curve": curve, "running": running,
+                          "generators": {k: g.get_state() for k, g in gens.items()},
+                          "seconds": time.time() - t0}, resume_path)
+
+    t0 = time.time() - spent
+    bar = tqdm(range(start, cfg.steps), initial=start, total=cfg.steps, desc=f"head To={model.cfg.n_obs}",
+               mininterval=1.0)
+    with deferred_interrupt(enabled=resume_path is not None) as stop:
+        for step in bar:
+            idx = torch.from_numpy(rng.integers(0, n, cfg.batch_size)).to(actions.device)  # (B,)
+            obs = obs_fn(win["obs_idx"][idx])  # (B, To, E+P)
+            act = actions[win["act_idx"][idx]]  # (B, H, A)
+            loss = head_loss(model, sched, obs, act, win["act_pad_before"][idx], gen)
+            opt.zero_grad(set_to_none=True)
+            loss.backward()
+            loss_value, grad_norm = loss.item(), float(nn.utils.clip_grad_norm_(model.parameters(), cfg.grad_clip))
+            if not math.isfinite(loss_value + grad_norm):  # checked before opt.step: the weights are still good
+                bar.close()
+                kept = f" (then delete {resume_path}, the state at an earlier step)" \
+                    if resume_path and os.path.exists(resume_path) else ""
+                raise data.UserError(f"training diverged at step {step + 1} (loss {loss_value}, gradient norm "
+                                     f"{grad_norm}); stopped without saving, earlier checkpoints are untouched; "
+                                     f"try a lower --lr{kept}")
+            opt.step()
+            lr_sched.step()
+            with torch.no_grad():  # EMA with DP's warm-up: early on the average follows the raw weights closely
+                decay = min(1 - (1 + step) ** -cfg.ema_power, 0.9999)
+                for p_ema, p in zip(ema.parameters(), model.parameters()):
+                    p_ema.lerp_(p, 1 - decay)
+            running += loss_value
+            bar.set_postfix(loss=f"{loss_value:.4f}", refresh=False)
+            if (step + 1) % cfg.log_every == 0 or step + 1 == cfg.steps:
+                k = (step % cfg.log_every) + 1  # steps since the last log line
+                curve.append((step + 1, running / k, time.time() - t0))
+                tqdm.write(f"step {step + 1:6d} | loss {running / k:.4f} | lr {lr_sched.get_last_lr()[0]:.2e} "
+                           f"| {curve[-1][2]:.0f} s")
+                running = 0.0
+            if stop or (resume_path and cfg.save_every and (step + 1) % cfg.save_every == 0 and step + 1 < cfg.steps):
+                save_resume(step + 1)  # periodic: a SIGKILL loses at most save_every steps
+            if stop:
+                bar.close()
+                raise data.Interrupted(f"interrupted at step {step + 1} of {cfg.steps}; the training state is in "
+                                       f"{resume_path}: rerun the same command with --resume to continue")
     return ema, curve, time.time() - t0
+
+
+class deferred_interrupt:
+    """Ctrl-C / SIGTERM only set a flag, read between two steps, so the saved state is never half a step.
+    A second Ctrl-C stops at once (the last periodic save remains). Signals can only be caught in the main
+    thread; elsewhere, or when disabled, Ctrl-C behaves as usual."""
+
+    def __init__(self, enabled=True):
+        self.enabled, self.hits, self.old = enabled and threading.current_thread() is threading.main_thread(), [], {}
+
+    def handler(self, signum, frame):
+        if self.hits:
+            raise KeyboardInterrupt
+        self.hits.append(signum)
+        tqdm.write("interrupt: saving a resumable state after this step (Ctrl-C again to quit at once)")
+
+    def __enter__(self):
+        if self.enabled:
+            self.old = {s: signal.signal(s, self.handler) for s in (signal.SIGINT, signal.SIGTERM)}
+        return self.hits  # a list: empty (falsy) until a signal arrives
+
+    def __exit__(self, *exc):
+        for s, h in self.old.items():
+            signal.signal(s, h)
+
+
+def load_resume(path, run_config):
+    """The saved training state, refused when it was made with other settings or inputs."""
+    if not os.path.exists(path):
+        raise data.UserError(f"--resume: there is no interrupted run to continue ({path} not found); "
+                             f"drop --resume to start afresh")
+    st = data.load_torch(path, "resumable training state", f"rm {path} && the same command without --resume",
+                         keys=("config", "step", "model", "ema", "opt", "lr_sched", "batch_rng", "generators"))
+    ignore = {"resume", "save_every"}  # may differ between the two runs without changing a single weight
+    old = st["config"]
+    diff = [f"{k}: {old.get(k)} then, {run_config.get(k)} now"
+            for k in sorted(set(old) | set(run_config)) if k not in ignore and old.get(k) != run_config.get(k)]
+    if diff:
+        raise data.UserError(f"{path} was made with other settings or inputs ({'; '.join(diff)}); rerun with the "
+                             f"original flags, or delete it to start over")
+    return st
+
+
+def save_final(ckpt, path, resume_path):
+    """Write the finished checkpoint, then drop the resumable state it supersedes (in that order)."""
+    data.atomic_save(ckpt, path)
+    if os.path.exists(resume_path):
+        os.remove(resume_path)
 
 
 def variant_name(cfg):  # h16_ptp_s0, h16_noptp_s0, h16_reg_ptp_c8_s0, h16_ptp_s0_nocache, ...
@@ -340,36 +440,54 @@ def variant_name(cfg):  # h16_ptp_s0, h16_noptp_s0, h16_reg_ptp_c8_s0, h16_ptp_s
     return f"h{To}_{'reg_' if cfg.regression else ''}{kind}{extra}_s{cfg.seed}{'_nocache' if cfg.no_cache else ''}"
 
 
-def load_head(path, device="cpu"):
+def load_head(path, device="cpu", make_cmd="python head.py --task <task> ..."):
     """Rebuild the head from its checkpoint -> (EMA model in eval mode, schedule, checkpoint dict)."""
-    ckpt = data.load_torch(path, "head checkpoint", "python head.py --task <task> ...")
+    ckpt = data.load_torch(path, "head checkpoint", make_cmd, keys=("config", "model_config", "model"))
     model = Denoiser(HeadConfig(**ckpt["model_config"])).to(device)
     model.load_state_dict(ckpt["model"])
     return model.eval(), DiffusionSchedule(), ckpt
 
 
-def main(cfg):
+def check_config(cfg):
+    """Every flag, before anything is read or written (data.check_range: one-line errors)."""
     To = cfg.history
     if To < 2:
         raise data.UserError(f"--history must be >= 2 (got {To}): PTP needs at least one past step")
     if cfg.future < 0 and To not in data.FUTURE_TOKENS:
         raise data.UserError(f"--history {To} is not in the paper's table {sorted(data.FUTURE_TOKENS)}; give --future")
+    data.check_range("--future", cfg.future, -1)
+    data.check_range("--past-tokens", cfg.past_tokens, -1, To - 1)
+    for flag in ("subsample", "steps", "batch_size", "width", "layers", "heads", "log_every"):
+        data.check_range("--" + flag.replace("_", "-"), getattr(cfg, flag), 1)
+    if cfg.width % cfg.heads:
+        raise data.UserError(f"--width {cfg.width} must be a multiple of --heads {cfg.heads}")
+    data.check_range("--lr", cfg.lr, 1e-8, 1.0)
+    data.check_range("--grad-clip", cfg.grad_clip, 1e-8)
+    data.check_range("--ema-power", cfg.ema_power, 1e-3, 1.0)
+    for flag in ("weight_decay", "warmup", "save_every", "seed"):
+        data.check_range("--" + flag.replace("_", "-"), getattr(cfg, flag), 0)
+    if cfg.name and not re.fullmatch(r"[A-Za-z0-9][A-Za-z0-9_.-]*", cfg.name):
+        raise data.UserError(f"--name {cfg.name!r}: use letters, digits, '_', '-' and '.' only (it names a file)")
+
+
+def main(cfg):
+    check_config(cfg)
+    To = cfg.history
     F = cfg.future if cfg.future >= 0 else data.FUTURE_TOKENS[To]
     c = To - 1 if cfg.past_tokens < 0 else cfg.past_tokens
-    if c > To - 1:
-        raise data.UserError(f"--past-tokens {c} is more than the To-1 = {To - 1} past tokens")
-    if cfg.subsample < 1 or cfg.steps < 1 or cfg.batch_size < 1:
-        raise data.UserError("--subsample, --steps and --batch-size must be >= 1")
     device = data.pick_device(cfg.device)
     cfg = replace(cfg, future=F, past_tokens=c, device=device)  # the checkpoint stores resolved values
     task_dir, name = data.task_dir(cfg.runs, cfg.task), cfg.name or variant_name(cfg)
+    cfg = replace(cfg, name=name)  # infer.py checks a head file's name against this
     demos = data.load_demos(data.demos_path(cfg.runs, cfg.task), images=cfg.no_cache, task=cfg.task)
+    data.check_window(To, cfg.subsample, demos["episode_ends"], "lower --subsample or --history")
+    data.check_writable(task_dir)  # now, not after the training
     stats = {"action": data.minmax_stats(demos["action"]), "proprio": data.minmax_stats(demos["proprio"])}
     to_unit = lambda k: torch.as_tensor(data.normalize(demos[k], stats[k]), dtype=torch.float32).to(device)
     actions, proprio = to_unit("action"), to_unit("proprio")  # (N, A), (N, P) in [-1, 1]
     if cfg.no_cache:  # the frozen encoder in the loop: the cache's inputs, recomputed for every batch
         enc_path = os.path.join(task_dir, "encoder.pt")
-        enc, _ = encoder.load_encoder(enc_path, device, cfg.task)
+        enc, _ = encoder.load_encoder(enc_path, device, cfg.task, demos_hash=demos["hash"])
         images, cache_hash, src_hash = torch.from_numpy(demos["image"]), None, data.file_hash(enc_path)
 
         @torch.no_grad()
@@ -394,12 +512,13 @@ def main(cfg):
           f"s={cfg.subsample} F={F} H={To + F} c={c} | {n_params / 1e6:.2f}M params | action targets: "
           f"{win['act_pad_after'].float().mean():.1%} hold-last-action (kept), "
           f"{win['act_pad_before'].float().mean():.1%} before the start (masked)")
-    ema, curve, seconds = train(cfg, model, sched, obs_fn, actions, win)
-    stats = {k: {m: np.asarray(v, dtype=np.float32).tolist() for m, v in s.items()} for k, s in stats.items()}
     path = os.path.join(task_dir, f"head_{name}.pt")
-    data.atomic_save({"config": asdict(cfg), "model_config": asdict(mcfg), "model": ema.state_dict(),
-                      "stats": stats, "cache_hash": cache_hash, "encoder_hash": src_hash, "demos_hash": demos["hash"],
-                      "step": cfg.steps, "curve": curve, "train_seconds": seconds}, path)
+    resume_path = path[:-len(".pt")] + ".resume.pt"
+    hashes = {"cache_hash": cache_hash, "encoder_hash": src_hash, "demos_hash": demos["hash"]}
+    ema, curve, seconds = train(cfg, model, sched, obs_fn, actions, win, resume_path, {**asdict(cfg), **hashes})
+    stats = {k: {m: np.asarray(v, dtype=np.float32).tolist() for m, v in s.items()} for k, s in stats.items()}
+    save_final({"config": asdict(cfg), "model_config": asdict(mcfg), "model": ema.state_dict(), "stats": stats,
+                **hashes, "step": cfg.steps, "curve": curve, "train_seconds": seconds}, path, resume_path)
     print(f"done {name}: {cfg.steps} steps in {seconds:.0f} s ({seconds / 60:.1f} min), "
           f"final loss {curve[-1][1]:.4f} -> {path}")
 

@@ -5,12 +5,12 @@ also reconstructs the past actions (PTP), and the candidate whose reconstruction
 actions the robot really executed is the one run (paper eq. 3). `--select random` is the control.
 
 Reads   runs/<task>/head_<name>.pt, runs/<task>/encoder.pt (the head records which one it used)
-Writes  runs/<task>/eval_<name>_<B>.json  (config; per episode: seed, success, steps)
+Writes  runs/<task>/eval_<name>_<B>.json  (config, the head's and encoder's hashes; per episode: seed, success, steps)
         runs/<task>/eval_<name>_<B>.npz   (executed actions of every episode, for the diagnostics)
         runs/<task>/eval_<name>_<B>_ep<i>_<success|fail>.gif  (the first --gifs episodes)
 
     python infer.py --samples 5                   # default head: runs/lh_aloha/head_h16_ptp_s0.pt
-    python infer.py --samples 1 --head runs/lh_aloha/head_h2_ptp_s0.pt
+    python infer.py --samples 1 --head runs/lh_aloha/head_h2_ptp_s0.pt     # or: --history 2
 
 One query at time t (To = 4, s = 3 drawn), then `chunk` actions are executed open loop:
 
@@ -30,6 +30,7 @@ import math
 import os
 import time
 from dataclasses import asdict, dataclass, field
+from types import SimpleNamespace
 
 import numpy as np
 import torch
@@ -46,7 +47,9 @@ class Config:
     """Evaluate a trained head on held-out seeds, with PTP self-verification."""
     task: str = field(default="lh_aloha", metadata={"help": "task: lh_aloha, lh_square or square"})
     runs: str = field(default="runs", metadata={"help": "root folder of all artefacts"})
-    head: str = field(default="", metadata={"help": "head checkpoint (default runs/<task>/head_h16_ptp_s0.pt)"})
+    head: str = field(default="", metadata={"help": "head checkpoint (default runs/<task>/head_h<history>_ptp_s0.pt)"})
+    history: int = field(default=0, metadata={"help": "To of the head: picks the default --head (0: 16), else "
+                                                      "must match the --head given (0: any)"})
     samples: int = field(default=5, metadata={"help": "B: candidates per query (1 = plain sampling)"})
     select: str = field(default="ptp", metadata={"help": "ptp: verify past tokens; random: control",
                                                   "choices": ["ptp", "random"]})
@@ -78,14 +81,38 @@ def output_stem(cfg: Config, head_name: str) -> str:
     return os.path.join(cfg.runs, cfg.task, f"eval_{head_name}_{cfg.samples}{extra}")
 
 
+def check_config(cfg: Config):
+    """Every flag that does not need the checkpoint, before anything is loaded or run."""
+    data.check_task(cfg.task)
+    if cfg.history != 0:
+        data.check_range("--history", cfg.history, 2)
+    data.check_range("--samples", cfg.samples, 1, 256)
+    data.check_range("--episodes", cfg.episodes, 1, 10_000)
+    data.check_range("--denoise-steps", cfg.denoise_steps, 1, head.DiffusionSchedule().T)
+    data.check_range("--gifs", cfg.gifs, 0)
+    data.check_range("--gif-size", cfg.gif_size, 16, 1024)
+    data.check_range("--chunk", cfg.chunk, 1)  # the upper bound, F + 1, comes with the head
+    data.check_range("--seed", cfg.seed, 0)
+
+
 def load_policy(cfg: Config, device):
-    """Head + the encoder it was trained with; refuses a head of another task or encoder."""
-    path = cfg.head or os.path.join(cfg.runs, cfg.task, "head_h16_ptp_s0.pt")
-    ckpt = data.load_torch(path, "head", f"python head.py --task {cfg.task} --history 16")
+    """Head + the encoder it was trained with; refuses a head of another task, history or encoder."""
+    path = cfg.head or os.path.join(cfg.runs, cfg.task, f"head_h{cfg.history or 16}_ptp_s0.pt")
+    make = f"python head.py --task {cfg.task} " + ("(with the flags it was trained with)" if cfg.head else
+                                                    f"--history {cfg.history or 16}")
+    model, sched, ckpt = head.load_head(path, device, make)
     hc = ckpt["config"]
     if hc["task"] != cfg.task:
-        raise data.UserError(f"{path} is a head for task {hc['task']!r}, not --task {cfg.task!r}")
-    model, sched, ckpt = head.load_head(path, device)
+        raise data.UserError(f"{path} is a head for task {hc['task']!r}, not --task {cfg.task!r}; pass "
+                             f"--task {hc['task']}, or a head from {os.path.join(cfg.runs, cfg.task)}")
+    if cfg.history and hc["history"] != cfg.history:
+        raise data.UserError(f"{path} is a head with --history {hc['history']}, not --history {cfg.history}; "
+                             f"pass the head you mean, or --history {hc['history']}")
+    # a head copied over another's file name would be evaluated (and its results filed) as the wrong variant
+    trained_as, stem = hc.get("name") or head.variant_name(SimpleNamespace(**hc)), head_name_of(path)
+    if os.path.basename(path).startswith("head_") and trained_as != stem:
+        raise data.UserError(f"{path} holds the head trained as {trained_as!r}, not {stem!r} (renamed or copied "
+                             f"over?); give it back its name head_{trained_as}.pt")
     enc_path = os.path.join(cfg.runs, cfg.task, "encoder.pt")
     enc, _ = encoder_lib.load_encoder(enc_path, device, cfg.task)
     if ckpt.get("encoder_hash") != data.file_hash(enc_path):
@@ -94,16 +121,21 @@ def load_policy(cfg: Config, device):
     return path, model, sched, ckpt, enc
 
 
+def head_name_of(path: str) -> str:  # runs/x/head_h16_ptp_s0.pt -> h16_ptp_s0; other names: the file stem
+    stem = os.path.splitext(os.path.basename(path))[0]
+    return stem[len("head_"):] if stem.startswith("head_") else stem
+
+
 @torch.no_grad()
 def evaluate(cfg: Config, quiet: bool = False) -> dict:
+    check_config(cfg)
     device = data.pick_device(cfg.device)
     path, model, sched, ckpt, enc = load_policy(cfg, device)
-    hc, stats = ckpt["config"], ckpt["stats"]
+    hc, stats, head_hash = ckpt["config"], ckpt["stats"], data.file_hash(path)
     To, s, F = hc["history"], hc["subsample"], hc["future"]
     if not 1 <= cfg.chunk <= F + 1:
         raise data.UserError(f"--chunk must be between 1 and {F + 1} (the current + {F} future tokens), got {cfg.chunk}")
-    if not 1 <= cfg.samples <= 256 or not 1 <= cfg.episodes <= 10_000 or cfg.denoise_steps < 1:
-        raise data.UserError("--samples must be in 1..256, --episodes in 1..10000, --denoise-steps >= 1")
+    data.check_writable(os.path.join(cfg.runs, cfg.task))  # now, not after the rollouts
     gen = torch.Generator(device).manual_seed(cfg.seed)
     N = cfg.episodes
     pool = [envs.make(cfg.task, image_size=enc.cfg.image_size) for _ in range(N)]
@@ -165,20 +197,22 @@ def evaluate(cfg: Config, quiet: bool = False) -> dict:
 
     k = sum(r["success"] for r in result)
     lo, hi = wilson(k, N)
-    head_name = os.path.basename(path)[len("head_"):-len(".pt")] if os.path.basename(path).startswith("head_") \
-        else os.path.splitext(os.path.basename(path))[0]
+    head_name = head_name_of(path)
     stem = output_stem(cfg, head_name)
-    summary = {"config": asdict(cfg), "head": path, "head_config": hc, "success_rate": k / N,
-               "ci95": [lo, hi], "episodes": result,
-               "query_ms_batched": 1000 * query_s / max(1, n_queries),
-               "query_ms_per_episode": 1000 * query_s / max(1, episode_queries)}
-    data.atomic_write_bytes(stem + ".json", json.dumps(summary, indent=1).encode())
+    # the rollouts and GIFs first, the JSON last and naming the rollouts' hash: a run killed in between never
+    # leaves a new summary beside old rollouts
     ends = np.cumsum([r["steps"] for r in result])
     data.atomic_savez(stem + ".npz", action=np.concatenate(
         [data.unnormalize(done_act[i, :r["steps"]], stats["action"]).cpu().numpy() for i, r in enumerate(result)]),
         episode_ends=ends, success=np.array([r["success"] for r in result]))
     for i, fr in frames.items():
         data.write_gif(f"{stem}_ep{i}_{'success' if result[i]['success'] else 'fail'}.gif", fr)
+    summary = {"config": asdict(cfg), "head": path, "head_hash": head_hash, "encoder_hash": ckpt["encoder_hash"],
+               "rollouts_hash": data.file_hash(stem + ".npz"), "head_config": hc, "success_rate": k / N,
+               "ci95": [lo, hi], "episodes": result,
+               "query_ms_batched": 1000 * query_s / max(1, n_queries),
+               "query_ms_per_episode": 1000 * query_s / max(1, episode_queries)}
+    data.atomic_write_bytes(stem + ".json", json.dumps(summary, indent=1).encode())
     if not quiet:
         print(f"{cfg.task} {head_name} B={cfg.samples} select={cfg.select} chunk={cfg.chunk}: success "
               f"{k}/{N} = {k / N:.0%} (95% CI {lo:.0%}-{hi:.0%}) | policy query {summary['query_ms_batched']:.1f} ms "
@@ -187,8 +221,6 @@ def evaluate(cfg: Config, quiet: bool = False) -> dict:
 
 
 def main(cfg: Config):
-    if cfg.task not in envs.TASKS:
-        raise data.UserError(f"unknown --task {cfg.task!r}; choose one of: {', '.join(sorted(envs.TASKS))}")
     evaluate(cfg)
 
 

@@ -743,3 +743,415 @@ def test_stale_cache_is_rebuilt(tiny_runs, capsys):
     cache.ensure_cache(tiny_runs, "lh_aloha")
     assert "building it" in capsys.readouterr().out
     assert np.allclose(np.load(os.path.join(d, "cache.npz"))["emb"], z["emb"])
+
+
+# ==============================================================================================
+# reliability: bad input, damaged or mixed-up artefacts, kills, interrupts, NaN, determinism
+# ==============================================================================================
+import contextlib
+import hashlib
+import shutil
+import signal
+import time
+
+# Runs every bad-input case through the real command line (the file's `if __name__ == "__main__"` block,
+# argv, argparse, data.run_main) in ONE interpreter: a fresh one per case would cost ~2 s of imports
+# each. Warnings are made to show every time and anything uncaught prints its traceback, as it would
+# at the shell. Prints one JSON line per case: exit code and stderr.
+CLI_DRIVER = r"""
+import contextlib, io, json, runpy, sys, traceback, warnings
+warnings.simplefilter("always")
+sys.path.insert(0, sys.argv[1])
+for argv in json.loads(sys.stdin.read()):
+    err = io.StringIO()
+    with contextlib.redirect_stderr(err), contextlib.redirect_stdout(io.StringIO()):
+        sys.argv, code = argv, 0
+        try:
+            runpy.run_path(argv[0], run_name="__main__")
+        except SystemExit as e:
+            code = e.code if isinstance(e.code, int) else int(e.code is not None)
+        except BaseException:
+            traceback.print_exc()
+            code = 1
+    print(json.dumps([code, err.getvalue()]), flush=True)
+"""
+
+
+def run_cli_cases(cases):
+    """[argv] -> [(exit code, stderr)], through CLI_DRIVER."""
+    r = subprocess.run([sys.executable, "-c", CLI_DRIVER, HERE], input=json.dumps(cases), capture_output=True,
+                       text=True, cwd=HERE, env={**os.environ, "OMP_NUM_THREADS": "1"})
+    results = [json.loads(line) for line in r.stdout.splitlines()]
+    assert len(results) == len(cases), r.stderr[-3000:]
+    return results
+
+
+def assert_one_line_error(code, stderr, needle, where=""):
+    lines = stderr.strip().splitlines()
+    assert code == 2 and len(lines) == 1 and lines[0].startswith("error: ") and needle in lines[0], \
+        f"{where}: exit {code}, stderr: {stderr}"
+
+
+def snapshot(folder):
+    """{relative path: (sha1, size, mtime_ns)} of every file below folder: 'untouched' means equal."""
+    out = {}
+    for root, _, files in os.walk(folder):
+        for f in files:
+            p = os.path.join(root, f)
+            st = os.stat(p)
+            digest = hashlib.sha1(open(p, "rb").read()).hexdigest()
+            out[os.path.relpath(p, folder)] = (digest, st.st_size, st.st_mtime_ns)
+    return out
+
+
+def damage(path, how):
+    b = bytearray(open(path, "rb").read())
+    if how == "truncate":
+        b = b[:len(b) // 2]
+    else:  # flip one byte in the middle: inside the tensors / images, where a zip's structure still parses
+        b[len(b) // 2] ^= 0xFF
+    open(path, "wb").write(bytes(b))
+
+
+@pytest.fixture(scope="module")
+def bad_runs(tiny_runs, tmp_path_factory):
+    """Copies of the tiny runs folder, each with one thing wrong (the fixture's own files stay intact)."""
+    root = tmp_path_factory.mktemp("bad")
+    src = os.path.join(tiny_runs, "lh_aloha")
+    keep = ["demos.npz", "encoder.pt", "cache.npz", "head_h4_ptp_s0.pt"]
+
+    def variant(name, files=keep):
+        d = root / name / "lh_aloha"
+        d.mkdir(parents=True)
+        for f in files:
+            shutil.copy2(os.path.join(src, f), d / f)
+        return d
+    variant("ok")
+    variant("no_encoder", ["demos.npz"])
+    damage(variant("enc_truncated") / "encoder.pt", "truncate")
+    damage(variant("demos_flipped") / "demos.npz", "flip")
+    d = variant("new_demos")                       # the demos changed after the encoder was trained
+    z = dict(np.load(d / "demos.npz"))
+    data.atomic_savez(str(d / "demos.npz"), **{**z, "settings": np.array(str(z["settings"]) + " ")})
+    d = variant("new_encoder")                     # the encoder changed after the head was trained
+    ck = torch.load(d / "encoder.pt", weights_only=True)
+    ck["encoder"]["proj.bias"] += 1.0
+    data.atomic_save(ck, str(d / "encoder.pt"))
+    d = variant("renamed")                         # an h4 head copied over the default h16 head's name
+    shutil.copy2(d / "head_h4_ptp_s0.pt", d / "head_h16_ptp_s0.pt")
+    other = root / "other"
+    other.mkdir()
+    for how in ("truncate", "flip"):
+        shutil.copy2(os.path.join(src, "head_h4_ptp_s0.pt"), other / f"head_{how}.pt")
+        damage(str(other / f"head_{how}.pt"), how)
+    ck = torch.load(os.path.join(src, "head_h4_ptp_s0.pt"), weights_only=True)
+    ck["config"]["task"] = "lh_square"
+    torch.save(ck, other / "head_lh_square.pt")
+    (root / "a_file").write_text("a regular file: nothing can be created below it")
+    return root
+
+
+R = "{runs}"  # placeholders filled in by the test: the bad_runs variants, the extra files
+BAD_INPUT = [  # (script, arguments, runs variant, words the one-line error must contain)
+    ("data.py", "--task nope", "ok", "unknown --task 'nope'"),
+    ("data.py", "--episodes 0", "ok", "--episodes must be between 1 and 10000"),
+    ("data.py", "--image-size 8", "ok", "--image-size"),
+    ("data.py", "--gif-size 0", "ok", "--gif-size"),
+    ("data.py", "--runs {root}/a_file/runs", None, "cannot write to"),
+    ("encoder.py", "--task nope", "ok", "unknown --task"),
+    ("encoder.py", "--subsample 0", "ok", "--subsample must be >= 1"),
+    ("encoder.py", "--subsample 100", "ok", "would all be padding; lower --subsample"),
+    ("encoder.py", "--steps 0", "ok", "--steps must be >= 1"),
+    ("encoder.py", "--emb-dim 0", "ok", "--emb-dim"),
+    ("encoder.py", "--lr -1", "ok", "--lr"),
+    ("encoder.py", "--device tpu", "ok", "--device must be cpu or cuda"),
+    ("encoder.py", "--seed -1", "ok", "--seed must be >= 0"),
+    ("encoder.py", "--resume", "ok", "no interrupted run"),
+    ("encoder.py", "", "demos_flipped", "damaged"),
+    ("encoder.py", "--runs {root}/a_file/runs", None, "cannot write to"),
+    ("cache.py", "--task nope", "ok", "unknown --task"),
+    ("cache.py", "--batch-size 0", "ok", "--batch-size"),
+    ("cache.py", "", "no_encoder", "make it with: python encoder.py --task lh_aloha"),
+    ("cache.py", "", "enc_truncated", "damaged"),
+    ("cache.py", "", "new_demos", "trained on other demos"),
+    ("cache.py", "", "demos_flipped", "damaged"),
+    ("head.py", "--task nope", "ok", "unknown --task"),
+    ("head.py", "--history 5", "ok", "not in the paper's table"),
+    ("head.py", "--history 1", "ok", "--history must be >= 2"),
+    ("head.py", "--history 4 --future -5", "ok", "--future"),
+    ("head.py", "--history 4 --past-tokens 4", "ok", "--past-tokens must be between -1 and 3"),
+    ("head.py", "--history 4 --subsample 0", "ok", "--subsample"),
+    ("head.py", "--history 16 --subsample 20", "ok", "would all be padding; lower --subsample or --history"),
+    ("head.py", "--history 4 --steps 0", "ok", "--steps"),
+    ("head.py", "--history 4 --batch-size 0", "ok", "--batch-size"),
+    ("head.py", "--history 4 --width 30", "ok", "multiple of --heads"),
+    ("head.py", "--history 4 --name ../x", "ok", "--name"),
+    ("head.py", "--history 4 --seed -1", "ok", "--seed must be >= 0"),
+    ("head.py", "--history 4 --resume", "ok", "no interrupted run"),
+    ("head.py", "--task lh_square --history 4", "ok", "make them with: python data.py --task lh_square"),
+    ("head.py", "--history 4", "no_encoder", "make it with: python encoder.py --task lh_aloha"),
+    ("head.py", "--history 4", "new_demos", "trained on other demos"),
+    ("head.py", "--history 4 --no-cache", "new_demos", "trained on other demos"),
+    ("head.py", "--history 4", "enc_truncated", "damaged"),
+    ("head.py", "--history 4 --runs {root}/a_file/runs", None, "not found"),
+    ("infer.py", "--task nope", "ok", "unknown --task"),
+    ("infer.py", "--samples 0", "ok", "--samples"),
+    ("infer.py", "--episodes 0", "ok", "--episodes"),
+    ("infer.py", "--chunk 0 --history 4", "ok", "--chunk"),
+    ("infer.py", "--chunk 18 --history 4", "ok", "between 1 and 17"),
+    ("infer.py", "--denoise-steps 0", "ok", "--denoise-steps"),
+    ("infer.py", "--gifs -1", "ok", "--gifs"),
+    ("infer.py", "--history 1", "ok", "--history"),
+    ("infer.py", "--seed -1", "ok", "--seed must be >= 0"),
+    ("infer.py", "", "ok", "make it with: python head.py --task lh_aloha --history 16"),
+    ("infer.py", "--head {root}/other/head_lh_square.pt", "ok", "a head for task 'lh_square', not --task 'lh_aloha'"),
+    ("infer.py", "--history 2 --head {runs}/lh_aloha/head_h4_ptp_s0.pt", "ok", "--history 4, not --history 2"),
+    ("infer.py", "", "renamed", "trained as 'h4_ptp_s0'"),
+    ("infer.py", "--head {root}/other/head_truncate.pt", "ok", "damaged"),
+    ("infer.py", "--head {root}/other/head_flip.pt", "ok", "damaged"),
+    ("infer.py", "--head {runs}/lh_aloha/encoder.pt", "ok", "not a valid head checkpoint (it lacks model)"),
+    ("infer.py", "--history 4", "new_encoder", "another encoder"),
+    ("infer.py", "--history 4", "enc_truncated", "damaged"),
+]
+
+
+def test_bad_input_one_line_exit_2_nothing_touched(bad_runs):
+    cases = []
+    for script, args, variant, _ in BAD_INPUT:
+        runs = str(bad_runs / variant) if variant else ""
+        argv = [os.path.join(HERE, script)] + (["--runs", runs] if runs else [])
+        argv += [a.format(runs=runs, root=bad_runs) for a in args.split()]
+        if script in ("encoder.py", "head.py"):  # should a case wrongly train, keep it short
+            argv += [a for flag, v in (("--steps", "2"), ("--batch-size", "4")) if flag not in args for a in (flag, v)]
+        cases.append(argv)
+    before = snapshot(bad_runs)
+    for (script, args, variant, needle), (code, stderr) in zip(BAD_INPUT, run_cli_cases(cases)):
+        assert_one_line_error(code, stderr, needle, f"{script} {args} [{variant}]")
+    assert snapshot(bad_runs) == before  # no case wrote, deleted or touched a file
+
+
+@contextlib.contextmanager
+def unwritable(folder):
+    """The folder made unwritable, for root too: chmod does not stop root, the immutable flag does."""
+    if os.geteuid() != 0:
+        os.chmod(folder, 0o555)
+        undo = lambda: os.chmod(folder, 0o755)
+    elif shutil.which("chattr") and subprocess.run(["chattr", "+i", folder], capture_output=True).returncode == 0:
+        undo = lambda: subprocess.run(["chattr", "-i", folder], check=True)
+    else:
+        pytest.skip("cannot make a folder unwritable here (root without chattr); the a_file cases cover part")
+    try:
+        try:
+            open(os.path.join(folder, "probe"), "w").close()
+            os.remove(os.path.join(folder, "probe"))
+            pytest.skip("this filesystem ignores the folder's write protection")
+        except OSError:
+            pass
+        yield
+    finally:
+        undo()
+
+
+def test_unwritable_runs_folder_fails_before_any_work(bad_runs, tmp_path):
+    runs = str(tmp_path / "runs")
+    shutil.copytree(bad_runs / "ok", runs)
+    d = os.path.join(runs, "lh_aloha")
+    cases = [["data.py", "--episodes", "1"], ["encoder.py", "--steps", "2"], ["cache.py"],
+             ["head.py", "--history", "4", "--steps", "2"], ["infer.py", "--history", "4", "--episodes", "1"]]
+    before = snapshot(d)
+    with unwritable(d):
+        results = run_cli_cases([[os.path.join(HERE, c[0]), "--runs", runs] + c[1:] for c in cases])
+    for c, (code, stderr) in zip(cases, results):
+        assert_one_line_error(code, stderr, f"cannot write to {d}", c[0])
+    assert snapshot(d) == before
+
+
+def test_sigkill_during_save_keeps_the_previous_checkpoint(tmp_path):
+    path = str(tmp_path / "head.pt")
+    good, new = {"w": torch.zeros(300_000)}, {"w": torch.ones(300_000)}
+    data.atomic_save(good, path)
+    buf = __import__("io").BytesIO()
+    torch.save(new, buf)
+    (tmp_path / "new.bin").write_bytes(buf.getvalue())
+    # 1) killed for certain in the middle of writing: half the new file is on disk when the kill comes
+    mid_write = ("import sys, time; sys.path.insert(0, sys.argv[1]); import data\n"
+                 "blob = open(sys.argv[3], 'rb').read()\n"
+                 "def write(fh):\n"
+                 "    fh.write(blob[:len(blob) // 2]); fh.flush(); print('half', flush=True); time.sleep(60)\n"
+                 "data._atomic_write(sys.argv[2], write)\n")
+    p = subprocess.Popen([sys.executable, "-c", mid_write, HERE, path, str(tmp_path / "new.bin")],
+                         stdout=subprocess.PIPE, text=True)
+    assert p.stdout.readline().strip() == "half"
+    p.kill()
+    p.wait()
+    leftovers = [f for f in os.listdir(tmp_path) if f not in ("head.pt", "new.bin")]
+    assert leftovers and all(f.startswith(".tmp_") for f in leftovers)  # the half file exists, under a temp name
+    assert torch.equal(data.load_torch(path, "head", "-")["w"], good["w"])
+    # 2) a loop of real saves killed at an arbitrary moment: the file is one whole version or the other
+    loop = ("import sys, torch; sys.path.insert(0, sys.argv[1]); import data\n"
+            "print('ready', flush=True)\n"
+            "for i in range(10**6):\n"
+            "    data.atomic_save({'w': torch.full((300_000,), float(i % 2))}, sys.argv[2])\n")
+    p = subprocess.Popen([sys.executable, "-c", loop, HERE, path], stdout=subprocess.PIPE, text=True)
+    assert p.stdout.readline().strip() == "ready"
+    time.sleep(0.5)
+    p.send_signal(signal.SIGKILL)
+    p.wait()
+    w = data.load_torch(path, "head", "-")["w"]
+    assert torch.equal(w, good["w"]) or torch.equal(w, new["w"])
+    assert all(f.startswith(".tmp_") for f in os.listdir(tmp_path) if f not in ("head.pt", "new.bin"))
+
+
+def sigint_at_call(monkeypatch, n, fn=None):
+    """Patch head.head_loss to deliver a real SIGINT (Ctrl-C) during its n-th call, or to call fn there."""
+    real, calls = head.head_loss, []
+
+    def patched(*args):
+        calls.append(1)
+        if len(calls) == n:
+            fn() if fn else signal.raise_signal(signal.SIGINT)
+        return real(*args)
+    monkeypatch.setattr(head, "head_loss", patched)
+
+
+def state_of(path, key):
+    return torch.load(path, weights_only=True)[key]
+
+
+def assert_same_weights(a, b):
+    assert a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)
+
+
+def test_head_interrupt_then_resume_is_bit_identical(tmp_path, monkeypatch):
+    base = dict(history=4, steps=12, batch_size=16, log_every=3, width=16, layers=1, heads=2)
+    runs_a, task = fake_runs(tmp_path / "a")
+    head.main(head.Config(task=task, runs=runs_a, **base))                 # straight through
+    straight = torch.load(f"{runs_a}/{task}/head_h4_ptp_s0.pt", weights_only=True)
+
+    runs_b, _ = fake_runs(tmp_path / "b")
+    final, resume = f"{runs_b}/{task}/head_h4_ptp_s0.pt", f"{runs_b}/{task}/head_h4_ptp_s0.resume.pt"
+    handler = signal.getsignal(signal.SIGINT)
+    sigint_at_call(monkeypatch, 6)                                           # Ctrl-C during step 6
+    with pytest.raises(data.Interrupted, match="at step 6 of 12.*--resume"):
+        head.main(head.Config(task=task, runs=runs_b, **base))
+    monkeypatch.undo()
+    assert os.path.exists(resume) and not os.path.exists(final)
+    assert signal.getsignal(signal.SIGINT) is handler                        # Ctrl-C's handler was put back
+    with pytest.raises(data.UserError, match="holds an interrupted run"):   # a fresh run would lose it
+        head.main(head.Config(task=task, runs=runs_b, **base))
+    with pytest.raises(data.UserError, match="other settings.*lr"):
+        head.main(head.Config(task=task, runs=runs_b, **{**base, "lr": 2e-3}, resume=True))
+    head.main(head.Config(task=task, runs=runs_b, **base, resume=True))
+    resumed = torch.load(final, weights_only=True)
+    assert not os.path.exists(resume)                                        # superseded by the final file
+    assert_same_weights(straight["model"], resumed["model"])                 # the EMA weights, bit for bit
+    assert [c[:2] for c in straight["curve"]] == [c[:2] for c in resumed["curve"]]
+
+    # a hard crash (think SIGKILL) at step 7 loses only what followed the periodic save at step 4
+    runs_c, _ = fake_runs(tmp_path / "c")
+    def crash():
+        raise RuntimeError("simulated crash")
+    sigint_at_call(monkeypatch, 7, crash)
+    with pytest.raises(RuntimeError):
+        head.main(head.Config(task=task, runs=runs_c, **base, save_every=4))
+    monkeypatch.undo()
+    assert state_of(f"{runs_c}/{task}/head_h4_ptp_s0.resume.pt", "step") == 4
+    head.main(head.Config(task=task, runs=runs_c, **base, save_every=4, resume=True))
+    assert_same_weights(straight["model"], state_of(f"{runs_c}/{task}/head_h4_ptp_s0.pt", "model"))
+
+
+def test_encoder_interrupt_then_resume_is_bit_identical(tmp_path, monkeypatch):
+    base = dict(steps=6, batch_size=4, emb_dim=8)   # fake_runs' 16-pixel frames: crops of 15, random in training
+    runs_a, task = fake_runs(tmp_path / "a")
+    encoder.main(encoder.Config(task=task, runs=runs_a, **base))
+    runs_b, _ = fake_runs(tmp_path / "b")
+    sigint_at_call(monkeypatch, 3)
+    with pytest.raises(data.Interrupted, match="at step 3 of 6"):
+        encoder.main(encoder.Config(task=task, runs=runs_b, **base))
+    monkeypatch.undo()
+    encoder.main(encoder.Config(task=task, runs=runs_b, **base, resume=True))
+    # equal weights need the crop generator restored too: other crops, other gradients
+    assert_same_weights(state_of(f"{runs_a}/{task}/encoder.pt", "encoder"),
+                        state_of(f"{runs_b}/{task}/encoder.pt", "encoder"))
+    assert not os.path.exists(f"{runs_b}/{task}/encoder.resume.pt")
+
+
+def test_nan_loss_stops_and_keeps_the_good_checkpoint(tmp_path, monkeypatch):
+    runs, task = fake_runs(tmp_path)
+    cfg = head.Config(task=task, runs=runs, history=4, steps=6, batch_size=16, width=16, layers=1, heads=2,
+                      save_every=2)
+    head.main(cfg)
+    path = f"{runs}/{task}/head_h4_ptp_s0.pt"
+    before = snapshot(f"{runs}/{task}")
+    real = head.head_loss
+    calls = []
+
+    def nan_at_5(*args):
+        calls.append(1)
+        return real(*args) * (float("nan") if len(calls) == 5 else 1.0)
+    monkeypatch.setattr(head, "head_loss", nan_at_5)
+    with pytest.raises(data.UserError, match="diverged at step 5"):
+        head.main(cfg)
+    after = snapshot(f"{runs}/{task}")
+    assert after[os.path.basename(path)] == before[os.path.basename(path)]  # the good head, untouched
+    resume = torch.load(f"{runs}/{task}/head_h4_ptp_s0.resume.pt", weights_only=True)
+    assert resume["step"] == 4 and all(v.isfinite().all() for v in resume["model"].values())  # last good state
+
+
+def test_same_seed_same_head_weights(tmp_path):
+    base = dict(history=4, steps=5, batch_size=16, width=16, layers=1, heads=2)
+    weights = []
+    for run, seed in (("a", 0), ("b", 0), ("c", 1)):
+        runs, task = fake_runs(tmp_path / run)
+        head.main(head.Config(task=task, runs=runs, seed=seed, **base))
+        weights.append(state_of(f"{runs}/{task}/head_h4_ptp_s{seed}.pt", "model"))
+    assert_same_weights(weights[0], weights[1])
+    assert not all(torch.equal(weights[0][k], weights[2][k]) for k in weights[0])
+
+
+def test_ctrl_c_through_the_cli_saves_a_resumable_state(bad_runs, tmp_path):
+    runs = str(tmp_path / "runs")
+    shutil.copytree(bad_runs / "ok", runs)
+    d = os.path.join(runs, "lh_aloha")
+    before = snapshot(d)
+    p = subprocess.Popen([sys.executable, os.path.join(HERE, "head.py"), "--runs", runs, "--history", "4",
+                          "--steps", "100000", "--batch-size", "4", "--log-every", "5"], cwd=HERE,
+                         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                         env={**os.environ, "OMP_NUM_THREADS": "1", "PYTHONUNBUFFERED": "1"})
+    for line in p.stdout:  # wait until training really runs
+        if line.startswith("step"):
+            break
+    p.send_signal(signal.SIGINT)
+    _, err = p.communicate(timeout=60)
+    last = err.replace("\r", "\n").strip().splitlines()[-1]
+    assert p.returncode == 130 and "Traceback" not in err, err[-2000:]
+    assert last.startswith("error: interrupted at step") and "--resume" in last
+    st = data.load_torch(os.path.join(d, "head_h4_ptp_s0.resume.pt"), "resume", "-")
+    assert st["step"] >= 5 and st["config"]["steps"] == 100000
+    assert snapshot(d)["head_h4_ptp_s0.pt"] == before["head_h4_ptp_s0.pt"]   # the finished head, untouched
+
+
+def test_eval_records_what_it_evaluated(tiny_runs):
+    d = os.path.join(tiny_runs, "lh_aloha")
+    ev = json.load(open(os.path.join(d, "eval_h4_ptp_s0_3.json")))
+    assert ev["head_hash"] == data.file_hash(os.path.join(d, "head_h4_ptp_s0.pt"))
+    assert ev["encoder_hash"] == data.file_hash(os.path.join(d, "encoder.pt"))
+    assert ev["rollouts_hash"] == data.file_hash(os.path.join(d, "eval_h4_ptp_s0_3.npz"))
+
+
+def test_damaged_cache_is_rebuilt(tmp_path, bad_runs, capsys):
+    runs = str(tmp_path / "runs")
+    shutil.copytree(bad_runs / "ok", runs)
+    path = os.path.join(runs, "lh_aloha", "cache.npz")
+    good = np.load(path)["emb"]
+    damage(path, "flip")
+    assert cache.check_cache(runs, "lh_aloha").startswith("unreadable")
+    cache.ensure_cache(runs, "lh_aloha")
+    assert "unreadable" in capsys.readouterr().out and np.array_equal(np.load(path)["emb"], good)
+
+
+def test_same_seed_same_rollouts(tiny_runs):
+    # stronger than equal successes: the executed actions, saved byte-reproducibly, hash the same
+    cfg = infer.Config(task="lh_aloha", runs=tiny_runs, history=4, episodes=1, samples=2, gifs=0, seed=7)
+    a, b = infer.evaluate(cfg, quiet=True), infer.evaluate(cfg, quiet=True)
+    assert a["rollouts_hash"] == b["rollouts_hash"] and a["episodes"] == b["episodes"]
