@@ -1155,3 +1155,90 @@ def test_same_seed_same_rollouts(tiny_runs):
     cfg = infer.Config(task="lh_aloha", runs=tiny_runs, history=4, episodes=1, samples=2, gifs=0, seed=7)
     a, b = infer.evaluate(cfg, quiet=True), infer.evaluate(cfg, quiet=True)
     assert a["rollouts_hash"] == b["rollouts_hash"] and a["episodes"] == b["episodes"]
+
+
+# bench
+# ==============================================================================================
+# bench.py: the optimised paths give the simple paths' results; the benchmark itself runs
+# (batched candidates vs one at a time with the same noise: test_batched_sampling_equals_one_candidate_at_a_time)
+# ==============================================================================================
+import bench
+
+
+def test_history_buffer_equals_reencoding_each_window(tiny_runs, monkeypatch):
+    """infer.py encodes only the newest frame each step and reads every query's window from its buffer:
+    those embeddings must equal the encoder applied to the window's frames in one batch (padding before
+    the start included: the first frame repeated)."""
+    d = os.path.join(tiny_runs, "lh_aloha")
+    seen, queries, load_encoder, sample_actions = [], [], infer.encoder_lib.load_encoder, head.sample_actions
+
+    class Recording:  # the real encoder, recording the frames infer.py hands it
+        def __init__(self, enc):
+            self.enc, self.cfg = enc, enc.cfg
+
+        def __call__(self, imgs):
+            seen.append(imgs.clone())
+            return self.enc(imgs)
+
+    def recording_load(*a, **kw):
+        enc, ckpt = load_encoder(*a, **kw)
+        return Recording(enc), ckpt
+    monkeypatch.setattr(infer.encoder_lib, "load_encoder", recording_load)
+    monkeypatch.setattr(head, "sample_actions", lambda m, sc, tokens, *a, **kw:
+                        queries.append(tokens.clone()) or sample_actions(m, sc, tokens, *a, **kw))
+    chunk = 4
+    cfg = infer.Config(task="lh_aloha", runs=tiny_runs, head=os.path.join(d, "head_h4_ptp_s0.pt"), episodes=1,
+                       samples=2, chunk=chunk, gifs=0, seed=11)
+    infer.evaluate(cfg, quiet=True)
+    enc, _ = load_encoder(os.path.join(d, "encoder.pt"))
+    To, s, E = 4, 3, enc.cfg.emb_dim
+    assert all(f.shape[0] == 1 for f in seen)  # one episode: one new frame per control step
+    frames = torch.cat(seen)  # (T, S, S, 3), frame t = the observation at step t
+    assert len(queries) == math.ceil(len(frames) / chunk) and len(queries) > (To - 1) * s // chunk + 1
+    moving = 0
+    with torch.no_grad():
+        for k, tokens in enumerate(queries):  # tokens (1, To, E+P)
+            times = (k * chunk + torch.arange(To) * s - (To - 1) * s).clamp(min=0)  # (To,)
+            window = enc(frames[times])  # (To, E): the whole window in one batch
+            assert torch.allclose(tokens[0, :, :E], window, rtol=1e-5, atol=1e-5), f"query {k} at t={k * chunk}"
+            moving += not torch.allclose(window[0], window[-1], atol=1e-3)
+    assert moving > len(queries) // 2  # the frames of a window differ: a wrong index would show
+
+
+def test_peak_rss_sees_an_allocation():
+    base = bench.reset_peak_rss()
+    block = np.ones(100 * 2 ** 20 // 8)  # 100 MB, touched
+    del block
+    assert bench.peak_rss() - base >= 90  # the peak, after the memory was given back
+
+
+def test_bench_quick_writes_every_section(tmp_path):
+    out = str(tmp_path / "bench.json")
+    cfg = bench.Config(quick=True, out=out, runs=str(tmp_path / "no_runs"), threads=1, histories="2,16",
+                       cached_steps=3, uncached_steps=2, frames=140, queries=2, encoder_reps=2, env_rounds=2,
+                       env_steps=10)
+    rep = bench.main(cfg)
+    saved = json.load(open(out))
+    assert saved["table"] == json.loads(json.dumps(rep["table"]))
+    tags = {"caching": "caching", "verification": "verify", "rolling_buffer": "rolling", "environment": "env",
+            "stages": "stages"}  # JSON section -> its rows' tag in the table
+    for section, tag in tags.items():
+        assert section in saved and any(row[0] == tag for row in saved["table"]), section
+
+    def numbers(x):
+        if isinstance(x, dict):
+            return [n for v in x.values() for n in numbers(v)]
+        if isinstance(x, list):
+            return [n for v in x for n in numbers(v)]
+        return [x] if isinstance(x, (int, float)) and not isinstance(x, bool) else []
+    for section in ("caching", "verification", "rolling_buffer", "environment"):
+        vals = numbers(saved[section])
+        assert vals and all(math.isfinite(v) and v >= 0 for v in vals), section
+    c = saved["caching"]["by_history"]
+    for h in ("2", "16"):
+        assert c[h]["cached"]["samples_per_s"] > 0 and c[h]["uncached"]["peak_rss_delta_mb"] > 0
+    assert c["16"]["uncached"]["peak_rss_delta_mb"] > c["2"]["uncached"]["peak_rss_delta_mb"]  # 8x the frames
+    assert set(saved["verification"]["ddim10"]) >= {"B1", "B5", "B10", "B5_over_B1"}
+    assert set(saved["environment"]) == set(envs.TASKS)
+    assert all(saved["stages"][s]["seconds"] is None and "not recorded" in saved["stages"][s]["note"]
+               for s in ("demos", "encoder", "cache", "head", "eval"))  # no runs folder: nothing to read

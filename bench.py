@@ -1,0 +1,536 @@
+"""Benchmark: what each speed-up of the pipeline buys on this CPU, every comparison measured side by side.
+
+    python bench.py            # the full benchmark -> runs/bench.json; ~3-5 min on 2 idle cores (estimated
+                               # from its timed parts, not yet measured end to end)
+    python bench.py --quick    # fewer repeats: a smoke run, rough numbers; 42 s niced on a busy 2-core box
+
+Prints ONE table and writes it, with the raw numbers, to --out (atomically). Machines are noisy, so
+every number is a median over repeats, the compared variants ALTERNATE within one run (A B B A ...,
+never all of A then all of B), and each comparison is quoted as a ratio measured in that same run.
+The table's last column says whether a target is met (PASS / MISS), whatever the answer.
+
+1. Caching. Head-training throughput (samples/s, batch 128, the default head) on cached embeddings vs
+   the frozen encoder in the loop on raw frames (centre crop, eval mode), at history To = 2, 4, 8, 16.
+   Each variant runs head.main itself - exactly `python head.py --history To [--no-cache] --steps K` - in
+   a FRESH process, on synthetic demos (random 64-px frames, a random default-size encoder.pt and the
+   cache.npz cache.py builds from them). So the process's peak RSS above its baseline (taken after the
+   imports and a thrown-away tiny training that pays torch's one-time costs, ~100 MB) is the variant's
+   own memory, the raw frames the uncached run must hold included; the whole process's peak is given
+   too. Step times come from the checkpoint's own curve (one log line per step), the first steps
+   dropped as warm-up. Targets: cached >= 20x uncached at To = 16; the cached run's own peak memory
+   nearly flat in To (To 16 <= 1.5x To 2) while the uncached one grows.
+2. Verification overhead. One policy query as infer.py times it (head.sample_actions + verify_select)
+   for ONE environment, B = 1, 5, 10 candidates, DDIM 10 steps (the default) and DDPM 100 steps, with a
+   randomly initialised head of the default size (width 64, 3 layers, To 16, H 32): latency does not
+   depend on the weights. Targets: B = 5 <= 1.5x B = 1; B = 5 median <= 25 ms.
+3. Rolling encoder buffer. The encoder's cost per control step with infer.py's history buffer (encode
+   the newest frame only) vs re-encoding all To = 16 frames of the window, for 1 environment and for 50
+   in lockstep (infer.py's default --episodes).
+4. Environment. Control steps/s of each task (25 physics steps + one 64-px render per step) driven by
+   its scripted expert; resets and planning are not timed. Target >= 500 steps/s.
+5. Stages. The wall time of each README pipeline stage, read from the artefacts' own records in
+   --runs/--task (encoder.pt and head_*.pt store train_seconds); what is not stored is marked
+   "not recorded". Nothing is retrained.
+
+Only the stages section reads runs/ (read-only); everything else is synthetic, so the benchmark runs
+on a clean clone. --threads sets torch's threads (0: torch's default, all cores).
+
+Where the time goes (torch.profiler and component timings, 1 thread, tiny runs, measured niced on a
+busy 2-core machine: shares are indicative, absolute times are not)
+- Policy query, B = 1, DDIM 10 (~11-12 ms here): the ten denoiser forwards are ~90% of it (~95% at B = 5);
+  the DDIM arithmetic ~0.4 ms (~3%: its coefficients are Python floats read per step, no tensors rebuilt);
+  the observation memory is built once per query; verify_select ~0.03 ms. Inside one forward (~0.9 ms):
+  causal self-attention ~40%, cross-attention ~20%, MLP ~20%, time token ~5%, in/out projections ~3%.
+  At B = 1 the query is bound by per-op overhead, not arithmetic: ~7,000 ATen calls per query (nested
+  ones counted; 281 linears, 60 attention kernels, 100 layer norms), views/transposes/copies and op
+  dispatch ~1/3 of the CPU time. That fixed cost is why B = 5 costs less than 5x B = 1.
+- Policy query, B = 5: the same calls on 5x the rows; matrix products (~40%) and attention kernels
+  (~22%) now dominate, GELU ~10%, layer norm ~7%. Recomputing the memory's cross-attention keys/values
+  at every step (the only per-step work that could be hoisted) is ~3-4% of a forward: not worth a
+  second code path.
+- Cached training step (To 16, batch 128): matrix products forward and backward ~40%, attention forward
+  + backward ~20%, reshaping copies ~8%, GELU forward + backward ~8%, layer norm ~6%, AdamW + EMA ~5%;
+  gathering the batch from the cache ~0.4%. The uncached step adds B x To = 2,048 encoder forwards.
+"""
+from __future__ import annotations
+
+import contextlib
+import io
+import json
+import os
+import subprocess
+import sys
+import tempfile
+import time
+from dataclasses import asdict, dataclass, field, fields, replace
+
+import numpy as np
+import torch
+
+import cache
+import data
+import encoder
+import envs
+import head
+import infer
+
+HERE = os.path.dirname(os.path.abspath(__file__))
+HISTORIES = (2, 4, 8, 16)         # the paper's context lengths
+CANDIDATES = (1, 5, 10)           # B: verification samples per query
+A = P = 8                         # lh_aloha: [x, y, z, grip] per arm, two arms (actions and proprio)
+EPISODE_LEN = 70                  # synthetic demos: about lh_aloha's mean episode length (7,090 frames / 100)
+SYN_TASK = "synthetic"            # the task name of the synthetic runs folder
+
+
+@dataclass
+class Config:
+    """Benchmark the pipeline's speed-ups side by side; print one table, write it as JSON."""
+    out: str = field(default="runs/bench.json", metadata={"help": "where to write the JSON report"})
+    runs: str = field(default="runs", metadata={"help": "artefacts to read the stage times from (read only)"})
+    task: str = field(default="lh_aloha", metadata={"help": "task whose pipeline stage times are reported"})
+    quick: bool = field(default=False, metadata={"help": "fewer repeats (< 1 min): every knob still at its "
+                                                         "default takes its QUICK value"})
+    threads: int = field(default=0, metadata={"help": "torch threads (0: torch's default)"})
+    histories: str = field(default=",".join(map(str, HISTORIES)), metadata={"help": "caching: comma-separated To values"})
+    rounds: int = field(default=4, metadata={"help": "caching: interleaved rounds, each variant once per round"})
+    cached_steps: int = field(default=40, metadata={"help": "caching: training steps of a cached variant"})
+    uncached_steps: int = field(default=10, metadata={"help": "caching: training steps of an uncached variant"})
+    frames: int = field(default=7000, metadata={"help": "caching: synthetic demo frames (lh_aloha has 7,090)"})
+    queries: int = field(default=100, metadata={"help": "verification: DDIM queries timed per B (DDPM: 1/6)"})
+    encoder_reps: int = field(default=30, metadata={"help": "rolling buffer: timed steps per variant (50 envs: 1/5)"})
+    env_rounds: int = field(default=5, metadata={"help": "environment: interleaved rounds over the tasks"})
+    env_steps: int = field(default=100, metadata={"help": "environment: control steps per task and round"})
+
+
+QUICK = dict(rounds=1, cached_steps=8, uncached_steps=3, frames=1400, queries=12, encoder_reps=5,
+             env_rounds=2, env_steps=40)
+
+
+def resolve(cfg: Config) -> Config:
+    """--quick: the knobs still at their defaults take QUICK's values (an explicit flag wins)."""
+    if not cfg.quick:
+        return cfg
+    defaults = {f.name: f.default for f in fields(Config)}
+    return replace(cfg, **{k: v for k, v in QUICK.items() if getattr(cfg, k) == defaults[k]})
+
+
+def check_config(cfg: Config) -> tuple:
+    try:
+        hs = tuple(int(h) for h in cfg.histories.split(","))
+    except ValueError:
+        raise data.UserError(f"--histories must be comma-separated integers, got {cfg.histories!r}")
+    for h in hs:
+        if h not in data.FUTURE_TOKENS:
+            raise data.UserError(f"--histories: {h} is not in the paper's table {sorted(data.FUTURE_TOKENS)}")
+    for flag in ("rounds", "queries", "encoder_reps", "env_rounds", "env_steps"):
+        data.check_range("--" + flag.replace("_", "-"), getattr(cfg, flag), 1)
+    data.check_range("--cached-steps", cfg.cached_steps, 2)  # a step time needs two log lines
+    data.check_range("--uncached-steps", cfg.uncached_steps, 2)
+    data.check_range("--frames", cfg.frames, 2 * EPISODE_LEN, 1_000_000)
+    data.check_range("--threads", cfg.threads, 0)
+    return hs
+
+
+# ----------------------------------------------------------------------------------------------
+# Measuring helpers
+
+def stats_ms(seconds) -> dict:
+    s = 1000 * np.asarray(seconds)
+    return {"median_ms": float(np.median(s)), "p95_ms": float(np.percentile(s, 95)), "n": int(len(s))}
+
+
+def timed(fn) -> float:
+    t0 = time.perf_counter()
+    fn()
+    return time.perf_counter() - t0
+
+
+def rotated(items, r):
+    """The round-r order of the compared variants: each one goes first in turn (drift hits all alike)."""
+    r %= len(items)
+    return list(items[r:]) + list(items[:r])
+
+
+def _proc_status_kb(key):
+    with open("/proc/self/status") as fh:
+        for line in fh:
+            if line.startswith(key + ":"):
+                return int(line.split()[1])
+    raise KeyError(key)
+
+
+def reset_peak_rss() -> float:
+    """Start measuring this process's peak RSS from now; returns the RSS now in MB.
+
+    PITFALL: getrusage's ru_maxrss survives exec on Linux (a child started by a big parent inherits the
+    parent's peak), so the per-process high-water mark VmHWM is read instead, reset via clear_refs."""
+    try:
+        with open("/proc/self/clear_refs", "w") as fh:
+            fh.write("5")  # resets VmHWM to the current RSS
+        return _proc_status_kb("VmRSS") / 1024
+    except OSError:  # not Linux: ru_maxrss (bytes on macOS), not resettable
+        import resource
+        return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / (1024 if sys.platform != "darwin" else 2 ** 20)
+
+
+def peak_rss() -> float:
+    try:
+        return _proc_status_kb("VmHWM") / 1024
+    except OSError:
+        import resource
+        return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / (1024 if sys.platform != "darwin" else 2 ** 20)
+
+
+# ----------------------------------------------------------------------------------------------
+# 1. caching: head.main on synthetic demos, one fresh process per variant
+
+def make_synthetic_runs(folder: str, frames: int, seed: int = 0) -> str:
+    """A runs folder head.py accepts: demos.npz (random 64-px frames), a random default-size encoder.pt
+    and the cache.npz that cache.py builds from them. Throughput does not depend on pixel values."""
+    rng = np.random.default_rng(seed)
+    n_ep = frames // EPISODE_LEN
+    N, S = n_ep * EPISODE_LEN, encoder.EncoderModelConfig().image_size
+    d = data.task_dir(folder, SYN_TASK)
+    data.atomic_savez(data.demos_path(folder, SYN_TASK),
+                      image=rng.integers(0, 256, (N, S, S, 3), dtype=np.uint8),    # (N, S, S, 3)
+                      proprio=rng.uniform(-0.3, 0.3, (N, P)).astype(np.float32),   # (N, P)
+                      action=rng.uniform(-0.3, 0.3, (N, A)).astype(np.float32),    # (N, A)
+                      episode_ends=np.arange(1, n_ep + 1) * EPISODE_LEN, seeds=np.arange(n_ep),
+                      task=np.array(SYN_TASK), settings=np.array("{}"))
+    torch.manual_seed(seed)
+    mcfg = encoder.EncoderModelConfig()  # the default encoder: 64 px, crop 60, channels 16/32/32, E = 64
+    enc = encoder.Encoder(mcfg)
+    data.atomic_save({"config": {"task": SYN_TASK}, "model_config": {**asdict(mcfg), "channels": list(mcfg.channels)},
+                      "encoder": enc.state_dict(), "demos_hash": data.file_hash(data.demos_path(folder, SYN_TASK))},
+                     os.path.join(d, "encoder.pt"))
+    cache.build_cache(folder, SYN_TASK)
+    return folder
+
+
+def warm_up_runtime():
+    """One tiny training (2 steps) and one encoder pass, thrown away. PITFALL: torch's one-time costs (the
+    optimiser's lazy imports, kernel caches, thread pools: ~100 MB here) would otherwise count as the variant's
+    memory, the same for every variant, hiding how the variant's own memory grows with To."""
+    tiny = head.Denoiser(head.HeadConfig(4, 2, 2, 4, 8, 1, 2, 1))
+    win = {k: torch.from_numpy(v) for k, v in data.window_indices([8], 2, 1, 2).items()}
+    feats, act = torch.zeros(8, 4), torch.zeros(8, 2)  # (N, E+P), (N, A)
+    with contextlib.redirect_stdout(io.StringIO()), contextlib.redirect_stderr(io.StringIO()):
+        head.train(head.Config(steps=2, batch_size=4, log_every=1), tiny, head.DiffusionSchedule(),
+                   lambda oi: feats[oi], act, win)
+    with torch.no_grad():
+        encoder.Encoder(encoder.EncoderModelConfig()).eval()(torch.zeros(2, 64, 64, 3, dtype=torch.uint8))
+
+
+def caching_child(runs: str, history: str, mode: str, steps: str, threads: str):
+    """Run in a fresh process by caching(): one head.main training, then one JSON line on stdout."""
+    if int(threads) > 0:
+        torch.set_num_threads(int(threads))
+    name = f"bench_{mode}"
+    cfg = head.Config(task=SYN_TASK, runs=runs, history=int(history), steps=int(steps), log_every=1,
+                      no_cache=mode == "uncached", name=name, save_every=0)
+    warm_up_runtime()
+    base = reset_peak_rss()  # after the imports and torch's one-time costs: what the run itself adds
+    head.main(cfg)
+    peak = peak_rss()
+    ckpt = torch.load(os.path.join(runs, SYN_TASK, f"head_{name}.pt"), weights_only=True)
+    step_s = np.diff([0.0] + [sec for _, _, sec in ckpt["curve"]])  # (steps,) one log line per step
+    warm = min(2, len(step_s) // 3)  # the first steps pay for allocation and lazy init
+    print("BENCH_CHILD " + json.dumps({"step_s": step_s[warm:].tolist(), "base_mb": base, "peak_mb": peak,
+                                       "batch": cfg.batch_size, "threads": torch.get_num_threads()}))
+
+
+def run_caching_child(runs, history, mode, steps, threads) -> dict:
+    r = subprocess.run([sys.executable, "-c", "import sys, bench; bench.caching_child(*sys.argv[1:])",
+                        runs, str(history), mode, str(steps), str(threads)],
+                       capture_output=True, text=True, cwd=HERE)
+    lines = [ln for ln in r.stdout.splitlines() if ln.startswith("BENCH_CHILD ")]
+    if r.returncode != 0 or not lines:
+        raise RuntimeError(f"caching child (To={history}, {mode}) failed:\n{r.stderr[-2000:]}")
+    return json.loads(lines[-1][len("BENCH_CHILD "):])
+
+
+def caching(cfg: Config, hs: tuple) -> dict:
+    out = {h: {"cached": [], "uncached": []} for h in hs}
+    with tempfile.TemporaryDirectory(prefix="bench_runs_") as tmp:
+        with contextlib.redirect_stdout(io.StringIO()):  # cache.py's one-line report
+            make_synthetic_runs(tmp, cfg.frames)
+        for r in range(cfg.rounds):
+            for i, h in enumerate(hs):  # A B, then B A at the next history / round
+                for mode in rotated(("cached", "uncached"), r + i):
+                    steps = cfg.cached_steps if mode == "cached" else cfg.uncached_steps
+                    out[h][mode].append(run_caching_child(tmp, h, mode, steps, cfg.threads))
+    res = {}
+    for h in hs:
+        row = {}
+        for mode, children in out[h].items():
+            sps = [c["batch"] / np.median(c["step_s"]) for c in children]  # one throughput per round
+            row[mode] = {"samples_per_s": float(np.median(sps)), "samples_per_s_rounds": sps,
+                         "step_ms": float(1000 * np.median([np.median(c["step_s"]) for c in children])),
+                         "peak_rss_delta_mb": float(np.median([c["peak_mb"] - c["base_mb"] for c in children])),
+                         "peak_rss_mb": float(np.median([c["peak_mb"] for c in children]))}
+        paired = [c / u for c, u in zip(row["cached"]["samples_per_s_rounds"], row["uncached"]["samples_per_s_rounds"])]
+        row["speedup"] = float(np.median(paired))  # median of the per-round ratios (same round, same load)
+        res[h] = row
+    first = out[hs[0]]["cached"][0]
+    return {"batch": first["batch"], "frames": (cfg.frames // EPISODE_LEN) * EPISODE_LEN, "rounds": cfg.rounds,
+            "threads": first["threads"], "by_history": {str(h): v for h, v in res.items()}}
+
+
+# ----------------------------------------------------------------------------------------------
+# 2. verification overhead: one policy query for one environment
+
+def default_head():
+    """A head of the default size, randomly initialised -> (model in eval mode, schedule, To, H)."""
+    hc, To = head.Config(), head.Config().history
+    H = To + data.FUTURE_TOKENS[To]
+    E = encoder.EncoderModelConfig().emb_dim
+    torch.manual_seed(0)
+    model = head.Denoiser(head.HeadConfig(E + P, A, To, H, hc.width, hc.layers, hc.heads, To - 1))
+    return model.eval(), head.DiffusionSchedule(), To, H
+
+
+@torch.no_grad()
+def verification(cfg: Config) -> dict:
+    model, sched, To, H = default_head()
+    g = torch.Generator().manual_seed(0)
+    tokens = torch.randn(1, To, model.cfg.obs_dim, generator=g)  # (1, To, E+P): one environment
+    valid = torch.ones(1, To - 1, dtype=torch.bool)  # (1, To-1): mid-episode, every past token exists
+    executed = torch.rand(1, To - 1, A, generator=g) * 2 - 1  # (1, To-1, A)
+
+    def query(method, steps, B):  # the block infer.py times as "policy query"
+        cand = head.sample_actions(model, sched, tokens, B, g, method, steps, past_valid=valid)  # (1, B, H, A)
+        head.verify_select(cand, executed, valid)  # (1,)
+
+    variants = [("ddim", 10, B) for B in CANDIDATES] + [("ddpm", sched.T, B) for B in CANDIDATES]
+    n_ddpm = max(2, cfg.queries // 6)
+    times = {v: [] for v in variants}
+    for v in variants:  # warm-up
+        query(*v)
+    for r in range(cfg.queries):
+        todo = [v for v in variants if v[0] == "ddim" or r % max(1, cfg.queries // n_ddpm) == 0]
+        for v in rotated(todo, r):
+            times[v].append(timed(lambda: query(*v)))
+    res = {}
+    for method, steps in (("ddim", 10), ("ddpm", sched.T)):
+        row = {f"B{B}": stats_ms(times[(method, steps, B)]) for B in CANDIDATES}
+        for B in CANDIDATES[1:]:
+            row[f"B{B}_over_B1"] = row[f"B{B}"]["median_ms"] / row["B1"]["median_ms"]
+        res[f"{method}{steps}"] = row
+    return {"head": {"width": model.cfg.width, "layers": model.cfg.layers, "To": To, "H": H,
+                     "params": sum(p.numel() for p in model.parameters())}, "envs": 1,
+            "threads": torch.get_num_threads(), **res}
+
+
+# ----------------------------------------------------------------------------------------------
+# 3. rolling encoder buffer
+
+@torch.no_grad()
+def rolling_buffer(cfg: Config) -> dict:
+    To = head.Config().history
+    torch.manual_seed(0)
+    enc = encoder.Encoder(encoder.EncoderModelConfig()).eval()  # the default size; cost does not depend on weights
+    S, E = enc.cfg.image_size, enc.cfg.emb_dim
+    rng = np.random.default_rng(0)
+    res = {}
+    for n, reps in ((1, cfg.encoder_reps), (50, max(2, cfg.encoder_reps // 5))):
+        frames = torch.from_numpy(rng.integers(0, 256, (n, To, S, S, 3), dtype=np.uint8))  # (n, To, S, S, 3)
+        variants = {"rolling": lambda: enc(frames[:, -1]),                             # (n, E): infer.py's buffer
+                    "reencode": lambda: enc(frames.flatten(0, 1)).view(n, To, E)}      # (n, To, E)
+        times = {k: [] for k in variants}
+        for k in variants:
+            variants[k]()  # warm-up
+        for r in range(reps):
+            for k in rotated(list(variants), r):
+                times[k].append(timed(variants[k]))
+        row = {k: stats_ms(v) for k, v in times.items()}
+        row["speedup"] = row["reencode"]["median_ms"] / row["rolling"]["median_ms"]
+        res[str(n)] = row
+    return {"To": To, "frames_per_step": {"rolling": 1, "reencode": To}, "by_envs": res,
+            "threads": torch.get_num_threads()}
+
+
+# ----------------------------------------------------------------------------------------------
+# 4. environment speed
+
+def environment(cfg: Config) -> dict:
+    pool = {t: envs.make(t, image_size=64) for t in envs.TASKS}  # 64 px: the policy's frames
+    state = {}
+
+    def fresh(task, seed):  # reset and plan (not timed)
+        env = pool[task]
+        env.reset(seed=seed)
+        state[task] = {"plan": env.expert(np.random.default_rng([seed, 1])), "i": 0, "seed": seed}
+
+    for t in pool:
+        fresh(t, 0)
+    times = {t: [] for t in pool}
+    for r in range(cfg.env_rounds):
+        for task in rotated(list(pool), r):
+            env, spent = pool[task], 0.0
+            for _ in range(cfg.env_steps):
+                s = state[task]
+                if s["i"] >= min(len(s["plan"]), env.max_steps):
+                    fresh(task, s["seed"] + 1)
+                    s = state[task]
+                t0 = time.perf_counter()
+                _, _, terminated, truncated, _ = env.step(s["plan"][s["i"]])  # physics + 64-px render
+                spent += time.perf_counter() - t0
+                s["i"] += 1
+                if terminated or truncated:
+                    s["i"] = len(s["plan"])
+            times[task].append(cfg.env_steps / spent)
+    for env in pool.values():
+        env.close()
+    return {task: {"steps_per_s": float(np.median(v)), "rounds": [float(x) for x in v], "image_size": 64}
+            for task, v in times.items()}
+
+
+# ----------------------------------------------------------------------------------------------
+# 5. stage times from the artefacts' own records
+
+IGNORED = {"runs", "device", "resume", "save_every", "task", "name", "log_every", "future", "past_tokens", "gifs",
+           "gif_size", "head", "history"}  # settings that do not change a stage's work (or are implied by the file's name)
+
+
+def non_default(saved: dict, default) -> list:
+    ref = asdict(default)
+    return [f"{k}={saved[k]}" for k in sorted(saved) if k in ref and k not in IGNORED and saved[k] != ref[k]]
+
+
+def stages(cfg: Config) -> dict:
+    d = data.task_dir(cfg.runs, cfg.task)
+    rows = {}
+
+    def from_ckpt(stage, fname, default, what):
+        path = os.path.join(d, fname)
+        if not os.path.exists(path):
+            rows[stage] = {"seconds": None, "note": f"not recorded ({path} absent)"}
+            return
+        try:
+            ckpt = torch.load(path, map_location="cpu", weights_only=True)
+            sec, conf = ckpt.get("train_seconds"), ckpt.get("config", {})
+        except Exception as e:
+            rows[stage] = {"seconds": None, "note": f"not recorded ({path} unreadable: {type(e).__name__})"}
+            return
+        odd = non_default(conf, default)
+        rows[stage] = {"seconds": None if sec is None else float(sec), "steps": conf.get("steps"), "file": path,
+                       "note": f"{conf.get('steps')} {what}; " + ("default settings" if not odd else
+                                                                   "NON-default: " + ", ".join(odd))}
+
+    rows["demos"] = {"seconds": None, "note": "not recorded (demos.npz stores no time; data.py prints it)"}
+    from_ckpt("encoder", "encoder.pt", encoder.Config(), "steps")
+    rows["cache"] = {"seconds": None, "note": "not recorded (cache.npz stores no time; cache.py prints it)"}
+    from_ckpt("head", "head_h16_ptp_s0.pt", head.Config(), "steps")
+    ev = os.path.join(d, "eval_h16_ptp_s0_5.json")
+    if os.path.exists(ev):
+        try:
+            with open(ev) as fh:
+                summary = json.load(fh)
+            odd = non_default(summary["config"], infer.Config())
+            rows["eval"] = {"seconds": None, "query_ms_batched": summary.get("query_ms_batched"),
+                            "note": f"not recorded (only the policy query: {summary.get('query_ms_batched', 0):.0f}"
+                                    f" ms per batched call of {summary['config']['episodes']} episodes); "
+                                    + ("default settings" if not odd else "NON-default: " + ", ".join(odd))}
+        except (ValueError, KeyError, OSError) as e:
+            rows["eval"] = {"seconds": None, "note": f"not recorded ({ev} unreadable: {type(e).__name__})"}
+    else:
+        rows["eval"] = {"seconds": None, "note": f"not recorded ({ev} absent)"}
+    return {"runs": d, **rows}
+
+
+# ----------------------------------------------------------------------------------------------
+# The table
+
+def verdict(ok: bool) -> str:
+    return "PASS" if ok else "MISS"
+
+
+def table_rows(rep: dict, hs: tuple) -> list:
+    """(section, measurement, value, comparison / target) rows of the one table."""
+    rows = []
+    c = rep["caching"]["by_history"]
+    for h in hs:
+        r = c[str(h)]
+        for mode in ("cached", "uncached"):
+            m = r[mode]
+            rows.append(("caching", f"To={h:<2} {mode} head training", f"{m['samples_per_s']:,.0f} samples/s",
+                         f"peak +{m['peak_rss_delta_mb']:.0f} MB (RSS {m['peak_rss_mb']:.0f} MB)"))
+        target = f"target >= 20x: {verdict(r['speedup'] >= 20)}" if h == 16 else ""
+        rows.append(("caching", f"To={h:<2} cached / uncached", f"{r['speedup']:.1f}x", target))
+    if "2" in c and "16" in c:
+        for mode in ("cached", "uncached"):
+            own = c["16"][mode]["peak_rss_delta_mb"] / max(c["2"][mode]["peak_rss_delta_mb"], 1e-9)
+            whole = c["16"][mode]["peak_rss_mb"] / c["2"][mode]["peak_rss_mb"]
+            note = f"whole process {whole:.2f}x" + (f"; target <= 1.5x: {verdict(own <= 1.5)}" if mode == "cached" else "")
+            rows.append(("caching", f"{mode} own peak memory To=16 / To=2", f"{own:.2f}x", note))
+    v = rep["verification"]
+    for key in ("ddim10", "ddpm100"):
+        for B in CANDIDATES:
+            s = v[key][f"B{B}"]
+            note = ""
+            if key == "ddim10" and B == 5:
+                note = f"target <= 25 ms: {verdict(s['median_ms'] <= 25)}"
+            rows.append(("verify", f"{key} B={B:<2} policy query", f"{s['median_ms']:.1f} ms",
+                         f"p95 {s['p95_ms']:.1f} ms" + (f"; {note}" if note else "")))
+        for B in CANDIDATES[1:]:
+            ratio = v[key][f"B{B}_over_B1"]
+            note = f"target <= 1.5x: {verdict(ratio <= 1.5)}" if (key, B) == ("ddim10", 5) else ""
+            rows.append(("verify", f"{key} B={B} / B=1", f"{ratio:.2f}x", note))
+    rb = rep["rolling_buffer"]
+    for n, r in rb["by_envs"].items():
+        rows.append(("rolling", f"{n} env(s): buffer, 1 new frame/step", f"{r['rolling']['median_ms']:.2f} ms/step",
+                     f"p95 {r['rolling']['p95_ms']:.2f} ms"))
+        rows.append(("rolling", f"{n} env(s): re-encode {rb['To']} frames/step", f"{r['reencode']['median_ms']:.2f} ms/step",
+                     f"{r['speedup']:.1f}x the buffer (at queries only, chunk 8: {r['reencode']['median_ms'] / 8:.2f} ms/step)"))
+    for task, r in rep["environment"].items():
+        rows.append(("env", f"{task} step + 64-px render", f"{r['steps_per_s']:,.0f} steps/s",
+                     f"target >= 500: {verdict(r['steps_per_s'] >= 500)}"))
+    for stage in ("demos", "encoder", "cache", "head", "eval"):
+        s = rep["stages"][stage]
+        val = "-" if s["seconds"] is None else f"{s['seconds']:.0f} s ({s['seconds'] / 60:.1f} min)"
+        rows.append(("stages", stage, val, s["note"]))
+    return rows
+
+
+def format_table(rows) -> str:
+    head_row = ("section", "measurement", "median", "comparison / target")
+    w = [max(len(str(r[i])) for r in [head_row, *rows]) for i in range(3)]
+    line = lambda r: f"{r[0]:<{w[0]}}  {r[1]:<{w[1]}}  {r[2]:>{w[2]}}  {r[3]}".rstrip()
+    return "\n".join([line(head_row), "-" * (sum(w) + 6 + 20)] + [line(r) for r in rows])
+
+
+def main(cfg: Config) -> dict:
+    cfg = resolve(cfg)
+    hs = check_config(cfg)
+    data.check_task(cfg.task)
+    out_dir = os.path.dirname(os.path.abspath(cfg.out))
+    try:
+        data.check_writable(out_dir)  # now, not after minutes of measuring
+    except data.UserError:
+        raise data.UserError(f"cannot write to {out_dir}; pass a writable --out")
+    if cfg.threads > 0:
+        torch.set_num_threads(cfg.threads)
+    load = os.getloadavg()[0] if hasattr(os, "getloadavg") else float("nan")
+    cores = os.cpu_count() or 1
+    print(f"bench: torch {torch.__version__}, {torch.get_num_threads()} thread(s), {cores} core(s), load {load:.2f}"
+          f"{'  (machine busy: timings are inflated and noisy)' if load > 0.5 * cores else ''}"
+          f"{' | --quick: rough numbers' if cfg.quick else ''}")
+    t0, rep = time.time(), {}
+    for name, fn in (("caching", lambda: caching(cfg, hs)), ("verification", lambda: verification(cfg)),
+                     ("rolling_buffer", lambda: rolling_buffer(cfg)), ("environment", lambda: environment(cfg)),
+                     ("stages", lambda: stages(cfg))):
+        t1 = time.time()
+        rep[name] = fn()
+        print(f"  {name}: {time.time() - t1:.1f} s", flush=True)
+    rows = table_rows(rep, hs)
+    print(format_table(rows))
+    rep = {"config": asdict(cfg), "machine": {"torch": torch.__version__, "threads": torch.get_num_threads(),
+                                              "cores": cores, "load_at_start": load},
+           "seconds": time.time() - t0, **rep, "table": [list(r) for r in rows]}
+    data.atomic_write_bytes(cfg.out, (json.dumps(rep, indent=1) + "\n").encode())
+    print(f"bench done in {rep['seconds']:.0f} s -> {cfg.out}")
+    return rep
+
+
+if __name__ == "__main__":
+    data.run_main(main, data.parse_config(Config, description=__doc__.split("\n")[0]))
