@@ -291,6 +291,20 @@ def window_indices(episode_ends, To: int, s: int, F: int) -> dict:
     }
 
 
+def training_tensors(demos: dict, To: int, s: int, F: int, device="cpu"):
+    """What both training stages (encoder.py, head.py) draw their batches from.
+
+    Returns actions (N, A) and proprio (N, P) scaled to [-1, 1], the window index and mask tensors of
+    window_indices, and the scaling statistics as lists, ready to travel inside a checkpoint.
+    """
+    import torch
+    stats = {k: minmax_stats(demos[k]) for k in ("action", "proprio")}
+    unit = {k: torch.as_tensor(normalize(demos[k], st), dtype=torch.float32).to(device) for k, st in stats.items()}
+    win = {k: torch.from_numpy(v).to(device) for k, v in window_indices(demos["episode_ends"], To, s, F).items()}
+    saved = {k: {m: v.tolist() for m, v in st.items()} for k, st in stats.items()}
+    return unit["action"], unit["proprio"], win, saved
+
+
 # ----------------------------------------------------------------------------------------------
 # Demonstrations on disk
 

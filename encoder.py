@@ -28,7 +28,6 @@ from __future__ import annotations
 import os
 from dataclasses import asdict, dataclass, field
 
-import numpy as np
 import torch
 import torch.nn as nn
 import torch.nn.functional as Fn
@@ -179,12 +178,8 @@ def main(cfg: Config):
     demos = data.load_demos(path_demos, images=True, task=cfg.task)
     data.check_window(To, cfg.subsample, demos["episode_ends"])
     data.check_writable(data.task_dir(cfg.runs, cfg.task))
-    stats = {"action": data.minmax_stats(demos["action"]), "proprio": data.minmax_stats(demos["proprio"])}
-    actions = torch.as_tensor(data.normalize(demos["action"], stats["action"])).to(device)     # (N, A)
-    proprio = torch.as_tensor(data.normalize(demos["proprio"], stats["proprio"])).to(device)   # (N, P)
+    actions, proprio, win, stats = data.training_tensors(demos, To, cfg.subsample, F, device)  # (N, A), (N, P)
     images = torch.from_numpy(demos["image"])                                                 # (N, S, S, 3)
-    win = {k: torch.from_numpy(v).to(device)
-           for k, v in data.window_indices(demos["episode_ends"], To, cfg.subsample, F).items()}
 
     torch.manual_seed(cfg.seed)
     S = images.shape[1]                            # crop S - S/16 pixels: 60 of 64, and any --image-size works
@@ -214,7 +209,7 @@ def main(cfg: Config):
                                      generators={"crop": crop_gen})
     head.save_final({"config": asdict(cfg), "model_config": asdict(mcfg),
                      "encoder": ema.encoder.state_dict(), "demos_hash": demos["hash"],
-                     "stats": {k: {m: np.asarray(v).tolist() for m, v in s.items()} for k, s in stats.items()},
+                     "stats": stats,
                      "curve": curve, "train_seconds": seconds, "step": cfg.steps}, path, resume_path)
     print(f"done encoder {cfg.task}: {cfg.steps} steps in {seconds / 60:.1f} min, "
           f"final loss {curve[-1][1]:.4f} -> {path}")

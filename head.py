@@ -482,9 +482,8 @@ def main(cfg):
     demos = data.load_demos(data.demos_path(cfg.runs, cfg.task), images=cfg.no_cache, task=cfg.task)
     data.check_window(To, cfg.subsample, demos["episode_ends"], "lower --subsample or --history")
     data.check_writable(task_dir)  # now, not after the training
-    stats = {"action": data.minmax_stats(demos["action"]), "proprio": data.minmax_stats(demos["proprio"])}
-    to_unit = lambda k: torch.as_tensor(data.normalize(demos[k], stats[k]), dtype=torch.float32).to(device)
-    actions, proprio = to_unit("action"), to_unit("proprio")  # (N, A), (N, P) in [-1, 1]
+    # (N, A), (N, P) in [-1, 1]; window indices and masks (N, To) / (N, H), one sample per frame
+    actions, proprio, win, stats = data.training_tensors(demos, To, cfg.subsample, F, device)
     if cfg.no_cache:  # the frozen encoder in the loop: the cache's inputs, recomputed for every batch
         enc_path = os.path.join(task_dir, "encoder.pt")
         enc, _ = encoder.load_encoder(enc_path, device, cfg.task, demos_hash=demos["hash"])
@@ -502,8 +501,6 @@ def main(cfg):
         feats = torch.cat([emb.float().to(device), proprio], dim=-1)  # (N, E+P): one row per demo frame
         obs_fn, obs_dim = (lambda oi: feats[oi]), feats.shape[1]  # (B, To) -> (B, To, E+P)
 
-    win = data.window_indices(demos["episode_ends"], To, cfg.subsample, F)  # one sample per frame
-    win = {k: torch.from_numpy(v).to(device) for k, v in win.items()}  # (N, To) / (N, H) indices and masks
     mcfg = HeadConfig(obs_dim, actions.shape[1], To, To + F, cfg.width, cfg.layers, cfg.heads, c, cfg.regression)
     torch.manual_seed(cfg.seed)
     model, sched = Denoiser(mcfg).to(device), DiffusionSchedule()
@@ -516,7 +513,6 @@ def main(cfg):
     resume_path = path[:-len(".pt")] + ".resume.pt"
     hashes = {"cache_hash": cache_hash, "encoder_hash": src_hash, "demos_hash": demos["hash"]}
     ema, curve, seconds = train(cfg, model, sched, obs_fn, actions, win, resume_path, {**asdict(cfg), **hashes})
-    stats = {k: {m: np.asarray(v, dtype=np.float32).tolist() for m, v in s.items()} for k, s in stats.items()}
     save_final({"config": asdict(cfg), "model_config": asdict(mcfg), "model": ema.state_dict(), "stats": stats,
                 **hashes, "step": cfg.steps, "curve": curve, "train_seconds": seconds}, path, resume_path)
     print(f"done {name}: {cfg.steps} steps in {seconds:.0f} s ({seconds / 60:.1f} min), "
