@@ -139,6 +139,7 @@ class Config:
     batch_size: int = field(default=32, metadata={"help": "samples (of 2 frames each) per step"})
     lr: float = field(default=1e-3, metadata={"help": "peak AdamW learning rate"})
     emb_dim: int = field(default=64, metadata={"help": "E: embedding size"})
+    no_ptp: bool = field(default=False, metadata={"help": "ablation (paper A.1): train without the past token"})
     seed: int = field(default=0, metadata={"help": "seed for init, batches, crops and noise"})
     device: str = field(default="cpu", metadata={"help": "cpu or cuda"})
     save_every: int = field(default=1000, metadata={"help": "save a resumable state every N steps (0: only on Ctrl-C)"})
@@ -190,7 +191,7 @@ def main(cfg: Config):
                        save_every=cfg.save_every, resume=cfg.resume)
     den = head.Denoiser(head.HeadConfig(obs_dim=cfg.emb_dim + proprio.shape[1], action_dim=actions.shape[1],
                                         n_obs=To, horizon=To + F, width=hcfg.width, layers=hcfg.layers,
-                                        heads=hcfg.heads, past_tokens=To - 1))
+                                        heads=hcfg.heads, past_tokens=0 if cfg.no_ptp else To - 1))
     policy = ShortContextPolicy(enc, den).to(device)
     crop_gen = torch.Generator(device).manual_seed(cfg.seed + 1)
 
@@ -200,7 +201,7 @@ def main(cfg: Config):
 
     n_params = sum(p.numel() for p in enc.parameters())
     print(f"encoder {cfg.task}: {len(images)} frames, {len(demos['episode_ends'])} episodes | "
-          f"{n_params / 1e3:.0f}k encoder params | short-context policy To={To} s={cfg.subsample} H={To + F} PTP")
+          f"{n_params / 1e3:.0f}k encoder params | short-context policy To={To} s={cfg.subsample} H={To + F} {'no-PTP' if cfg.no_ptp else 'PTP'}")
     path = os.path.join(data.task_dir(cfg.runs, cfg.task), "encoder.pt")
     resume_path = path[:-len(".pt")] + ".resume.pt"
     # the crop generator is part of the training state: a resumed run must draw the same crops

@@ -57,6 +57,9 @@ class Config:
     episodes: int = field(default=50, metadata={"help": "held-out episodes (seeds EVAL_SEED_BASE + i)"})
     method: str = field(default="ddim", metadata={"help": "sampler", "choices": ["ddim", "ddpm"]})
     denoise_steps: int = field(default=10, metadata={"help": "DDIM steps (DDPM always uses 100)"})
+    corrupt_history: str = field(default="none", metadata={
+        "help": "diagnostic: shuffle the past frames, or truncate them to the last one (as at an episode start)",
+        "choices": ["none", "shuffle", "truncate"]})
     seed: int = field(default=0, metadata={"help": "seed of the diffusion noise and random picks"})
     gifs: int = field(default=4, metadata={"help": "write GIFs of the first N episodes"})
     gif_size: int = field(default=160, metadata={"help": "GIF frame size"})
@@ -77,6 +80,7 @@ def output_stem(cfg: Config, head_name: str) -> str:
     extra = "" if cfg.select == "ptp" else f"_{cfg.select}"
     extra += "" if cfg.chunk == 8 else f"_chunk{cfg.chunk}"
     extra += "" if (cfg.method, cfg.denoise_steps) == ("ddim", 10) else f"_{cfg.method}{cfg.denoise_steps}"
+    extra += "" if cfg.corrupt_history == "none" else f"_{cfg.corrupt_history}"
     extra += "" if cfg.seed == 0 else f"_seed{cfg.seed}"
     return os.path.join(cfg.runs, cfg.task, f"eval_{head_name}_{cfg.samples}{extra}")
 
@@ -119,6 +123,27 @@ def load_policy(cfg: Config, device):
         raise data.UserError(f"{path} was trained on features of another encoder than {enc_path}; retrain it "
                              f"with: python head.py --task {cfg.task} --history {hc['history']}")
     return path, model, sched, ckpt, enc
+
+
+def corrupt(ct, valid, mode, s, gen):
+    """The history diagnostic: which frame the head is shown in each of its To slots.
+    ct (To,) true frame times, valid (n, To-1) -> seen (n, To) frame times, valid (n, To-1).
+    "shuffle": the existing past frames in a random order (per episode; the current frame stays last).
+    "truncate": only the current frame and the one s steps back; the older slots look as they do at an
+    episode start (the oldest kept frame, marked invalid), i.e. what a no-history policy sees.
+    The verifier still compares with the actions executed at the TRUE times: only the inputs change."""
+    n, To = valid.shape[0], ct.shape[0]
+    seen = ct.expand(n, To).clone()
+    if mode == "shuffle":
+        for j in range(n):
+            past = valid[j].nonzero()[:, 0]                       # slots holding a real past frame
+            perm = past[torch.randperm(len(past), generator=gen, device=gen.device)]
+            seen[j, past] = ct[perm]
+    elif mode == "truncate":  # slots older than t-s: the oldest kept frame, and marked as before the start
+        old = ct[:-1] < ct[-1] - s                                      # (To-1,)
+        seen[:, :-1] = torch.where(old, (ct[-1] - s).clamp(min=0), seen[:, :-1])
+        valid = valid & ~old
+    return seen, valid
 
 
 def head_name_of(path: str) -> str:  # runs/x/head_h16_ptp_s0.pt -> h16_ptp_s0; other names: the file stem
@@ -165,8 +190,9 @@ def evaluate(cfg: Config, quiet: bool = False) -> dict:
         if t % cfg.chunk == 0:
             times = t + offsets                                                              # (To,)
             ct = times.clamp(min=0)                                     # before the start: the first frame
-            tokens = torch.cat([emb[ti][:, ct], prop[ti][:, ct]], dim=-1)                   # (n, To, E+P)
             valid = (times[:-1] >= 0).expand(len(idx), -1)             # (n, To-1) past tokens that exist
+            seen, valid = corrupt(ct, valid, cfg.corrupt_history, s, gen)  # (n, To) the frames the head is shown
+            tokens = torch.cat([emb[ti[:, None], seen], prop[ti[:, None], seen]], dim=-1)   # (n, To, E+P)
             q0 = time.perf_counter()
             cand = head.sample_actions(model, sched, tokens, cfg.samples, gen, cfg.method,
                                        cfg.denoise_steps, past_valid=valid)                 # (n, B, H, A)

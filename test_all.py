@@ -1242,3 +1242,92 @@ def test_bench_quick_writes_every_section(tmp_path):
     assert set(saved["environment"]) == set(envs.TASKS)
     assert all(saved["stages"][s]["seconds"] is None and "not recorded" in saved["stages"][s]["note"]
                for s in ("demos", "encoder", "cache", "head", "eval"))  # no runs folder: nothing to read
+
+
+# ------------------------------------------------------------------------------ EXPERIMENTS AND REPORT
+import experiments  # noqa: E402
+import predictability  # noqa: E402
+
+
+def ar1(phi, sigma, episodes=30, T=100, A=2, seed=0):
+    rng, x = np.random.default_rng(seed), np.zeros((episodes * T, A))
+    for e in range(episodes):
+        v = rng.normal(0, sigma / np.sqrt(1 - phi ** 2), A)            # start in the stationary law
+        for t in range(T):
+            v = phi * v + rng.normal(0, sigma, A)
+            x[e * T + t] = v
+    return x, np.arange(1, episodes + 1) * T
+
+
+def test_predictability_pairs_stay_inside_episodes():
+    a = np.arange(10, dtype=np.float32)[:, None]                        # two episodes: 0..3 and 4..9
+    X, Y, ep = predictability.pairs(a, np.array([4, 10]), K=2)
+    assert len(Y) == (4 - 2) + (10 - 4 - 2)
+    assert np.all(X[:, 1] == Y[:, 0] - 1) and np.all(X[:, 0] == Y[:, 0] - 2)
+    assert not np.any((X[:, 0] < 4) & (Y[:, 0] >= 4))                  # no pair crosses an episode end
+
+
+def test_predictability_of_ar1_is_its_noise_variance():
+    """a_t = 0.9 a_{t-1} + N(0, 0.1^2): the best predictor's error is 0.01 from 1 or 15 previous actions;
+    white noise of variance 0.25 stays unpredictable (error = its variance)."""
+    x, ends = ar1(0.9, 0.1)
+    for K in (1, 15):
+        eps = predictability.holdout_error(x, ends, K, steps=600)
+        assert 0.0085 < eps < 0.0125, (K, eps)
+    w = np.random.default_rng(1).normal(0, 0.5, x.shape)
+    assert 0.22 < predictability.holdout_error(w, ends, 1, steps=600) < 0.29
+    # the ratio the paper plots: the AR(1) "expert" is far more predictable than white noise
+    assert predictability.holdout_error(x, ends, 1, steps=600) / 0.25 < 0.1
+
+
+def test_corrupt_history_shuffle_and_truncate():
+    ct = torch.tensor([0, 0, 3, 6, 9])                                   # To=5, s=3, t=9: one slot before the start
+    valid = torch.tensor([[False, True, True, True]])
+    seen, v = infer.corrupt(ct, valid, "none", 3, torch.Generator().manual_seed(0))
+    assert torch.equal(seen[0], ct) and torch.equal(v, valid)
+    seen, v = infer.corrupt(ct, valid, "shuffle", 3, torch.Generator().manual_seed(0))
+    assert seen[0, -1] == 9 and seen[0, 0] == 0 and sorted(seen[0, 1:4].tolist()) == [0, 3, 6]
+    assert torch.equal(v, valid)
+    seen, v = infer.corrupt(ct, valid, "truncate", 3, torch.Generator().manual_seed(0))
+    assert seen[0].tolist() == [6, 6, 6, 6, 9] and v[0].tolist() == [False, False, False, True]
+
+
+def test_experiments_plan_pairs_every_policy_and_shares_jobs():
+    cfg = experiments.Config()
+    plan = experiments.build_plan(cfg, experiments.EXPERIMENTS, experiments.TASKS)
+    assert len({e["key"] for e in plan.evals}) == sum(1 for j in plan.jobs.values() if j.argv[0] == "infer.py")
+    users = {e["exp"] for e in plan.evals if e["head_key"] == "runs/lh_aloha head h16_ptp_s0"}
+    assert users == set(experiments.EXPERIMENTS)                          # all 7 use it; it is trained once
+    for e in plan.evals:                                                 # every eval: the same held-out seeds
+        argv = plan.jobs[e["key"]].argv
+        assert argv[argv.index("--episodes") + 1] == "50" and "--seed" not in argv
+        assert e["head_key"] in plan.jobs[e["key"]].deps
+    with pytest.raises(data.UserError, match="--only"):
+        experiments.parse_list("main,nope", experiments.EXPERIMENTS, "--only")
+
+
+def test_experiments_tiny_main_table_and_report(tmp_path):
+    """The main table at a tiny budget through experiments.py: trains, evaluates, skips what is done, and
+    writes the report's table with our numbers beside the paper's."""
+    runs = str(tmp_path)
+    assert cli(os.path.join(HERE, "data.py"), "--task", "lh_aloha", "--episodes", "3", "--runs", runs,
+               "--gif-size", "32").returncode == 0
+    args = [os.path.join(HERE, "experiments.py"), "--only", "main", "--task", "lh_aloha", "--episodes", "2",
+            "--head-steps", "3", "--encoder-steps", "3", "--runs", runs, "--jobs", "2"]
+    r = cli(*args)
+    assert r.returncode == 0, r.stdout[-3000:] + r.stderr[-3000:]
+    assert "14 jobs planned, 0 already done, 14 to run" in r.stdout      # encoder, cache, 6 heads, 6 evals
+    d = os.path.join(runs, "lh_aloha")
+    evals = [json.load(open(os.path.join(d, f))) for f in os.listdir(d) if f.startswith("eval_") and f.endswith(".json")]
+    assert len(evals) == 6
+    assert len({tuple(e["seed"] for e in ev["episodes"]) for ev in evals}) == 1   # paired: the same seeds
+    md = open(os.path.join(runs, "results.md")).read()
+    rows = [l for l in md.splitlines() if l.startswith("| Diffusion ") or l.startswith("| Regression ")]
+    assert [l.split(" | ")[0] for l in rows[:6]] == ["| " + m for m, _ in experiments.MAIN]
+    assert "| 0.98 ± 0.01 |" in rows[0] and rows[0].count("/2, CI") == 1      # ours (lh_aloha) beside the paper
+    assert rows[0].count("—") == 2                                            # lh_square, square: not run
+    assert os.path.exists(os.path.join(runs, "fig_main.png"))
+    ledger = json.load(open(os.path.join(runs, "experiments.json")))
+    assert len(ledger["jobs"]) == 14 and all(j["returncode"] == 0 for j in ledger["jobs"].values())
+    r = cli(*args)                                                       # everything current: nothing reruns
+    assert r.returncode == 0 and "14 already done, 0 to run" in r.stdout

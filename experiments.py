@@ -1,0 +1,343 @@
+"""Reproduce the paper's experiments at CPU scale: one command trains what is missing, evaluates, and reports.
+
+Every experiment is a list of jobs, and every job is one command of a stage (encoder.py, cache.py,
+head.py, infer.py, predictability.py): the report can show the exact command behind each number, and
+you can rerun any of them by hand. A job is skipped when its artefact already exists and is linked to
+its inputs by hash (a head trained on the current encoder with the same flags; an evaluation of the
+current head file with the same flags), so a killed run resumes where it stopped and a rerun only
+rewrites the report.
+
+    experiment      what it trains / evaluates (per task)                           paper
+    main            diffusion & regression x {PTP, no-PTP, no-history}, B=1, chunk 8  Table 1
+    history         PTP heads at history 2, 4, 8, 16                                  Fig. 6
+    diagnostic      the PTP h16 head with its history shuffled / truncated at test    (ours)
+    verify          B = 1, 3, 5, 10, PTP pick vs random pick: closed loop (chunk 1)   Fig. 7
+                    and an under-trained (1,000-step) head
+    predictability  eps_expert / eps_policy, K = 1 and 15, for c = none/half/full     Fig. 2, 5
+    caching         success vs training minutes, cached vs uncached (--no-cache)      Fig. 8
+    ablations       encoder- vs decoder-PTP (A.1), chunk 1 vs 8 (A.2)                 App. A
+
+    python experiments.py --only main                   # the main table, one training seed, 3 tasks
+    python experiments.py --only main --task lh_square  # one task
+    python experiments.py                               # everything (see README for the times)
+    python experiments.py --report                      # only rewrite runs/results.md and the figures
+    python experiments.py --dry-run                     # list the jobs still to run, run nothing
+
+Writes  runs/results.md, runs/fig_*.png, runs/experiments.json (every job: command, seconds, exit code),
+        runs/logs/<job>.log (each job's own output)
+Jobs run --jobs at a time, each with cores/jobs threads: two 1-thread jobs side by side were measured at
+1.23x the throughput of one 2-thread job on this 2-core machine (8.8 vs 14.3 head steps/s each).
+"""
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+import time
+from dataclasses import asdict, dataclass, field, replace
+
+import numpy as np
+import torch
+
+import data
+import encoder
+import head
+import infer
+import report
+
+EXPERIMENTS = ("main", "history", "diagnostic", "verify", "predictability", "caching", "ablations")
+TASKS = ("lh_aloha", "lh_square", "square")
+SAMPLES = (1, 3, 5, 10)              # verification budgets
+UNDER_TRAINED_STEPS = 1000           # the "under-trained checkpoint" of the verification experiment
+CACHED_STEPS = (1000, 2000, 4000)    # caching curve: shorter cached runs (+ the main 6000-step head) ...
+UNCACHED_STEPS = (150, 300)          # ... against uncached runs of comparable wall-clock time
+ABLATION_RUNS = "ablation_encoder_noptp"  # runs/<this>/<task>/: an encoder trained WITHOUT PTP, and its heads
+
+
+@dataclass
+class Config:
+    """Train what is missing, evaluate, and write runs/results.md with figures."""
+    only: str = field(default="", metadata={"help": f"comma-separated experiments (default all): {', '.join(EXPERIMENTS)}"})
+    task: str = field(default="", metadata={"help": f"comma-separated tasks (default all): {', '.join(TASKS)}"})
+    seeds: int = field(default=1, metadata={"help": "training seeds of the main table's heads (paper: 3)"})
+    episodes: int = field(default=50, metadata={"help": "held-out episodes per evaluation (the same seeds for all)"})
+    jobs: int = field(default=2, metadata={"help": "jobs run side by side (each gets cores/jobs threads)"})
+    runs: str = field(default="runs", metadata={"help": "root folder of all artefacts"})
+    head_steps: int = field(default=head.Config.steps, metadata={"help": "optimiser steps of every full-length head (head.py's default)"})
+    encoder_steps: int = field(default=encoder.Config.steps, metadata={"help": "optimiser steps of every encoder (encoder.py's default)"})
+    report: bool = field(default=False, metadata={"help": "only write the report from what exists"})
+    dry_run: bool = field(default=False, metadata={"help": "print the jobs still to run, run nothing"})
+
+
+# ------------------------------------------------------------------------------------------------ JOBS
+@dataclass
+class Job:
+    key: str                 # unique: "lh_aloha head h16_ptp_s0"
+    argv: list               # the stage command, e.g. ["head.py", "--task", "lh_aloha", "--history", "16"]
+    experiment: str          # the first experiment that asked for it (its time is counted there)
+    deps: list = field(default_factory=list)
+    check: object = None     # () -> True when the job's artefact exists and matches its inputs
+
+    @property
+    def command(self):
+        return "python " + " ".join(self.argv)
+
+
+def _load(path):
+    try:
+        return torch.load(path, map_location="cpu", weights_only=False)
+    except Exception:
+        return None
+
+
+def head_file(runs, task, name):
+    return os.path.join(runs, task, f"head_{name}.pt")
+
+
+def head_args(task, history, steps, seed=0, past_tokens=-1, regression=False, no_cache=False, name=""):
+    argv = ["head.py", "--task", task, "--history", str(history)]
+    argv += ["--past-tokens", str(past_tokens)] if past_tokens >= 0 else []
+    argv += ["--regression"] if regression else []
+    argv += ["--seed", str(seed)] if seed else []
+    argv += ["--steps", str(steps)] if steps != head.Config.steps else []
+    argv += ["--no-cache"] if no_cache else []
+    argv += ["--name", name] if name else []
+    cfg = head.Config(task=task, history=history, seed=seed, past_tokens=past_tokens, regression=regression,
+                      steps=steps, no_cache=no_cache)
+    c = history - 1 if past_tokens < 0 else past_tokens
+    resolved = replace(cfg, past_tokens=c, future=data.FUTURE_TOKENS[history])
+    return argv, name or head.variant_name(resolved), resolved
+
+
+class Plan:
+    """The ordered jobs of the chosen experiments; shared jobs (the PTP h16 head) appear once."""
+
+    def __init__(self, cfg: Config):
+        self.cfg, self.jobs, self.evals, self.heads = cfg, {}, [], {}
+
+    def add(self, job: Job):
+        self.jobs.setdefault(job.key, job)
+        return job.key
+
+    def encoder(self, task, exp, runs=None, no_ptp=False):
+        runs = runs or self.cfg.runs
+        path = os.path.join(runs, task, "encoder.pt")
+
+        def check():
+            ck, demos = _load(path), data.demos_path(runs, task)
+            return bool(ck) and os.path.exists(demos) and ck.get("demos_hash") == data.file_hash(demos) \
+                and ck["config"].get("no_ptp", False) == no_ptp and ck["config"]["steps"] == self.cfg.encoder_steps
+        argv = ["encoder.py", "--task", task] + (["--no-ptp"] if no_ptp else [])
+        argv += ["--steps", str(self.cfg.encoder_steps)] if self.cfg.encoder_steps != encoder.Config.steps else []
+        argv += ["--runs", runs]
+        return self.add(Job(f"{runs}/{task} encoder", argv, exp, [], check))
+
+    def cache(self, task, exp, runs=None):
+        import cache
+        runs = runs or self.cfg.runs
+        enc = self.encoder(task, exp, runs, no_ptp=runs.endswith(ABLATION_RUNS))
+        return self.add(Job(f"{runs}/{task} cache", ["cache.py", "--task", task, "--runs", runs], exp, [enc],
+                            lambda: os.path.exists(os.path.join(runs, task, "encoder.pt"))
+                            and cache.check_cache(runs, task) is None))
+
+    def head(self, task, exp, history, runs=None, **kw):
+        runs = runs or self.cfg.runs
+        argv, name, want = head_args(task, history, kw.pop("steps", self.cfg.head_steps), **kw)
+        path = head_file(runs, task, name)
+        deps = [self.encoder(task, exp, runs, runs.endswith(ABLATION_RUNS)) if want.no_cache else self.cache(task, exp, runs)]
+
+        def check():
+            ck, enc = _load(path), os.path.join(runs, task, "encoder.pt")
+            if not ck or not os.path.exists(enc) or ck.get("encoder_hash") != data.file_hash(enc):
+                return False
+            got = ck["config"]
+            return all(got.get(k) == getattr(want, k) for k in
+                       ("history", "seed", "past_tokens", "regression", "steps", "no_cache", "subsample", "future"))
+        key = self.add(Job(f"{runs}/{task} head {name}", argv + ["--runs", runs], exp, deps, check))
+        self.heads[key] = path
+        return key, name
+
+    def eval(self, task, exp, head_key_name, samples=1, select="ptp", chunk=8, corrupt="none", runs=None):
+        runs = runs or self.cfg.runs
+        head_key, name = head_key_name
+        icfg = infer.Config(task=task, runs=runs, head=head_file(runs, task, name), samples=samples, select=select,
+                            chunk=chunk, episodes=self.cfg.episodes, corrupt_history=corrupt, gifs=8)
+        stem = infer.output_stem(icfg, name)
+        argv = ["infer.py", "--task", task, "--head", icfg.head, "--samples", str(samples)]
+        argv += (["--select", select] if select != "ptp" else []) + (["--chunk", str(chunk)] if chunk != 8 else [])
+        argv += ["--corrupt-history", corrupt] if corrupt != "none" else []
+        argv += ["--episodes", str(self.cfg.episodes), "--gifs", "8", "--runs", runs]
+
+        def check():
+            res = report.read_json(stem + ".json")
+            if not res or not os.path.exists(icfg.head) or res.get("head_hash") != data.file_hash(icfg.head):
+                return False
+            return all(res["config"].get(k, "none") == v for k, v in asdict(icfg).items()
+                       if k in ("samples", "select", "chunk", "episodes", "corrupt_history", "method", "denoise_steps"))
+        key = self.add(Job(f"{runs}/{task} eval {os.path.basename(stem)}", argv, exp, [head_key], check))
+        self.evals.append(dict(task=task, exp=exp, name=name, samples=samples, select=select, chunk=chunk,
+                               corrupt=corrupt, runs=runs, stem=stem, key=key, head_key=head_key))
+        return stem
+
+    def predictability(self, task, exp, stems):
+        files = [s + ".npz" for s in stems]
+        out = os.path.join(self.cfg.runs, task, "predictability.json")
+
+        def check():
+            res = report.read_json(out)
+            return bool(res) and set(res["rollouts"]) == set(files) and all(
+                os.path.exists(f) and res["rollouts"][f]["hash"] == data.file_hash(f) for f in files) \
+                and res["expert"]["hash"] == data.file_hash(data.demos_path(self.cfg.runs, task))
+        deps = [k for k, j in self.jobs.items() if j.argv[0] == "infer.py" and
+                any(k.endswith(os.path.basename(s)) and k.startswith(f"{self.cfg.runs}/{task} ") for s in stems)]
+        argv = ["predictability.py", "--task", task, "--rollouts", ",".join(files), "--out", out,
+                "--runs", self.cfg.runs]
+        self.add(Job(f"{self.cfg.runs}/{task} predictability", argv, exp, deps, check))
+
+
+MAIN = [  # (label, head kwargs): the paper's Table 1 rows
+    ("Diffusion PTP", dict(history=16)),
+    ("Diffusion no-PTP", dict(history=16, past_tokens=0)),
+    ("Diffusion no-history", dict(history=2)),
+    ("Regression PTP", dict(history=16, regression=True)),
+    ("Regression no-PTP", dict(history=16, past_tokens=0, regression=True)),
+    ("Regression no-history", dict(history=2, regression=True)),
+]
+
+
+def build_plan(cfg: Config, experiments, tasks) -> Plan:
+    """Every job of the chosen experiments, in the order they should run (main first: it feeds the rest)."""
+    p = Plan(cfg)
+    for exp in EXPERIMENTS:
+        if exp not in experiments:
+            continue
+        for task in tasks:
+            ptp16 = p.head(task, exp, 16)
+            if exp == "main":
+                for seed in range(cfg.seeds):
+                    for _, kw in MAIN:
+                        p.eval(task, exp, p.head(task, exp, seed=seed, **kw))
+            elif exp == "history":
+                for h in (2, 4, 8, 16):
+                    p.eval(task, exp, p.head(task, exp, h))
+            elif exp == "diagnostic":
+                for mode in ("none", "shuffle", "truncate"):
+                    p.eval(task, exp, ptp16, corrupt=mode)
+                p.eval(task, exp, p.head(task, exp, 2))
+            elif exp == "verify":
+                under = p.head(task, exp, 16, steps=UNDER_TRAINED_STEPS, name=f"h16_ptp_s0_{UNDER_TRAINED_STEPS}steps")
+                for h, chunk in ((ptp16, 1), (under, 8)):
+                    for b in SAMPLES:
+                        for sel in ("ptp", "random") if b > 1 else ("ptp",):
+                            p.eval(task, exp, h, samples=b, select=sel, chunk=chunk)
+            elif exp == "predictability":
+                stems = [p.eval(task, exp, p.head(task, exp, seed=0, **kw)) for _, kw in MAIN]
+                stems.append(p.eval(task, exp, p.head(task, exp, 16, past_tokens=7)))  # c = half
+                p.predictability(task, exp, stems)
+            elif exp == "caching":
+                for steps in CACHED_STEPS:
+                    p.eval(task, exp, p.head(task, exp, 16, steps=steps, name=f"h16_ptp_s0_{steps}steps"))
+                p.eval(task, exp, ptp16)
+                for steps in UNCACHED_STEPS:
+                    p.eval(task, exp, p.head(task, exp, 16, steps=steps, no_cache=True,
+                                             name=f"h16_ptp_s0_nocache_{steps}steps"))
+            elif exp == "ablations":
+                abl = os.path.join(cfg.runs, ABLATION_RUNS)
+                p.eval(task, exp, p.head(task, exp, 16, runs=abl), runs=abl)       # decoder-PTP
+                p.eval(task, exp, p.head(task, exp, 16, past_tokens=0))            # encoder-PTP
+                p.eval(task, exp, ptp16)                                           # both
+                for h in (ptp16, p.head(task, exp, 16, past_tokens=0)):
+                    for chunk in (1, 8):
+                        p.eval(task, exp, h, chunk=chunk)
+    return p
+
+
+# ------------------------------------------------------------------------------------------- RUNNING
+def run_jobs(cfg: Config, plan: Plan, ledger_path: str) -> list:
+    """Run the pending jobs, cfg.jobs at a time, in plan order as their dependencies finish. -> failed keys."""
+    pending = [k for k, j in plan.jobs.items() if not j.check()]
+    print(f"{len(plan.jobs)} jobs planned, {len(plan.jobs) - len(pending)} already done, {len(pending)} to run")
+    if cfg.dry_run:
+        for k in pending:
+            print(f"  [{plan.jobs[k].experiment}] {plan.jobs[k].command}")
+        return []
+    threads = max(1, (os.cpu_count() or 2) // cfg.jobs)
+    env = {**os.environ, "OMP_NUM_THREADS": str(threads), "LP_NUM_THREADS": str(threads),
+           "MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl")}
+    ledger = report.read_json(ledger_path) or {"jobs": {}, "sessions": []}
+    running, failed, done_keys, n_done, t_start = {}, [], set(plan.jobs) - set(pending), 0, time.time()
+    os.makedirs(os.path.join(cfg.runs, "logs"), exist_ok=True)
+    while pending or running:
+        for k in [k for k in pending if any(d in failed for d in plan.jobs[k].deps)]:
+            pending.remove(k)
+            failed.append(k)
+            print(f"skip {k}: an input failed")
+        ready = [k for k in pending if all(d in done_keys for d in plan.jobs[k].deps)]
+        while ready and len(running) < cfg.jobs:
+            k = ready.pop(0)
+            pending.remove(k)
+            job = plan.jobs[k]
+            log = os.path.join(cfg.runs, "logs", k.replace("/", "_").replace(" ", "_") + ".log")
+            fh = open(log, "w")
+            proc = subprocess.Popen([sys.executable, *job.argv], stdout=fh, stderr=subprocess.STDOUT, env=env)
+            running[k] = (proc, time.time(), fh, log)
+            print(f"[{time.strftime('%H:%M:%S')}] start  {job.command}  (log {log})", flush=True)
+        time.sleep(0.5)
+        for k, (proc, t0, fh, log) in list(running.items()):
+            if proc.poll() is None:
+                continue
+            fh.close()
+            del running[k]
+            seconds, job = time.time() - t0, plan.jobs[k]
+            ok = proc.returncode == 0 and job.check()
+            (done_keys.add if ok else failed.append)(k)
+            n_done += 1
+            ledger["jobs"][k] = {"command": job.command, "experiment": job.experiment, "seconds": round(seconds, 1),
+                                 "returncode": proc.returncode, "threads": threads, "parallel_jobs": cfg.jobs,
+                                 "finished": time.strftime("%Y-%m-%d %H:%M:%S")}
+            data.atomic_write_bytes(ledger_path, json.dumps(ledger, indent=1).encode())
+            left = len(pending) + len(running)
+            print(f"[{time.strftime('%H:%M:%S')}] {'done' if ok else 'FAILED'} {job.command} in {seconds:.0f} s "
+                  f"({n_done} finished, {left} left, {(time.time() - t_start) / 60:.1f} min so far)"
+                  + ("" if ok else f": see {log}"), flush=True)
+    ledger["sessions"].append({"finished": time.strftime("%Y-%m-%d %H:%M:%S"), "wall_seconds": round(time.time() - t_start, 1),
+                               "experiments": sorted({plan.jobs[k].experiment for k in plan.jobs}),
+                               "jobs_run": n_done, "failed": failed, "parallel_jobs": cfg.jobs,
+                               "argv": sys.argv[1:]})
+    data.atomic_write_bytes(ledger_path, json.dumps(ledger, indent=1).encode())
+    return failed
+
+
+def parse_list(value, allowed, flag):
+    items = [v for v in value.split(",") if v] or list(allowed)
+    for v in items:
+        if v not in allowed:
+            raise data.UserError(f"{flag}: unknown {v!r}; choose from {', '.join(allowed)}")
+    return items
+
+
+def main(cfg: Config):
+    experiments, tasks = parse_list(cfg.only, EXPERIMENTS, "--only"), parse_list(cfg.task, TASKS, "--task")
+    data.check_range("--seeds", cfg.seeds, 1, 10)
+    data.check_range("--episodes", cfg.episodes, 1, 10_000)
+    data.check_range("--jobs", cfg.jobs, 1, 16)
+    data.check_range("--head-steps", cfg.head_steps, 1)
+    data.check_range("--encoder-steps", cfg.encoder_steps, 1)
+    data.check_writable(cfg.runs)
+    ledger_path = os.path.join(cfg.runs, "experiments.json")
+    failed = []
+    if not cfg.report:
+        failed = run_jobs(cfg, build_plan(cfg, experiments, tasks), ledger_path)
+    if cfg.dry_run:
+        return
+    full = build_plan(cfg, EXPERIMENTS, TASKS)  # the report shows every experiment: what is missing says so
+    path = report.write(cfg, full, ledger_path)
+    print(f"report -> {path}")
+    if failed:
+        raise data.UserError(f"{len(failed)} job(s) failed: {', '.join(failed)}; their logs are in "
+                             f"{os.path.join(cfg.runs, 'logs')}")
+
+
+if __name__ == "__main__":
+    data.run_main(main, data.parse_config(Config))

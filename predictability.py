@@ -1,0 +1,130 @@
+"""The action-predictability diagnostic (paper Sec. 3 and App. B): does a policy act with the expert's memory?
+
+Idea: how well does the current action follow from the previous ones alone? Train a 2-layer MLP to
+predict a_t from the K previous actions a_{t-K..t-1} (K = 1 in the paper's main text, K = 15 in its
+appendix) on some episodes of a set of rollouts, and measure its mean-squared error eps on the held-out
+episodes. Do the same on the expert demos. The ratio
+
+    ratio = eps_expert / eps_policy      > 1: the policy is MORE predictable than the expert (a copycat)
+                                         < 1: its actions depend on its past less than the expert's do
+
+is what the paper plots (no-PTP diffusion policies: 10x-100x below 1; full PTP: about 1).
+
+    one training pair, K = 3          a[t-3] a[t-2] a[t-1]  ->  a[t]      (inside one episode only)
+
+Reads   runs/<task>/demos.npz (the expert), runs/<task>/eval_<name>_<B>.npz (executed actions, infer.py)
+Writes  the table on stdout; with --out, a JSON with each file's hash (experiments.py uses it)
+
+    python predictability.py --task lh_aloha --rollouts runs/lh_aloha/eval_h16_ptp_s0_1.npz,runs/lh_aloha/eval_h16_noptp_s0_1.npz
+
+About 2 s per (file, K) on one CPU core. Actions are scaled to [-1, 1] with the EXPERT's min/max for
+every file, so the errors of all policies are in the same units.
+PITFALL: split by episode, never by step: neighbouring steps of one episode are nearly the same pair,
+and a step-wise split measures memorisation instead of predictability.
+"""
+from __future__ import annotations
+
+import json
+import os
+from dataclasses import dataclass, field
+
+import numpy as np
+import torch
+import torch.nn as nn
+
+import data
+
+
+@dataclass
+class Config:
+    """Action predictability of expert demos and policy rollouts, and the ratio eps_expert / eps_policy."""
+    task: str = field(default="lh_aloha", metadata={"help": "task: its demos.npz is the expert"})
+    runs: str = field(default="runs", metadata={"help": "root folder of all artefacts"})
+    rollouts: str = field(default="", metadata={"help": "comma-separated eval_*.npz files written by infer.py"})
+    windows: str = field(default="1,15", metadata={"help": "K: comma-separated numbers of previous actions"})
+    steps: int = field(default=1500, metadata={"help": "optimiser steps of each MLP"})
+    seed: int = field(default=0, metadata={"help": "seed of the episode split and the MLP"})
+    out: str = field(default="", metadata={"help": "also write the results as JSON here"})
+
+
+def pairs(actions, episode_ends, K):
+    """actions (N, A), episode_ends (n_ep,) cumulative -> X (M, K*A) previous K actions, Y (M, A), ep (M,)."""
+    X, Y, ep, start = [], [], [], 0
+    for e, end in enumerate(episode_ends):
+        a = actions[start:end]                                          # (T, A): one episode
+        start = end
+        if len(a) <= K:
+            continue
+        idx = np.arange(K, len(a))                                      # every t with K previous actions
+        X.append(np.stack([a[idx - K + j] for j in range(K)], axis=1).reshape(len(idx), -1))
+        Y.append(a[idx])
+        ep.append(np.full(len(idx), e))
+    return np.concatenate(X), np.concatenate(Y), np.concatenate(ep)
+
+
+def holdout_error(actions, episode_ends, K, steps=1500, seed=0, holdout=0.2, hidden=256, batch=256):
+    """Train a 2-layer MLP a[t-K..t-1] -> a[t] on (1 - holdout) of the episodes; MSE on the rest (mean over
+    dims). actions (N, A) float, already in the units to compare."""
+    X, Y, ep = pairs(np.asarray(actions, np.float32), np.asarray(episode_ends), K)
+    rng = np.random.default_rng(seed)
+    episodes = rng.permutation(np.unique(ep))
+    n_test = max(1, int(round(holdout * len(episodes))))
+    test = np.isin(ep, episodes[:n_test])
+    if test.all() or not test.any():
+        raise data.UserError(f"need at least 2 episodes longer than K={K} steps to hold some out")
+    Xtr, Ytr, Xte, Yte = (torch.from_numpy(v) for v in (X[~test], Y[~test], X[test], Y[test]))
+    torch.manual_seed(seed)
+    mlp = nn.Sequential(nn.Linear(X.shape[1], hidden), nn.ReLU(), nn.Linear(hidden, Y.shape[1]))
+    opt = torch.optim.Adam(mlp.parameters(), lr=1e-3)
+    sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, steps)
+    gen = torch.Generator().manual_seed(seed)
+    for _ in range(steps):
+        i = torch.randint(0, len(Xtr), (min(batch, len(Xtr)),), generator=gen)
+        loss = ((mlp(Xtr[i]) - Ytr[i]) ** 2).mean()
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        opt.step()
+        sched.step()
+    with torch.no_grad():
+        return float(((mlp(Xte) - Yte) ** 2).mean())
+
+
+def measure(cfg: Config, quiet=False) -> dict:
+    data.check_task(cfg.task)
+    data.check_range("--steps", cfg.steps, 1)
+    try:
+        windows = [int(k) for k in cfg.windows.split(",")]
+    except ValueError:
+        raise data.UserError(f"--windows must be comma-separated integers like 1,15 (got {cfg.windows!r})")
+    for k in windows:
+        data.check_range("--windows", k, 1, 64)
+    files = [f for f in cfg.rollouts.split(",") if f]
+    demos = data.load_demos(data.demos_path(cfg.runs, cfg.task), task=cfg.task)
+    lo, hi = demos["action"].min(0), demos["action"].max(0)              # the expert's units, for every file
+    scale = lambda a: 2 * (a - lo) / np.maximum(hi - lo, 1e-6) - 1
+    out = {"task": cfg.task, "windows": windows, "steps": cfg.steps, "seed": cfg.seed,
+           "expert": {"file": data.demos_path(cfg.runs, cfg.task), "hash": demos["hash"],
+                      "eps": {str(k): holdout_error(scale(demos["action"]), demos["episode_ends"], k, cfg.steps,
+                                                    cfg.seed) for k in windows}},
+           "rollouts": {}}
+    for f in files:
+        if not os.path.isfile(f):
+            raise data.UserError(f"--rollouts: {f} does not exist; infer.py writes it (python infer.py ...)")
+        with np.load(f) as z:
+            act, ends = z["action"], z["episode_ends"]
+        eps = {str(k): holdout_error(scale(act), ends, k, cfg.steps, cfg.seed) for k in windows}
+        out["rollouts"][f] = {"hash": data.file_hash(f), "eps": eps,
+                              "ratio": {k: out["expert"]["eps"][k] / max(e, 1e-12) for k, e in eps.items()}}
+    if not quiet:
+        print(f"{'actions':48s} " + " ".join(f"eps K={k:<3d} ratio K={k:<3d}" for k in windows))
+        print(f"{'expert demos':48s} " + " ".join(f"{out['expert']['eps'][str(k)]:9.5f} {1:11.2f}" for k in windows))
+        for f, r in out["rollouts"].items():
+            print(f"{os.path.basename(f):48s} " + " ".join(f"{r['eps'][str(k)]:9.5f} {r['ratio'][str(k)]:11.2f}"
+                                                             for k in windows))
+    if cfg.out:
+        data.atomic_write_bytes(cfg.out, json.dumps(out, indent=1).encode())
+    return out
+
+
+if __name__ == "__main__":
+    data.run_main(measure, data.parse_config(Config))

@@ -1,0 +1,291 @@
+"""runs/results.md and its figures, from the artefacts experiments.py planned (nothing here trains or runs).
+
+Each number is read from an artefact that is CURRENT (its job's hash check passes); anything missing
+or stale is shown as "—" with the command that makes it, so the report never mixes old and new runs.
+"""
+from __future__ import annotations
+
+import json
+import os
+import platform
+import time
+
+import numpy as np
+import torch
+
+import infer
+import plots
+
+PAPER = {  # the paper's Table 1: success rate, mean ± std over 3 seeds (../shared/SPEC.md)
+    "Diffusion PTP": {"square": "0.89 ± 0.01", "lh_square": "0.93 ± 0.02", "lh_aloha": "0.98 ± 0.01"},
+    "Diffusion no-PTP": {"square": "0.17 ± 0.01", "lh_square": "0.03 ± 0.02", "lh_aloha": "0.20 ± 0.19"},
+    "Diffusion no-history": {"square": "0.79 ± 0.06", "lh_square": "0.12 ± 0.05", "lh_aloha": "0.28 ± 0.04"},
+    "Regression PTP": {"square": "0.74 ± 0.02", "lh_square": "0.90 ± 0.05", "lh_aloha": "0.99 ± 0.02"},
+    "Regression no-PTP": {"square": "0.78 ± 0.03", "lh_square": "0.89 ± 0.01", "lh_aloha": "1.00 ± 0.00"},
+    "Regression no-history": {"square": "0.19 ± 0.01", "lh_square": "0.00 ± 0.00", "lh_aloha": "0.43 ± 0.03"},
+}
+TASK_TITLE = {"lh_aloha": "LH ALOHA", "lh_square": "LH Square", "square": "Square"}
+
+
+def read_json(path):
+    try:
+        with open(path) as fh:
+            return json.load(fh)
+    except (OSError, ValueError):
+        return None
+
+
+class Results:
+    """Look-ups into the plan's evaluations; only current artefacts count."""
+
+    def __init__(self, plan):
+        self.plan, self._ok = plan, {}
+
+    def current(self, key):
+        if key not in self._ok:
+            self._ok[key] = bool(self.plan.jobs[key].check())
+        return self._ok[key]
+
+    def find(self, **want):
+        for e in self.plan.evals:
+            if all(e[k] == v for k, v in want.items()):
+                return e
+        return None
+
+    def get(self, **want):
+        """-> the eval JSON (with "_stem", "_command") or None when missing or stale."""
+        e = self.find(**want)
+        if e is None or not self.current(e["key"]):
+            return None
+        res = read_json(e["stem"] + ".json")
+        return res and {**res, "_stem": e["stem"], "_command": self.plan.jobs[e["key"]].command}
+
+    def rate(self, **want):
+        res = self.get(**want)
+        return None if res is None else res["success_rate"]
+
+    def head_seconds(self, head_key):
+        if not self.current(head_key):
+            return None
+        ck = torch.load(self.plan.heads[head_key], map_location="cpu", weights_only=False)
+        return ck.get("train_seconds")
+
+
+def cell(res):
+    if res is None:
+        return "—"
+    k = sum(e["success"] for e in res["episodes"])
+    lo, hi = res["ci95"]
+    return f"{res['success_rate']:.2f} ({k}/{len(res['episodes'])}, CI {lo:.2f}–{hi:.2f})"
+
+
+def seeds_cell(results):
+    """Several training seeds: mean ± std of the rates, and the interval of all their episodes pooled."""
+    results = [r for r in results if r]
+    if not results:
+        return "—"
+    if len(results) == 1:
+        return cell(results[0])
+    rates = [r["success_rate"] for r in results]
+    k, n = sum(sum(e["success"] for e in r["episodes"]) for r in results), sum(len(r["episodes"]) for r in results)
+    lo, hi = infer.wilson(k, n)
+    return f"{np.mean(rates):.2f} ± {np.std(rates):.2f} ({len(rates)} seeds, pooled CI {lo:.2f}–{hi:.2f})"
+
+
+def gif_links(res, rel):
+    """The first success and failure GIF an evaluation wrote, as markdown links relative to results.md."""
+    if res is None:
+        return ""
+    out = []
+    for kind in ("success", "fail"):
+        for i in range(8):
+            path = f"{res['_stem']}_ep{i}_{kind}.gif"
+            if os.path.exists(path):
+                out.append(f"[{kind}]({os.path.relpath(path, rel)})")
+                break
+    return " ".join(out)
+
+
+def table(header, rows):
+    lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
+    return "\n".join(lines + ["| " + " | ".join(str(c) for c in r) + " |" for r in rows])
+
+
+def experiment_time(plan, ledger, exp, task):
+    """Seconds that the ledger measured for this experiment's own jobs on this task, and how many lack one."""
+    keys = [k for k, j in plan.jobs.items() if j.experiment == exp and f"/{task} " in k]
+    got = [ledger["jobs"][k]["seconds"] for k in keys if k in ledger.get("jobs", {})]
+    return sum(got), len(keys) - len(got)
+
+
+def write(cfg, plan, ledger_path) -> str:
+    from experiments import MAIN, SAMPLES, CACHED_STEPS, UNCACHED_STEPS, UNDER_TRAINED_STEPS, TASKS, EXPERIMENTS
+    R, out_dir, ledger = Results(plan), cfg.runs, read_json(ledger_path) or {"jobs": {}, "sessions": []}
+    fig = lambda name: os.path.join(out_dir, f"fig_{name}.png")
+    md = [f"# Results\n\nWritten by `python experiments.py` on {time.strftime('%Y-%m-%d %H:%M')} "
+          f"({platform.machine()}, {os.cpu_count()} cores, torch {torch.__version__}). Every number below is "
+          f"read from a current artefact under `{out_dir}/`; `—` means not run yet (`python experiments.py "
+          f"--dry-run` lists what is missing). Success rates are over {cfg.episodes} held-out episodes, seeds "
+          f"1,000,000 + i, the SAME seeds for every policy of a task (paired); CI = 95% Wilson interval.\n"]
+
+    # ---- 1. main table
+    md.append("## 1. Main table (paper Table 1): history 16, chunk 8, one sample per query\n")
+    rows, groups = [], {TASK_TITLE[t]: {} for t in TASKS}
+    for label, kw in MAIN:
+        row = [label]
+        for task in TASKS:
+            res = [R.get(task=task, exp="main", name=plan_name(plan, task, "main", kw, s), samples=1, chunk=8)
+                   for s in range(cfg.seeds)]
+            row += [seeds_cell(res), PAPER[label][task]]
+            rates = [r["success_rate"] for r in res if r]
+            groups[TASK_TITLE[task]][label] = float(np.mean(rates)) if rates else None
+        rows.append(row)
+    md.append(table(["method"] + [f"{TASK_TITLE[t]} {w}" for t in TASKS for w in ("(ours)", "(paper)")], rows))
+    plots.bars(fig("main"), "Main table: success rate (ours)", groups)
+    md.append(f"\n![main table](fig_main.png)\n\nTraining seeds: {cfg.seeds} (the paper: 3). One encoder per task "
+              f"(seed 0) is shared by all heads. How each policy succeeds and fails (first episodes of its eval):\n")
+    rows = []
+    for label, kw in MAIN:
+        rows.append([label] + [gif_links(R.get(task=t, exp="main", name=plan_name(plan, t, "main", kw, 0), samples=1,
+                                               chunk=8), out_dir) for t in TASKS])
+    md.append(table(["method"] + [TASK_TITLE[t] for t in TASKS], rows))
+
+    # ---- 2. predictability
+    md.append("\n## 2. Action predictability (paper Fig. 2 / 5): eps_expert / eps_policy\n\nA 2-layer MLP predicts "
+              "a_t from the K previous actions (predictability.py); error on held-out episodes. Ratio > 1: more "
+              "predictable than the expert (copycat); < 1: weaker temporal dependency. Paper: no-PTP 10-100x "
+              "below the expert, full PTP about 1.\n")
+    groups = {}
+    for task in TASKS:
+        pj = read_json(os.path.join(out_dir, task, "predictability.json"))
+        key = f"{cfg.runs}/{task} predictability"
+        if not pj or key not in plan.jobs or not R.current(key):
+            md.append(f"- {TASK_TITLE[task]}: — (`python experiments.py --only predictability --task {task}`)")
+            continue
+        rows = [["expert demos", "—"] + [f"{pj['expert']['eps'][str(k)]:.5f} / 1.00" for k in pj["windows"]]]
+        groups[TASK_TITLE[task]] = {}
+        for f, r in pj["rollouts"].items():
+            res = read_json(f[:-len(".npz")] + ".json")
+            name = os.path.basename(f)[len("eval_"):-len(".npz")]
+            rows.append([name, f"{res['success_rate']:.2f}" if res else "?"] +
+                        [f"{r['eps'][str(k)]:.5f} / {r['ratio'][str(k)]:.2f}" for k in pj["windows"]])
+            groups[TASK_TITLE[task]][name.rsplit("_s0", 1)[0]] = r["ratio"][str(pj["windows"][-1])]
+        md.append(f"**{TASK_TITLE[task]}** (eps / ratio):\n")
+        md.append(table(["actions", "success"] + [f"K={k}" for k in pj["windows"]], rows) + "\n")
+    if groups:
+        ymax = max([v for g in groups.values() for v in g.values()] + [1.0]) * 1.15
+        plots.bars(fig("predictability"), "Predictability ratio eps_expert/eps_policy (K=15)", groups,
+                   ylabel="ratio", ymax=ymax)
+        md.append("![predictability](fig_predictability.png)\n")
+
+    # ---- 3. history length
+    md.append("\n## 3. History length (paper Fig. 6): PTP heads, B = 1, chunk 8\n")
+    series, rows = {}, []
+    for task in TASKS:
+        pts = [(h, R.rate(task=task, exp="history", name=f"h{h}_ptp_s0", samples=1, chunk=8)) for h in (2, 4, 8, 16)]
+        series[TASK_TITLE[task]] = pts
+        rows.append([TASK_TITLE[task]] + ["—" if y is None else f"{y:.2f}" for _, y in pts])
+    md.append(table(["task", "h2", "h4", "h8", "h16"], rows))
+    plots.lines(fig("history"), "Success vs history length (PTP)", series, "history To (frames)", log_x=True)
+    md.append("\n![history](fig_history.png)\n")
+
+    # ---- 4. verification
+    md.append(f"\n## 4. Verification budget (paper Fig. 7): B candidates, PTP pick vs random pick\n\nTwo settings "
+              f"where a pick can matter: the h16 PTP head run closed loop (chunk 1), and an under-trained head "
+              f"({UNDER_TRAINED_STEPS} steps instead of 6000) at chunk 8. B = 1 is plain sampling.\n")
+    for task in TASKS:
+        rows, series = [], {}
+        for setting, name, chunk in (("closed loop", "h16_ptp_s0", 1),
+                                     ("under-trained", f"h16_ptp_s0_{UNDER_TRAINED_STEPS}steps", 8)):
+            for sel in ("ptp", "random"):
+                pts = [(b, R.rate(task=task, exp="verify", name=name, chunk=chunk, samples=b,
+                                  select="ptp" if b == 1 else sel)) for b in SAMPLES]
+                series[f"{setting}, {sel}"] = pts
+                rows.append([setting, sel] + ["—" if y is None else f"{y:.2f}" for _, y in pts])
+        md.append(f"**{TASK_TITLE[task]}**\n")
+        md.append(table(["setting", "pick"] + [f"B={b}" for b in SAMPLES], rows) + "\n")
+        if any(y is not None for pts in series.values() for _, y in pts):
+            plots.lines(fig(f"verify_{task}"), f"Verification budget: {TASK_TITLE[task]}", series, "samples B")
+            md.append(f"![verify {task}](fig_verify_{task}.png)\n")
+
+    # ---- 5. caching
+    md.append("\n## 5. Caching (paper Fig. 8): success vs training wall-clock, cached vs uncached\n")
+    for task in TASKS:
+        rows, series = [], {"cached": [], "uncached (--no-cache)": []}
+        for steps, name, recipe in ([(s, f"h16_ptp_s0_{s}steps", "cached") for s in CACHED_STEPS] +
+                                    [(6000, "h16_ptp_s0", "cached")] +
+                                    [(s, f"h16_ptp_s0_nocache_{s}steps", "uncached (--no-cache)") for s in UNCACHED_STEPS]):
+            e = R.find(task=task, exp="caching", name=name)
+            res = R.get(task=task, exp="caching", name=name)
+            sec = R.head_seconds(e["head_key"]) if e else None
+            rows.append([recipe, steps, "—" if sec is None else f"{sec / 60:.1f}", cell(res)])
+            if sec is not None and res:
+                series[recipe].append((round(sec / 60, 1), res["success_rate"]))
+        md.append(f"**{TASK_TITLE[task]}**\n")
+        md.append(table(["recipe", "steps", "training minutes", "success"], rows) + "\n")
+        if any(series.values()):
+            plots.lines(fig(f"caching_{task}"), f"Caching: {TASK_TITLE[task]}", series, "training minutes")
+            md.append(f"![caching {task}](fig_caching_{task}.png)\n")
+
+    # ---- 6. ablations
+    md.append("\n## 6. Ablations (paper App. A)\n\nEncoder- vs decoder-PTP (A.1): encoder-PTP = the stage-1 "
+              "encoder trained with PTP, head without; decoder-PTP = encoder trained WITHOUT PTP "
+              "(`encoder.py --no-ptp`, in runs/ablation_encoder_noptp/), head with PTP. Chunk 1 vs 8 (A.2). "
+              "Past-action conditioning (A.3) is not implemented yet.\n")
+    from experiments import ABLATION_RUNS
+    abl = os.path.join(cfg.runs, ABLATION_RUNS)
+    rows = []
+    for task in TASKS:
+        rows.append([TASK_TITLE[task],
+                     cell(R.get(task=task, exp="ablations", name="h16_ptp_s0", runs=cfg.runs, chunk=8)),
+                     cell(R.get(task=task, exp="ablations", name="h16_noptp_s0", runs=cfg.runs, chunk=8)),
+                     cell(R.get(task=task, exp="ablations", name="h16_ptp_s0", runs=abl, chunk=8)),
+                     *[cell(R.get(task=task, exp="ablations", name=n, runs=cfg.runs, chunk=1))
+                       for n in ("h16_ptp_s0", "h16_noptp_s0")]])
+    md.append(table(["task", "full PTP", "encoder-PTP", "decoder-PTP", "PTP chunk 1", "no-PTP chunk 1"], rows))
+
+    # ---- 7. diagnostic
+    md.append("\n## 7. Does the policy use its history? (ours)\n\nThe h16 PTP head evaluated with its past frames "
+              "shuffled, or truncated to the last one (`infer.py --corrupt-history`), beside the no-history "
+              "head. A policy that relies on its memory should fall towards the no-history level.\n")
+    rows, groups = [], {}
+    for task in TASKS:
+        vals = [R.get(task=task, exp="diagnostic", name="h16_ptp_s0", corrupt=m, samples=1, chunk=8)
+                for m in ("none", "shuffle", "truncate")]
+        vals.append(R.get(task=task, exp="diagnostic", name="h2_ptp_s0", samples=1, chunk=8))
+        rows.append([TASK_TITLE[task]] + [cell(v) for v in vals])
+        groups[TASK_TITLE[task]] = {n: (v["success_rate"] if v else None) for n, v in
+                                    zip(("h16 intact", "h16 shuffled", "h16 truncated", "no-history h2"), vals)}
+    md.append(table(["task", "h16 intact", "h16 shuffled", "h16 truncated", "no-history (h2)"], rows))
+    plots.bars(fig("diagnostic"), "History diagnostic (B=1, chunk 8)", groups)
+    md.append("\n![diagnostic](fig_diagnostic.png)\n")
+
+    # ---- times and commands
+    md.append("\n## Wall time of each experiment\n\nSummed from `experiments.json` (each job's own wall time; "
+              "jobs ran `parallel_jobs` at a time, so the elapsed time of a run is shorter than the sum). Jobs "
+              "made before the ledger existed, or by hand, are counted as 'not timed'.\n")
+    rows = []
+    for exp in EXPERIMENTS:
+        row = [exp]
+        for task in TASKS:
+            sec, missing = experiment_time(plan, ledger, exp, task)
+            row.append(f"{sec / 60:.1f} min" + (f" (+{missing} not timed)" if missing else ""))
+        rows.append(row)
+    md.append(table(["experiment"] + [TASK_TITLE[t] for t in TASKS], rows))
+    if ledger["sessions"]:
+        md.append("\nRuns of `experiments.py` (elapsed wall time):\n")
+        md += [f"- `python experiments.py {' '.join(s['argv'])}`: {s['wall_seconds'] / 60:.1f} min, {s['jobs_run']} "
+               f"jobs, {s['parallel_jobs']} side by side, finished {s['finished']}"
+               + (f", FAILED: {', '.join(s['failed'])}" if s["failed"] else "") for s in ledger["sessions"]]
+    md.append("\n## Every command\n\n```\n" + "\n".join(j.command for j in plan.jobs.values()) + "\n```\n")
+    path = os.path.join(out_dir, "results.md")
+    import data
+    data.atomic_write_bytes(path, "\n".join(md).encode())
+    return path
+
+
+def plan_name(plan, task, exp, kw, seed):
+    """The head name the plan gave a main-table row at this seed."""
+    from experiments import head_args
+    kw = dict(kw)
+    return head_args(task, steps=plan.cfg.head_steps, seed=seed, **kw)[1]
