@@ -68,11 +68,14 @@ import numpy as np
 import torch
 
 import cache
+import cli
 import data
+import diffusion
 import encoder
 import envs
 import head
 import infer
+import train
 
 HERE = os.path.dirname(os.path.abspath(__file__))
 HISTORIES = (2, 4, 8, 16)         # the paper's context lengths
@@ -118,16 +121,16 @@ def check_config(cfg: Config) -> tuple:
     try:
         hs = tuple(int(h) for h in cfg.histories.split(","))
     except ValueError:
-        raise data.UserError(f"--histories must be comma-separated integers, got {cfg.histories!r}")
+        raise cli.UserError(f"--histories must be comma-separated integers, got {cfg.histories!r}")
     for h in hs:
         if h not in data.FUTURE_TOKENS:
-            raise data.UserError(f"--histories: {h} is not in the paper's table {sorted(data.FUTURE_TOKENS)}")
+            raise cli.UserError(f"--histories: {h} is not in the paper's table {sorted(data.FUTURE_TOKENS)}")
     for flag in ("rounds", "queries", "encoder_reps", "env_rounds", "env_steps"):
-        data.check_range("--" + flag.replace("_", "-"), getattr(cfg, flag), 1)
-    data.check_range("--cached-steps", cfg.cached_steps, 2)  # a step time needs two log lines
-    data.check_range("--uncached-steps", cfg.uncached_steps, 2)
-    data.check_range("--frames", cfg.frames, 2 * EPISODE_LEN, 1_000_000)
-    data.check_range("--threads", cfg.threads, 0)
+        cli.check_range("--" + flag.replace("_", "-"), getattr(cfg, flag), 1)
+    cli.check_range("--cached-steps", cfg.cached_steps, 2)  # a step time needs two log lines
+    cli.check_range("--uncached-steps", cfg.uncached_steps, 2)
+    cli.check_range("--frames", cfg.frames, 2 * EPISODE_LEN, 1_000_000)
+    cli.check_range("--threads", cfg.threads, 0)
     return hs
 
 
@@ -191,17 +194,17 @@ def make_synthetic_runs(folder: str, frames: int, seed: int = 0) -> str:
     n_ep = frames // EPISODE_LEN
     N, S = n_ep * EPISODE_LEN, encoder.EncoderModelConfig().image_size
     d = data.task_dir(folder, SYN_TASK)
-    data.atomic_savez(data.demos_path(folder, SYN_TASK),
-                      image=rng.integers(0, 256, (N, S, S, 3), dtype=np.uint8),    # (N, S, S, 3)
-                      proprio=rng.uniform(-0.3, 0.3, (N, P)).astype(np.float32),   # (N, P)
-                      action=rng.uniform(-0.3, 0.3, (N, A)).astype(np.float32),    # (N, A)
-                      episode_ends=np.arange(1, n_ep + 1) * EPISODE_LEN, seeds=np.arange(n_ep),
-                      task=np.array(SYN_TASK), settings=np.array("{}"))
+    cli.atomic_savez(data.demos_path(folder, SYN_TASK),
+                     image=rng.integers(0, 256, (N, S, S, 3), dtype=np.uint8),    # (N, S, S, 3)
+                     proprio=rng.uniform(-0.3, 0.3, (N, P)).astype(np.float32),   # (N, P)
+                     action=rng.uniform(-0.3, 0.3, (N, A)).astype(np.float32),    # (N, A)
+                     episode_ends=np.arange(1, n_ep + 1) * EPISODE_LEN, seeds=np.arange(n_ep),
+                     task=np.array(SYN_TASK), settings=np.array("{}"))
     torch.manual_seed(seed)
     mcfg = encoder.EncoderModelConfig()  # the default encoder: 64 px, crop 60, channels 16/32/32, E = 64
     enc = encoder.Encoder(mcfg)
-    data.atomic_save({"config": {"task": SYN_TASK}, "model_config": {**asdict(mcfg), "channels": list(mcfg.channels)},
-                      "encoder": enc.state_dict(), "demos_hash": data.file_hash(data.demos_path(folder, SYN_TASK))},
+    cli.atomic_save({"config": {"task": SYN_TASK}, "model_config": {**asdict(mcfg), "channels": list(mcfg.channels)},
+                     "encoder": enc.state_dict(), "demos_hash": cli.file_hash(data.demos_path(folder, SYN_TASK))},
                      os.path.join(d, "encoder.pt"))
     cache.build_cache(folder, SYN_TASK)
     return folder
@@ -215,8 +218,8 @@ def warm_up_runtime():
     win = {k: torch.from_numpy(v) for k, v in data.window_indices([8], 2, 1, 2).items()}
     feats, act = torch.zeros(8, 4), torch.zeros(8, 2)  # (N, E+P), (N, A)
     with contextlib.redirect_stdout(io.StringIO()), contextlib.redirect_stderr(io.StringIO()):
-        head.train(head.Config(steps=2, batch_size=4, log_every=1), tiny, head.DiffusionSchedule(),
-                   lambda oi: feats[oi], act, win)
+        train.fit(head.Config(steps=2, batch_size=4, log_every=1), tiny, diffusion.DiffusionSchedule(), head.head_loss,
+                  lambda oi: feats[oi], act, win)
     with torch.no_grad():
         encoder.Encoder(encoder.EncoderModelConfig()).eval()(torch.zeros(2, 64, 64, 3, dtype=torch.uint8))
 
@@ -286,7 +289,7 @@ def default_head():
     E = encoder.EncoderModelConfig().emb_dim
     torch.manual_seed(0)
     model = head.Denoiser(head.HeadConfig(E + P, A, To, H, hc.width, hc.layers, hc.heads, To - 1))
-    return model.eval(), head.DiffusionSchedule(), To, H
+    return model.eval(), diffusion.DiffusionSchedule(), To, H
 
 
 @torch.no_grad()
@@ -502,12 +505,12 @@ def format_table(rows) -> str:
 def main(cfg: Config) -> dict:
     cfg = resolve(cfg)
     hs = check_config(cfg)
-    data.check_task(cfg.task)
+    cli.check_task(cfg.task)
     out_dir = os.path.dirname(os.path.abspath(cfg.out))
     try:
-        data.check_writable(out_dir)  # now, not after minutes of measuring
-    except data.UserError:
-        raise data.UserError(f"cannot write to {out_dir}; pass a writable --out")
+        cli.check_writable(out_dir)  # now, not after minutes of measuring
+    except cli.UserError:
+        raise cli.UserError(f"cannot write to {out_dir}; pass a writable --out")
     if cfg.threads > 0:
         torch.set_num_threads(cfg.threads)
     load = os.getloadavg()[0] if hasattr(os, "getloadavg") else float("nan")
@@ -527,10 +530,10 @@ def main(cfg: Config) -> dict:
     rep = {"config": asdict(cfg), "machine": {"torch": torch.__version__, "threads": torch.get_num_threads(),
                                               "cores": cores, "load_at_start": load},
            "seconds": time.time() - t0, **rep, "table": [list(r) for r in rows]}
-    data.atomic_write_bytes(cfg.out, (json.dumps(rep, indent=1) + "\n").encode())
+    cli.atomic_write_bytes(cfg.out, (json.dumps(rep, indent=1) + "\n").encode())
     print(f"bench done in {rep['seconds']:.0f} s -> {cfg.out}")
     return rep
 
 
 if __name__ == "__main__":
-    data.run_main(main, data.parse_config(Config, description=__doc__.split("\n")[0]))
+    cli.run_main(main, cli.parse_config(Config, description=__doc__.split("\n")[0]))

@@ -22,6 +22,7 @@ from dataclasses import dataclass, field
 import numpy as np
 import torch
 
+import cli
 import data
 import encoder as encoder_lib
 
@@ -52,12 +53,12 @@ def build_cache(runs: str, task: str, device="cpu", batch_size: int = 512) -> st
     enc_path = os.path.join(runs, task, "encoder.pt")
     demos = data.load_demos(data.demos_path(runs, task), images=True, task=task)
     enc, ckpt = encoder_lib.load_encoder(enc_path, device, task, demos_hash=demos["hash"])
-    data.check_writable(data.task_dir(runs, task))
+    cli.check_writable(data.task_dir(runs, task))
     t0 = time.time()
     emb = embed_frames(enc, demos["image"], batch_size, device)                 # (N, E)
     path = cache_path(runs, task)
-    data.atomic_savez(path, emb=emb, encoder_hash=np.array(data.file_hash(enc_path)),
-                      demos_hash=np.array(demos["hash"]))
+    cli.atomic_savez(path, emb=emb, encoder_hash=np.array(cli.file_hash(enc_path)),
+                     demos_hash=np.array(demos["hash"]))
     print(f"cached {len(emb)} frames x {emb.shape[1]} dims in {time.time() - t0:.1f} s -> {path}")
     return path
 
@@ -75,10 +76,10 @@ def check_cache(runs: str, task: str) -> str | None:
         return f"unreadable ({type(e).__name__})"
     enc_path = os.path.join(runs, task, "encoder.pt")
     if not os.path.exists(enc_path):
-        raise data.UserError(f"encoder not found at {enc_path}; make it with: python encoder.py --task {task}")
-    if enc_hash != data.file_hash(enc_path):
+        raise cli.UserError(f"encoder not found at {enc_path}; make it with: python encoder.py --task {task}")
+    if enc_hash != cli.file_hash(enc_path):
         return "built from another encoder.pt"
-    if demos_hash != data.file_hash(data.demos_path(runs, task)):
+    if demos_hash != cli.file_hash(data.demos_path(runs, task)):
         return "built from other demos"
     return None if n > 0 else "empty"
 
@@ -93,9 +94,9 @@ def ensure_cache(runs: str, task: str, device="cpu") -> str:
 
 
 def main(cfg: Config):
-    data.check_range("--batch-size", cfg.batch_size, 1)
-    build_cache(cfg.runs, cfg.task, data.pick_device(cfg.device), cfg.batch_size)
+    cli.check_range("--batch-size", cfg.batch_size, 1)
+    build_cache(cfg.runs, cfg.task, cli.pick_device(cfg.device), cfg.batch_size)
 
 
 if __name__ == "__main__":
-    data.run_main(main, data.parse_config(Config))
+    cli.run_main(main, cli.parse_config(Config))

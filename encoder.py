@@ -32,7 +32,10 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as Fn
 
+import cli
 import data
+import diffusion
+import train
 
 
 @dataclass
@@ -113,12 +116,12 @@ def load_encoder(path: str, device="cpu", task: str | None = None, demos_hash: s
     """Rebuild the frozen encoder from encoder.pt -> (Encoder in eval mode, checkpoint dict).
     With demos_hash: refuse an encoder trained on other demos (its features would not match them)."""
     make = f"python encoder.py --task {task or '<task>'}"
-    ckpt = data.load_torch(path, "encoder checkpoint", make, keys=("model_config", "encoder", "demos_hash"))
+    ckpt = cli.load_torch(path, "encoder checkpoint", make, keys=("model_config", "encoder", "demos_hash"))
     if task is not None and ckpt.get("config", {}).get("task", task) != task:
-        raise data.UserError(f"{path} is an encoder for task {ckpt['config']['task']!r}, not {task!r}; "
-                             f"make one with: {make}")
+        raise cli.UserError(f"{path} is an encoder for task {ckpt['config']['task']!r}, not {task!r}; "
+                            f"make one with: {make}")
     if demos_hash is not None and ckpt["demos_hash"] != demos_hash:
-        raise data.UserError(f"{path} was trained on other demos than the current ones; retrain it with: {make}")
+        raise cli.UserError(f"{path} was trained on other demos than the current ones; retrain it with: {make}")
     mc = dict(ckpt["model_config"])
     mc["channels"] = tuple(mc["channels"])
     enc = Encoder(EncoderModelConfig(**mc)).to(device)
@@ -169,15 +172,15 @@ def main(cfg: Config):
     F = data.FUTURE_TOKENS[To]                     # horizon 16 = 1 past + current + 14 future
     for flag, value in [("--subsample", cfg.subsample), ("--steps", cfg.steps), ("--batch-size", cfg.batch_size),
                         ("--emb-dim", cfg.emb_dim)]:
-        data.check_range(flag, value, 1)
-    data.check_range("--lr", cfg.lr, 1e-8, 1.0)
-    data.check_range("--save-every", cfg.save_every, 0)
-    data.check_range("--seed", cfg.seed, 0)
-    device = data.pick_device(cfg.device)
+        cli.check_range(flag, value, 1)
+    cli.check_range("--lr", cfg.lr, 1e-8, 1.0)
+    cli.check_range("--save-every", cfg.save_every, 0)
+    cli.check_range("--seed", cfg.seed, 0)
+    device = cli.pick_device(cfg.device)
     path_demos = data.ensure_demos(cfg.runs, cfg.task)
     demos = data.load_demos(path_demos, images=True, task=cfg.task)
     data.check_window(To, cfg.subsample, demos["episode_ends"])
-    data.check_writable(data.task_dir(cfg.runs, cfg.task))
+    cli.check_writable(data.task_dir(cfg.runs, cfg.task))
     actions, proprio, win, stats = data.training_tensors(demos, To, cfg.subsample, F, device)  # (N, A), (N, P)
     images = torch.from_numpy(demos["image"])                                                 # (N, S, S, 3)
 
@@ -204,16 +207,15 @@ def main(cfg: Config):
     path = os.path.join(data.task_dir(cfg.runs, cfg.task), "encoder.pt")
     resume_path = path[:-len(".pt")] + ".resume.pt"
     # the crop generator is part of the training state: a resumed run must draw the same crops
-    ema, curve, seconds = head.train(hcfg, policy, head.DiffusionSchedule(), obs_fn, actions, win, resume_path,
-                                     run_config={**asdict(cfg), "demos_hash": demos["hash"]},
-                                     generators={"crop": crop_gen})
-    head.save_final({"config": asdict(cfg), "model_config": asdict(mcfg),
-                     "encoder": ema.encoder.state_dict(), "demos_hash": demos["hash"],
-                     "stats": stats,
-                     "curve": curve, "train_seconds": seconds, "step": cfg.steps}, path, resume_path)
+    ema, curve, seconds = train.fit(hcfg, policy, diffusion.DiffusionSchedule(), head.head_loss, obs_fn, actions,
+                                    win, resume_path, run_config={**asdict(cfg), "demos_hash": demos["hash"]},
+                                    generators={"crop": crop_gen})
+    train.save_final({"config": asdict(cfg), "model_config": asdict(mcfg), "encoder": ema.encoder.state_dict(),
+                      "demos_hash": demos["hash"], "stats": stats, "curve": curve, "train_seconds": seconds,
+                      "step": cfg.steps}, path, resume_path)
     print(f"done encoder {cfg.task}: {cfg.steps} steps in {seconds / 60:.1f} min, "
           f"final loss {curve[-1][1]:.4f} -> {path}")
 
 
 if __name__ == "__main__":
-    data.run_main(main, data.parse_config(Config))
+    cli.run_main(main, cli.parse_config(Config))

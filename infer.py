@@ -36,7 +36,9 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
+import cli
 import data
+import diffusion
 import encoder as encoder_lib
 import envs
 import head
@@ -83,16 +85,16 @@ def output_stem(cfg: Config, head_name: str) -> str:
 
 def check_config(cfg: Config):
     """Every flag that does not need the checkpoint, before anything is loaded or run."""
-    data.check_task(cfg.task)
+    cli.check_task(cfg.task)
     if cfg.history != 0:
-        data.check_range("--history", cfg.history, 2)
-    data.check_range("--samples", cfg.samples, 1, 256)
-    data.check_range("--episodes", cfg.episodes, 1, 10_000)
-    data.check_range("--denoise-steps", cfg.denoise_steps, 1, head.DiffusionSchedule().T)
-    data.check_range("--gifs", cfg.gifs, 0)
-    data.check_range("--gif-size", cfg.gif_size, 16, 1024)
-    data.check_range("--chunk", cfg.chunk, 1)  # the upper bound, F + 1, comes with the head
-    data.check_range("--seed", cfg.seed, 0)
+        cli.check_range("--history", cfg.history, 2)
+    cli.check_range("--samples", cfg.samples, 1, 256)
+    cli.check_range("--episodes", cfg.episodes, 1, 10_000)
+    cli.check_range("--denoise-steps", cfg.denoise_steps, 1, diffusion.DiffusionSchedule().T)
+    cli.check_range("--gifs", cfg.gifs, 0)
+    cli.check_range("--gif-size", cfg.gif_size, 16, 1024)
+    cli.check_range("--chunk", cfg.chunk, 1)  # the upper bound, F + 1, comes with the head
+    cli.check_range("--seed", cfg.seed, 0)
 
 
 def load_policy(cfg: Config, device):
@@ -103,21 +105,21 @@ def load_policy(cfg: Config, device):
     model, sched, ckpt = head.load_head(path, device, make)
     hc = ckpt["config"]
     if hc["task"] != cfg.task:
-        raise data.UserError(f"{path} is a head for task {hc['task']!r}, not --task {cfg.task!r}; pass "
-                             f"--task {hc['task']}, or a head from {os.path.join(cfg.runs, cfg.task)}")
+        raise cli.UserError(f"{path} is a head for task {hc['task']!r}, not --task {cfg.task!r}; pass "
+                            f"--task {hc['task']}, or a head from {os.path.join(cfg.runs, cfg.task)}")
     if cfg.history and hc["history"] != cfg.history:
-        raise data.UserError(f"{path} is a head with --history {hc['history']}, not --history {cfg.history}; "
-                             f"pass the head you mean, or --history {hc['history']}")
+        raise cli.UserError(f"{path} is a head with --history {hc['history']}, not --history {cfg.history}; "
+                            f"pass the head you mean, or --history {hc['history']}")
     # a head copied over another's file name would be evaluated (and its results filed) as the wrong variant
     trained_as, stem = hc.get("name") or head.variant_name(SimpleNamespace(**hc)), head_name_of(path)
     if os.path.basename(path).startswith("head_") and trained_as != stem:
-        raise data.UserError(f"{path} holds the head trained as {trained_as!r}, not {stem!r} (renamed or copied "
-                             f"over?); give it back its name head_{trained_as}.pt")
+        raise cli.UserError(f"{path} holds the head trained as {trained_as!r}, not {stem!r} (renamed or copied "
+                            f"over?); give it back its name head_{trained_as}.pt")
     enc_path = os.path.join(cfg.runs, cfg.task, "encoder.pt")
     enc, _ = encoder_lib.load_encoder(enc_path, device, cfg.task)
-    if ckpt.get("encoder_hash") != data.file_hash(enc_path):
-        raise data.UserError(f"{path} was trained on features of another encoder than {enc_path}; retrain it "
-                             f"with: python head.py --task {cfg.task} --history {hc['history']}")
+    if ckpt.get("encoder_hash") != cli.file_hash(enc_path):
+        raise cli.UserError(f"{path} was trained on features of another encoder than {enc_path}; retrain it "
+                            f"with: python head.py --task {cfg.task} --history {hc['history']}")
     return path, model, sched, ckpt, enc
 
 
@@ -129,13 +131,13 @@ def head_name_of(path: str) -> str:  # runs/x/head_h16_ptp_s0.pt -> h16_ptp_s0; 
 @torch.no_grad()
 def evaluate(cfg: Config, quiet: bool = False) -> dict:
     check_config(cfg)
-    device = data.pick_device(cfg.device)
+    device = cli.pick_device(cfg.device)
     path, model, sched, ckpt, enc = load_policy(cfg, device)
-    hc, stats, head_hash = ckpt["config"], ckpt["stats"], data.file_hash(path)
+    hc, stats, head_hash = ckpt["config"], ckpt["stats"], cli.file_hash(path)
     To, s, F = hc["history"], hc["subsample"], hc["future"]
     if not 1 <= cfg.chunk <= F + 1:
-        raise data.UserError(f"--chunk must be between 1 and {F + 1} (the current + {F} future tokens), got {cfg.chunk}")
-    data.check_writable(os.path.join(cfg.runs, cfg.task))  # now, not after the rollouts
+        raise cli.UserError(f"--chunk must be between 1 and {F + 1} (the current + {F} future tokens), got {cfg.chunk}")
+    cli.check_writable(os.path.join(cfg.runs, cfg.task))  # now, not after the rollouts
     gen = torch.Generator(device).manual_seed(cfg.seed)
     N = cfg.episodes
     pool = [envs.make(cfg.task, image_size=enc.cfg.image_size) for _ in range(N)]
@@ -202,17 +204,17 @@ def evaluate(cfg: Config, quiet: bool = False) -> dict:
     # the rollouts and GIFs first, the JSON last and naming the rollouts' hash: a run killed in between never
     # leaves a new summary beside old rollouts
     ends = np.cumsum([r["steps"] for r in result])
-    data.atomic_savez(stem + ".npz", action=np.concatenate(
+    cli.atomic_savez(stem + ".npz", action=np.concatenate(
         [data.unnormalize(done_act[i, :r["steps"]], stats["action"]).cpu().numpy() for i, r in enumerate(result)]),
         episode_ends=ends, success=np.array([r["success"] for r in result]))
     for i, fr in frames.items():
         data.write_gif(f"{stem}_ep{i}_{'success' if result[i]['success'] else 'fail'}.gif", fr)
     summary = {"config": asdict(cfg), "head": path, "head_hash": head_hash, "encoder_hash": ckpt["encoder_hash"],
-               "rollouts_hash": data.file_hash(stem + ".npz"), "head_config": hc, "success_rate": k / N,
+               "rollouts_hash": cli.file_hash(stem + ".npz"), "head_config": hc, "success_rate": k / N,
                "ci95": [lo, hi], "episodes": result,
                "query_ms_batched": 1000 * query_s / max(1, n_queries),
                "query_ms_per_episode": 1000 * query_s / max(1, episode_queries)}
-    data.atomic_write_bytes(stem + ".json", json.dumps(summary, indent=1).encode())
+    cli.atomic_write_bytes(stem + ".json", json.dumps(summary, indent=1).encode())
     if not quiet:
         print(f"{cfg.task} {head_name} B={cfg.samples} select={cfg.select} chunk={cfg.chunk}: success "
               f"{k}/{N} = {k / N:.0%} (95% CI {lo:.0%}-{hi:.0%}) | policy query {summary['query_ms_batched']:.1f} ms "
@@ -225,4 +227,4 @@ def main(cfg: Config):
 
 
 if __name__ == "__main__":
-    data.run_main(main, data.parse_config(Config))
+    cli.run_main(main, cli.parse_config(Config))

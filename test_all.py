@@ -14,11 +14,15 @@ import pytest
 import torch
 
 import cache
+import cli
 import data
+import diffusion
 import encoder
 import envs
 import head
 import infer
+import sim
+import train
 
 
 # ==============================================================================================
@@ -217,7 +221,7 @@ def test_out_of_range_action_is_clipped(env_of, task):
     assert np.array_equal(results[0]["image"], results[1]["image"])
     assert np.array_equal(results[0]["proprio"], results[1]["proprio"])
     tcp = np.stack([env.tcp(i) for i in range(len(env.hands))])
-    assert np.all(tcp > envs.WORKSPACE_LO - 0.01) and np.all(tcp < envs.WORKSPACE_HI + 0.01)
+    assert np.all(tcp > sim.WORKSPACE_LO - 0.01) and np.all(tcp < sim.WORKSPACE_HI + 0.01)
 
 
 def test_unknown_task_lists_the_tasks():
@@ -303,7 +307,7 @@ def test_collect_demos_replays_bit_identically(tmp_path):
     # same seed -> byte-identical demos file
     path2 = data.collect(data.DataConfig(task="lh_aloha", episodes=2, runs=str(tmp_path / "again"),
                                          gif_size=32), quiet=True)
-    assert data.file_hash(path) == data.file_hash(path2)
+    assert cli.file_hash(path) == cli.file_hash(path2)
 
 
 @pytest.mark.parametrize("args, needle", [
@@ -321,9 +325,9 @@ def test_data_cli_bad_input(tmp_path, args, needle):
 def test_load_demos_damaged_file_is_user_error(tmp_path):
     p = tmp_path / "demos.npz"
     p.write_bytes(b"PK\x03\x04 not really a zip")
-    with pytest.raises(data.UserError, match="damaged"):
+    with pytest.raises(cli.UserError, match="damaged"):
         data.load_demos(str(p))
-    with pytest.raises(data.UserError, match="python data.py"):
+    with pytest.raises(cli.UserError, match="python data.py"):
         data.load_demos(str(tmp_path / "missing.npz"), task="lh_aloha")
 
 
@@ -346,7 +350,7 @@ def cosine_abar(T=100):  # Nichol & Dhariwal's alpha-bar, written again in numpy
 
 # ------------------------------------------------------------------------------------- diffusion
 def test_betas_match_cosine_formula():
-    sched = head.DiffusionSchedule()
+    sched = diffusion.DiffusionSchedule()
     betas, abar = cosine_abar()
     assert np.allclose(sched.betas.numpy(), betas, rtol=1e-12, atol=1e-12)
     assert np.allclose(sched.abar.numpy(), abar, rtol=1e-10)
@@ -354,7 +358,7 @@ def test_betas_match_cosine_formula():
 
 
 def test_add_noise_is_q_xt_given_x0():
-    sched, (_, abar) = head.DiffusionSchedule(), cosine_abar()
+    sched, (_, abar) = diffusion.DiffusionSchedule(), cosine_abar()
     g = torch.Generator().manual_seed(0)
     x0, eps = torch.rand(5, 8, 3, generator=g) * 2 - 1, torch.randn(5, 8, 3, generator=g)
     t = torch.tensor([0, 10, 50, 98, 99])
@@ -363,7 +367,7 @@ def test_add_noise_is_q_xt_given_x0():
 
 
 def test_ddpm_step_is_the_posterior():
-    sched, (betas, abar) = head.DiffusionSchedule(), cosine_abar()
+    sched, (betas, abar) = diffusion.DiffusionSchedule(), cosine_abar()
     g = torch.Generator().manual_seed(1)
     x0, eps = torch.rand(4, 8, 3, generator=g) * 1.8 - 0.9, torch.randn(4, 8, 3, generator=g)
     for t in (1, 30, 70, 99):
@@ -382,7 +386,7 @@ def test_ddpm_step_is_the_posterior():
 
 @pytest.mark.parametrize("method,steps", [("ddim", 100), ("ddim", 10), ("ddim", 3), ("ddpm", 100)])
 def test_oracle_epsilon_recovers_x0(method, steps):
-    sched = head.DiffusionSchedule()
+    sched = diffusion.DiffusionSchedule()
     g = torch.Generator().manual_seed(2)
     x0 = torch.rand(6, 8, 3, generator=g) * 2 - 1
 
@@ -433,7 +437,7 @@ def test_loss_ignores_pad_before_counts_pad_after(regression):
     obs, act = torch.randn(5, 4, 6, generator=g), torch.rand(5, 8, 2, generator=g) * 2 - 1
     pad_before = torch.zeros(5, 8, dtype=torch.bool)
     pad_before[0, :3], pad_before[1, :1] = True, True  # the first tokens of two samples precede the episode
-    loss = lambda a: head.head_loss(model, head.DiffusionSchedule(), obs, a, pad_before, torch.Generator().manual_seed(9))
+    loss = lambda a: head.head_loss(model, diffusion.DiffusionSchedule(), obs, a, pad_before, torch.Generator().manual_seed(9))
     ref = loss(act)
     changed = act.clone()
     changed[pad_before] = 5.0  # nonsense targets where the episode has not started
@@ -444,7 +448,7 @@ def test_loss_ignores_pad_before_counts_pad_after(regression):
 
 
 def test_loss_is_mean_over_valid_entries():
-    model, sched, g = small_model(c=1), head.DiffusionSchedule(), torch.Generator().manual_seed(5)
+    model, sched, g = small_model(c=1), diffusion.DiffusionSchedule(), torch.Generator().manual_seed(5)
     obs, act = torch.randn(3, 4, 6, generator=g), torch.rand(3, 8, 2, generator=g) * 2 - 1
     pad_before = torch.zeros(3, 8, dtype=torch.bool)
     pad_before[0, :3] = True
@@ -459,7 +463,7 @@ def test_loss_is_mean_over_valid_entries():
 
 
 def test_untrained_tokens_get_no_input():  # the train/test-gap pitfall: no-PTP past tokens never leak
-    model, sched, g = small_model(c=0), head.DiffusionSchedule(), torch.Generator().manual_seed(6)
+    model, sched, g = small_model(c=0), diffusion.DiffusionSchedule(), torch.Generator().manual_seed(6)
     obs, act = torch.randn(3, 4, 6, generator=g), torch.rand(3, 8, 2, generator=g) * 2 - 1
     no_pad = torch.zeros(3, 8, dtype=torch.bool)
     loss = lambda a: head.head_loss(model, sched, obs, a, no_pad, torch.Generator().manual_seed(9))
@@ -472,7 +476,7 @@ def test_untrained_tokens_get_no_input():  # the train/test-gap pitfall: no-PTP 
 
 # --------------------------------------------------------------------------- sampling and verify
 def test_batched_sampling_equals_one_candidate_at_a_time():
-    model, sched, g = small_model(), head.DiffusionSchedule(), torch.Generator().manual_seed(7)
+    model, sched, g = small_model(), diffusion.DiffusionSchedule(), torch.Generator().manual_seed(7)
     N, B = 3, 4
     obs, noise = torch.randn(N, 4, 6, generator=g), torch.randn(N * B, 8, 2, generator=g)
     calls = []
@@ -492,7 +496,7 @@ def test_batched_sampling_equals_one_candidate_at_a_time():
 
 
 def test_sampling_masks_padded_past_tokens():
-    model, sched, g = small_model(), head.DiffusionSchedule(), torch.Generator().manual_seed(8)
+    model, sched, g = small_model(), diffusion.DiffusionSchedule(), torch.Generator().manual_seed(8)
     obs, noise = torch.randn(2, 4, 6, generator=g), torch.randn(2, 8, 2, generator=g)
     past_valid = torch.tensor([[False, True, True], [True, True, True]])
     out = head.sample_actions(model, sched, obs, 1, g, noise=noise, past_valid=past_valid)
@@ -550,8 +554,8 @@ def test_training_learns_the_memory_task_and_past_tokens():
     feats, act, win, t = toy_memory_task()
     cfg = toy_cfg()
     torch.manual_seed(cfg.seed)
-    model, sched = small_model(obs_dim=4, width=48, layers=2), head.DiffusionSchedule()
-    ema, curve, _ = head.train(cfg, model, sched, lambda oi: feats[oi], act, win)  # ~10 s
+    model, sched = small_model(obs_dim=4, width=48, layers=2), diffusion.DiffusionSchedule()
+    ema, curve, _ = train.fit(cfg, model, sched, head.head_loss, lambda oi: feats[oi], act, win)  # ~10 s
     assert curve[0][1] > 0.3 and curve[-1][1] < 0.08, curve  # eps-MSE starts near 1 (measured: ~0.05 at the end)
     rows = torch.from_numpy(np.flatnonzero(t >= 12))  # the goal is only in the history here
     cand = head.sample_actions(ema, sched, feats[win["obs_idx"][rows]], 1, torch.Generator().manual_seed(0),
@@ -569,7 +573,8 @@ def test_same_seed_same_loss_trajectory():
     def run(seed):
         cfg = toy_cfg(steps=6, log_every=1, seed=seed)
         torch.manual_seed(seed)
-        _, curve, _ = head.train(cfg, small_model(obs_dim=4), head.DiffusionSchedule(), lambda oi: feats[oi], act, win)
+        _, curve, _ = train.fit(cfg, small_model(obs_dim=4), diffusion.DiffusionSchedule(), head.head_loss,
+                                lambda oi: feats[oi], act, win)
         return [loss for _, loss, _ in curve]
     first = run(0)
     assert first == run(0) and first != run(1)
@@ -583,23 +588,23 @@ def fake_runs(tmp_path, task="toy", n_episodes=6, L=30, S=16, A=3, P=2):
     d = tmp_path / task
     d.mkdir(parents=True)
     N = n_episodes * L
-    data.atomic_savez(str(d / "demos.npz"), image=g.integers(0, 255, (N, S, S, 3), dtype=np.uint8),
-                      proprio=g.standard_normal((N, P)).astype(np.float32),
-                      action=g.uniform(-2, 3, (N, A)).astype(np.float32),
-                      episode_ends=np.arange(1, n_episodes + 1) * L, seeds=np.arange(n_episodes),
-                      task=np.array(task), settings=np.array("{}"))
+    cli.atomic_savez(str(d / "demos.npz"), image=g.integers(0, 255, (N, S, S, 3), dtype=np.uint8),
+                     proprio=g.standard_normal((N, P)).astype(np.float32),
+                     action=g.uniform(-2, 3, (N, A)).astype(np.float32),
+                     episode_ends=np.arange(1, n_episodes + 1) * L, seeds=np.arange(n_episodes),
+                     task=np.array(task), settings=np.array("{}"))
     torch.manual_seed(0)
     mcfg = encoder.EncoderModelConfig(image_size=S, crop=12, channels=(8, 8, 8), emb_dim=8)
     enc = encoder.Encoder(mcfg)
-    data.atomic_save({"model_config": {**mcfg.__dict__, "channels": list(mcfg.channels)}, "encoder": enc.state_dict(),
-                      "demos_hash": data.file_hash(str(d / "demos.npz"))}, str(d / "encoder.pt"))
+    cli.atomic_save({"model_config": {**mcfg.__dict__, "channels": list(mcfg.channels)}, "encoder": enc.state_dict(),
+                     "demos_hash": cli.file_hash(str(d / "demos.npz"))}, str(d / "encoder.pt"))
     return str(tmp_path), task
 
 
 def test_checkpoint_round_trip(tmp_path):
     model = small_model()
     path = str(tmp_path / "head.pt")
-    data.atomic_save({"config": {}, "model_config": head.asdict(model.cfg), "model": model.state_dict()}, path)
+    cli.atomic_save({"config": {}, "model_config": head.asdict(model.cfg), "model": model.state_dict()}, path)
     loaded, sched, ckpt = head.load_head(path)
     obs, noise = torch.randn(2, 4, 6), torch.randn(6, 8, 2)
     a = head.sample_actions(model, sched, obs, 3, torch.Generator(), noise=noise)
@@ -614,7 +619,7 @@ def test_main_end_to_end_and_no_cache_matches_cache(tmp_path):
     model, sched, ckpt = head.load_head(f"{runs}/{task}/head_h4_ptp_s0.pt")
     assert ckpt["config"]["future"] == 16 and ckpt["config"]["past_tokens"] == 3 and ckpt["step"] == 8
     assert ckpt["model_config"]["obs_dim"] == 8 + 2 and ckpt["model_config"]["horizon"] == 20
-    assert len(ckpt["curve"]) == 4 and ckpt["cache_hash"] == data.file_hash(f"{runs}/{task}/cache.npz")
+    assert len(ckpt["curve"]) == 4 and ckpt["cache_hash"] == cli.file_hash(f"{runs}/{task}/cache.npz")
     lo, hi = np.asarray(ckpt["stats"]["action"]["min"]), np.asarray(ckpt["stats"]["action"]["max"])
     demos = data.load_demos(f"{runs}/{task}/demos.npz")
     assert np.allclose(lo, demos["action"].min(0)) and np.allclose(hi, demos["action"].max(0))
@@ -630,7 +635,7 @@ def test_main_end_to_end_and_no_cache_matches_cache(tmp_path):
 
 @pytest.mark.parametrize("kw", [dict(history=16, past_tokens=16), dict(history=3), dict(history=1)])
 def test_main_rejects_bad_flags(tmp_path, kw):
-    with pytest.raises(data.UserError):
+    with pytest.raises(cli.UserError):
         head.main(head.Config(runs=str(tmp_path), **kw))
 
 
@@ -649,7 +654,7 @@ def test_variant_names():
 # ==============================================================================================
 
 
-def cli(*args, cwd=None):
+def run_script(*args, cwd=None):
     r = subprocess.run([sys.executable, *args], capture_output=True, text=True, cwd=cwd or HERE,
                        env={**os.environ, "OMP_NUM_THREADS": "1"})
     return r
@@ -668,7 +673,7 @@ def tiny_runs(tmp_path_factory):
          "--episodes", "2", "--samples", "3", "--gifs", "1", "--gif-size", "32", "--runs", runs],
     ]
     for s in steps:
-        r = cli(os.path.join(HERE, s[0]), *s[1:])
+        r = run_script(os.path.join(HERE, s[0]), *s[1:])
         assert r.returncode == 0, f"{s[0]} failed:\n{r.stderr[-2000:]}"
     return runs
 
@@ -680,11 +685,11 @@ def test_tiny_end_to_end_artefacts(tiny_runs):
     assert ckpt["demos_hash"] == demos["hash"] and ckpt["step"] == 4
     z = np.load(os.path.join(d, "cache.npz"))
     assert z["emb"].shape == (len(demos["image"]), enc.cfg.emb_dim)
-    assert str(z["encoder_hash"]) == data.file_hash(os.path.join(d, "encoder.pt"))
+    assert str(z["encoder_hash"]) == cli.file_hash(os.path.join(d, "encoder.pt"))
     h = torch.load(os.path.join(d, "head_h4_ptp_s0.pt"), weights_only=True)
     assert h["config"]["history"] == 4 and h["config"]["past_tokens"] == 3
     assert h["model_config"]["horizon"] == 4 + data.FUTURE_TOKENS[4]
-    assert h["cache_hash"] == data.file_hash(os.path.join(d, "cache.npz"))
+    assert h["cache_hash"] == cli.file_hash(os.path.join(d, "cache.npz"))
     ev = json.load(open(os.path.join(d, "eval_h4_ptp_s0_3.json")))
     assert [e["seed"] for e in ev["episodes"]] == [data.EVAL_SEED_BASE, data.EVAL_SEED_BASE + 1]
     assert all(1 <= e["steps"] <= 160 for e in ev["episodes"])
@@ -737,8 +742,8 @@ def test_encoder_crop_random_in_train_centre_in_eval():
 def test_stale_cache_is_rebuilt(tiny_runs, capsys):
     d = os.path.join(tiny_runs, "lh_aloha")
     z = dict(np.load(os.path.join(d, "cache.npz")))
-    data.atomic_savez(os.path.join(d, "cache.npz"), emb=z["emb"] * 0, encoder_hash=np.array("0" * 16),
-                      demos_hash=z["demos_hash"])
+    cli.atomic_savez(os.path.join(d, "cache.npz"), emb=z["emb"] * 0, encoder_hash=np.array("0" * 16),
+                     demos_hash=z["demos_hash"])
     assert cache.check_cache(tiny_runs, "lh_aloha") == "built from another encoder.pt"
     cache.ensure_cache(tiny_runs, "lh_aloha")
     assert "building it" in capsys.readouterr().out
@@ -755,7 +760,7 @@ import signal
 import time
 
 # Runs every bad-input case through the real command line (the file's `if __name__ == "__main__"` block,
-# argv, argparse, data.run_main) in ONE interpreter: a fresh one per case would cost ~2 s of imports
+# argv, argparse, cli.run_main) in ONE interpreter: a fresh one per case would cost ~2 s of imports
 # each. Warnings are made to show every time and anything uncaught prints its traceback, as it would
 # at the shell. Prints one JSON line per case: exit code and stderr.
 CLI_DRIVER = r"""
@@ -832,11 +837,11 @@ def bad_runs(tiny_runs, tmp_path_factory):
     damage(variant("demos_flipped") / "demos.npz", "flip")
     d = variant("new_demos")                       # the demos changed after the encoder was trained
     z = dict(np.load(d / "demos.npz"))
-    data.atomic_savez(str(d / "demos.npz"), **{**z, "settings": np.array(str(z["settings"]) + " ")})
+    cli.atomic_savez(str(d / "demos.npz"), **{**z, "settings": np.array(str(z["settings"]) + " ")})
     d = variant("new_encoder")                     # the encoder changed after the head was trained
     ck = torch.load(d / "encoder.pt", weights_only=True)
     ck["encoder"]["proj.bias"] += 1.0
-    data.atomic_save(ck, str(d / "encoder.pt"))
+    cli.atomic_save(ck, str(d / "encoder.pt"))
     d = variant("renamed")                         # an h4 head copied over the default h16 head's name
     shutil.copy2(d / "head_h4_ptp_s0.pt", d / "head_h16_ptp_s0.pt")
     other = root / "other"
@@ -969,16 +974,16 @@ def test_unwritable_runs_folder_fails_before_any_work(bad_runs, tmp_path):
 def test_sigkill_during_save_keeps_the_previous_checkpoint(tmp_path):
     path = str(tmp_path / "head.pt")
     good, new = {"w": torch.zeros(300_000)}, {"w": torch.ones(300_000)}
-    data.atomic_save(good, path)
+    cli.atomic_save(good, path)
     buf = __import__("io").BytesIO()
     torch.save(new, buf)
     (tmp_path / "new.bin").write_bytes(buf.getvalue())
     # 1) killed for certain in the middle of writing: half the new file is on disk when the kill comes
-    mid_write = ("import sys, time; sys.path.insert(0, sys.argv[1]); import data\n"
+    mid_write = ("import sys, time; sys.path.insert(0, sys.argv[1]); import cli\n"
                  "blob = open(sys.argv[3], 'rb').read()\n"
                  "def write(fh):\n"
                  "    fh.write(blob[:len(blob) // 2]); fh.flush(); print('half', flush=True); time.sleep(60)\n"
-                 "data._atomic_write(sys.argv[2], write)\n")
+                 "cli._atomic_write(sys.argv[2], write)\n")
     p = subprocess.Popen([sys.executable, "-c", mid_write, HERE, path, str(tmp_path / "new.bin")],
                          stdout=subprocess.PIPE, text=True)
     assert p.stdout.readline().strip() == "half"
@@ -986,18 +991,18 @@ def test_sigkill_during_save_keeps_the_previous_checkpoint(tmp_path):
     p.wait()
     leftovers = [f for f in os.listdir(tmp_path) if f not in ("head.pt", "new.bin")]
     assert leftovers and all(f.startswith(".tmp_") for f in leftovers)  # the half file exists, under a temp name
-    assert torch.equal(data.load_torch(path, "head", "-")["w"], good["w"])
+    assert torch.equal(cli.load_torch(path, "head", "-")["w"], good["w"])
     # 2) a loop of real saves killed at an arbitrary moment: the file is one whole version or the other
-    loop = ("import sys, torch; sys.path.insert(0, sys.argv[1]); import data\n"
+    loop = ("import sys, torch; sys.path.insert(0, sys.argv[1]); import cli\n"
             "print('ready', flush=True)\n"
             "for i in range(10**6):\n"
-            "    data.atomic_save({'w': torch.full((300_000,), float(i % 2))}, sys.argv[2])\n")
+            "    cli.atomic_save({'w': torch.full((300_000,), float(i % 2))}, sys.argv[2])\n")
     p = subprocess.Popen([sys.executable, "-c", loop, HERE, path], stdout=subprocess.PIPE, text=True)
     assert p.stdout.readline().strip() == "ready"
     time.sleep(0.5)
     p.send_signal(signal.SIGKILL)
     p.wait()
-    w = data.load_torch(path, "head", "-")["w"]
+    w = cli.load_torch(path, "head", "-")["w"]
     assert torch.equal(w, good["w"]) or torch.equal(w, new["w"])
     assert all(f.startswith(".tmp_") for f in os.listdir(tmp_path) if f not in ("head.pt", "new.bin"))
 
@@ -1032,14 +1037,14 @@ def test_head_interrupt_then_resume_is_bit_identical(tmp_path, monkeypatch):
     final, resume = f"{runs_b}/{task}/head_h4_ptp_s0.pt", f"{runs_b}/{task}/head_h4_ptp_s0.resume.pt"
     handler = signal.getsignal(signal.SIGINT)
     sigint_at_call(monkeypatch, 6)                                           # Ctrl-C during step 6
-    with pytest.raises(data.Interrupted, match="at step 6 of 12.*--resume"):
+    with pytest.raises(cli.Interrupted, match="at step 6 of 12.*--resume"):
         head.main(head.Config(task=task, runs=runs_b, **base))
     monkeypatch.undo()
     assert os.path.exists(resume) and not os.path.exists(final)
     assert signal.getsignal(signal.SIGINT) is handler                        # Ctrl-C's handler was put back
-    with pytest.raises(data.UserError, match="holds an interrupted run"):   # a fresh run would lose it
+    with pytest.raises(cli.UserError, match="holds an interrupted run"):   # a fresh run would lose it
         head.main(head.Config(task=task, runs=runs_b, **base))
-    with pytest.raises(data.UserError, match="other settings.*lr"):
+    with pytest.raises(cli.UserError, match="other settings.*lr"):
         head.main(head.Config(task=task, runs=runs_b, **{**base, "lr": 2e-3}, resume=True))
     head.main(head.Config(task=task, runs=runs_b, **base, resume=True))
     resumed = torch.load(final, weights_only=True)
@@ -1066,7 +1071,7 @@ def test_encoder_interrupt_then_resume_is_bit_identical(tmp_path, monkeypatch):
     encoder.main(encoder.Config(task=task, runs=runs_a, **base))
     runs_b, _ = fake_runs(tmp_path / "b")
     sigint_at_call(monkeypatch, 3)
-    with pytest.raises(data.Interrupted, match="at step 3 of 6"):
+    with pytest.raises(cli.Interrupted, match="at step 3 of 6"):
         encoder.main(encoder.Config(task=task, runs=runs_b, **base))
     monkeypatch.undo()
     encoder.main(encoder.Config(task=task, runs=runs_b, **base, resume=True))
@@ -1090,7 +1095,7 @@ def test_nan_loss_stops_and_keeps_the_good_checkpoint(tmp_path, monkeypatch):
         calls.append(1)
         return real(*args) * (float("nan") if len(calls) == 5 else 1.0)
     monkeypatch.setattr(head, "head_loss", nan_at_5)
-    with pytest.raises(data.UserError, match="diverged at step 5"):
+    with pytest.raises(cli.UserError, match="diverged at step 5"):
         head.main(cfg)
     after = snapshot(f"{runs}/{task}")
     assert after[os.path.basename(path)] == before[os.path.basename(path)]  # the good head, untouched
@@ -1126,7 +1131,7 @@ def test_ctrl_c_through_the_cli_saves_a_resumable_state(bad_runs, tmp_path):
     last = err.replace("\r", "\n").strip().splitlines()[-1]
     assert p.returncode == 130 and "Traceback" not in err, err[-2000:]
     assert last.startswith("error: interrupted at step") and "--resume" in last
-    st = data.load_torch(os.path.join(d, "head_h4_ptp_s0.resume.pt"), "resume", "-")
+    st = cli.load_torch(os.path.join(d, "head_h4_ptp_s0.resume.pt"), "resume", "-")
     assert st["step"] >= 5 and st["config"]["steps"] == 100000
     assert snapshot(d)["head_h4_ptp_s0.pt"] == before["head_h4_ptp_s0.pt"]   # the finished head, untouched
 
@@ -1134,9 +1139,9 @@ def test_ctrl_c_through_the_cli_saves_a_resumable_state(bad_runs, tmp_path):
 def test_eval_records_what_it_evaluated(tiny_runs):
     d = os.path.join(tiny_runs, "lh_aloha")
     ev = json.load(open(os.path.join(d, "eval_h4_ptp_s0_3.json")))
-    assert ev["head_hash"] == data.file_hash(os.path.join(d, "head_h4_ptp_s0.pt"))
-    assert ev["encoder_hash"] == data.file_hash(os.path.join(d, "encoder.pt"))
-    assert ev["rollouts_hash"] == data.file_hash(os.path.join(d, "eval_h4_ptp_s0_3.npz"))
+    assert ev["head_hash"] == cli.file_hash(os.path.join(d, "head_h4_ptp_s0.pt"))
+    assert ev["encoder_hash"] == cli.file_hash(os.path.join(d, "encoder.pt"))
+    assert ev["rollouts_hash"] == cli.file_hash(os.path.join(d, "eval_h4_ptp_s0_3.npz"))
 
 
 def test_damaged_cache_is_rebuilt(tmp_path, bad_runs, capsys):

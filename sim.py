@@ -1,0 +1,272 @@
+"""The MuJoCo machinery every task shares: grippers in raw MJCF, the Env base class, expert Plans.
+
+Idea: a gripper is a free body welded to a mocap target, so it grasps by friction; a task (envs.py)
+only adds its objects, its reset distribution, its success rule and its scripted expert.
+
+Interface (gymnasium's shape, without the dependency):
+    env = envs.make("lh_aloha");  obs, info = env.reset(seed=0)
+    obs, reward, terminated, truncated, info = env.step(action);  info["success"]
+    obs = {"image": (S, S, 3) uint8, "proprio": (P,) float32};  env.render(size) -> (size, size, 3)
+    env.expert(rng) -> (T, A) planned expert actions for the episode just reset.
+
+Action: per arm [x, y, z, grip] - the absolute target of the tool-centre point (between the finger
+pads) in metres in the world frame (table top at z = 0) and the gripper command (1 open, 0 closed).
+Targets are clipped to the workspace; the hand moves toward its target at most MAX_SPEED.
+Proprio: per arm [x, y, z, opening] - the measured tool-centre point and finger opening (metres).
+Control runs at 10 Hz (25 physics steps of 4 ms per control step).
+"""
+from __future__ import annotations
+
+import os
+
+os.environ.setdefault("MUJOCO_GL", "egl")   # headless rendering; must be set before importing mujoco
+
+import mujoco
+import numpy as np
+
+CONTROL_DT = 0.1                  # seconds per control step (10 Hz)
+PHYSICS_DT = 0.004
+SUBSTEPS = round(CONTROL_DT / PHYSICS_DT)
+MAX_SPEED = 0.4                   # m/s: a target farther than MAX_SPEED * CONTROL_DT is approached over several steps
+FINGER_OPEN = 0.035               # half-gap between the finger pads when open (m)
+WORKSPACE_LO = np.array([-0.35, -0.30, 0.018])
+WORKSPACE_HI = np.array([0.35, 0.30, 0.30])
+
+
+# ----------------------------------------------------------------------------------------------
+# MJCF building blocks
+
+def hand_xml(name: str, pos, rgba: str, finger_damping: float = 2.0) -> str:
+    """A floating parallel gripper: a free body (gravity-compensated) welded to a mocap target.
+
+    PITFALL: fingers attached to a mocap body slip - mocap bodies are kinematic, so their contacts
+    carry no relative velocity. The hand is a real free body pulled along by a weld instead.
+    The body origin is the tool-centre point (TCP): the middle of the finger pads.
+    `finger_damping` sets how fast the fingers close: fast fingers can ride over a thin object.
+    """
+    x, y, z = pos
+    finger = ('<geom type="box" size="0.012 0.005 0.035" pos="0 {s}0.005 0.025" mass="0.02" '
+              'condim="4" friction="1.5 0.02 0.001" rgba="{rgba}"/>')
+    return f"""
+    <body name="{name}_target" mocap="true" pos="{x} {y} {z}"/>
+    <body name="{name}" pos="{x} {y} {z}" gravcomp="1">
+      <freejoint name="{name}_free"/>
+      <geom type="box" size="0.02 0.05 0.012" pos="0 0 0.072" mass="0.3" rgba="{rgba}"/>
+      <geom type="cylinder" size="0.008 0.05" pos="0 0 0.13" mass="0.05" rgba="{rgba}"/>
+      <body name="{name}_fl" gravcomp="1">
+        <joint name="{name}_fl" type="slide" axis="0 1 0" range="0 0.04" damping="{finger_damping}"/>
+        {finger.format(s="", rgba=rgba)}
+      </body>
+      <body name="{name}_fr" gravcomp="1">
+        <joint name="{name}_fr" type="slide" axis="0 -1 0" range="0 0.04" damping="{finger_damping}"/>
+        {finger.format(s="-", rgba=rgba)}
+      </body>
+    </body>"""
+
+
+def hand_extras(name: str) -> str:
+    """Weld to the mocap target, coupled fingers, one position actuator (inside <mujoco>)."""
+    return f"""
+  <equality>
+    <weld body1="{name}_target" body2="{name}" solref="0.01 1" relpose="0 0 0 1 0 0 0"/>
+    <joint joint1="{name}_fr" joint2="{name}_fl" polycoef="0 1 0 0 0"/>
+  </equality>
+  <contact><exclude body1="{name}_fl" body2="{name}_fr"/></contact>
+  <actuator><position name="{name}_grip" joint="{name}_fl" kp="200" ctrlrange="0 0.04"/></actuator>"""
+
+
+def scene_xml(body: str, extras: str, size: int = 256) -> str:
+    # Shadows and multisampling dominate software-rendering cost: both off (0.4 ms instead of 30 ms).
+    return f"""
+<mujoco>
+  <option timestep="{PHYSICS_DT}" integrator="implicitfast" cone="elliptic" impratio="10"/>
+  <visual>
+    <quality shadowsize="0" offsamples="0"/>
+    <global offwidth="{size}" offheight="{size}"/>
+    <headlight ambient="0.45 0.45 0.45" diffuse="0.5 0.5 0.5"/>
+  </visual>
+  <worldbody>
+    <light pos="0 0 1.5" dir="0 0 -1" castshadow="false" diffuse="0.4 0.4 0.4"/>
+    <geom name="table" type="box" size="0.42 0.36 0.02" pos="0 0 -0.02" rgba="0.55 0.52 0.48 1"/>
+    <camera name="main" pos="0 -0.4 0.9" xyaxes="1 0 0 0 0.906 0.423" fovy="42"/>
+    {body}
+  </worldbody>
+  {extras}
+</mujoco>"""
+
+
+# ----------------------------------------------------------------------------------------------
+# The shared environment machinery
+
+class Env:
+    """Base class: physics stepping, hands, rendering, success bookkeeping. Subclasses define the
+    scene (`xml`), the reset distribution (`_reset_objects`), `_check_success` and `expert`."""
+
+    hands: tuple = ()
+    max_steps = 200
+    name = "env"
+
+    def __init__(self, image_size: int = 64):
+        self.image_size = image_size
+        self.model = mujoco.MjModel.from_xml_string(self.xml())
+        self.data = mujoco.MjData(self.model)
+        self._renderers = {}
+        m = self.model
+        self._mocap = [m.body(f"{h}_target").mocapid[0] for h in self.hands]
+        self._hand_body = [m.body(h).id for h in self.hands]
+        self._finger_qadr = [m.jnt_qposadr[m.joint(f"{h}_fl").id] for h in self.hands]
+        self._grip_act = [m.actuator(f"{h}_grip").id for h in self.hands]
+        self.action_dim = 4 * len(self.hands)
+        self.proprio_dim = 4 * len(self.hands)
+        self.action_low = np.tile(np.r_[WORKSPACE_LO, 0.0], len(self.hands)).astype(np.float32)
+        self.action_high = np.tile(np.r_[WORKSPACE_HI, 1.0], len(self.hands)).astype(np.float32)
+
+    # -- subclass hooks
+    def xml(self) -> str: raise NotImplementedError
+    def _reset_objects(self, rng): raise NotImplementedError
+    def _check_success(self) -> bool: raise NotImplementedError
+    def _track(self): pass                                   # per-step bookkeeping (e.g. "visited centre")
+    def expert(self, rng) -> np.ndarray: raise NotImplementedError
+
+    # -- gymnasium-like API
+    def reset(self, seed: int):
+        self.rng = np.random.default_rng(seed)
+        mujoco.mj_resetData(self.model, self.data)
+        self.home = self._home_poses()
+        for i, p in enumerate(self.home):
+            self._set_hand(i, p)
+        self._reset_objects(self.rng)
+        self.data.ctrl[self._grip_act] = FINGER_OPEN
+        mujoco.mj_forward(self.model, self.data)
+        # let the objects settle on the table before the first observation
+        for _ in range(SUBSTEPS):
+            mujoco.mj_step(self.model, self.data)
+        self.t = 0
+        self.success = False
+        return self._obs(), self._info()
+
+    def step(self, action):
+        a = np.clip(np.asarray(action, dtype=np.float64).reshape(len(self.hands), 4),
+                    self.action_low.reshape(-1, 4), self.action_high.reshape(-1, 4))
+        d = self.data
+        start = d.mocap_pos[self._mocap].copy()                        # (n_hands, 3)
+        delta = a[:, :3] - start
+        dist = np.linalg.norm(delta, axis=1, keepdims=True)
+        step_max = MAX_SPEED * CONTROL_DT
+        end = start + delta * np.minimum(1.0, step_max / np.maximum(dist, 1e-9))
+        d.ctrl[self._grip_act] = a[:, 3] * FINGER_OPEN
+        for k in range(SUBSTEPS):                                       # move the targets smoothly
+            d.mocap_pos[self._mocap] = start + (end - start) * (k + 1) / SUBSTEPS
+            mujoco.mj_step(self.model, d)
+        self.t += 1
+        self._track()
+        self.success = self.success or self._check_success()
+        terminated = self.success
+        truncated = self.t >= self.max_steps and not terminated
+        return self._obs(), float(self.success), terminated, truncated, self._info()
+
+    def render(self, size: int = 192, camera: str = "main") -> np.ndarray:
+        if size not in self._renderers:
+            self._renderers[size] = mujoco.Renderer(self.model, size, size)
+        r = self._renderers[size]
+        r.update_scene(self.data, camera=camera)
+        return r.render()
+
+    def close(self):
+        for r in self._renderers.values():
+            r.close()
+        self._renderers = {}
+
+    # -- helpers
+    def _home_poses(self):
+        raise NotImplementedError
+
+    def _set_hand(self, i, pos):
+        m, d = self.model, self.data
+        d.mocap_pos[self._mocap[i]] = pos
+        qadr = m.jnt_qposadr[m.body_jntadr[self._hand_body[i]]]
+        d.qpos[qadr:qadr + 3] = pos
+        d.qpos[qadr + 3:qadr + 7] = [1, 0, 0, 0]
+        d.qpos[self._finger_qadr[i]] = FINGER_OPEN
+        d.qpos[self._finger_qadr[i] + 1] = FINGER_OPEN
+
+    def tcp(self, i) -> np.ndarray:
+        return self.data.xpos[self._hand_body[i]].copy()
+
+    def opening(self, i) -> float:
+        return float(self.data.qpos[self._finger_qadr[i]])
+
+    def _obs(self):
+        proprio = np.concatenate([np.r_[self.tcp(i), self.opening(i)] for i in range(len(self.hands))])
+        return {"image": self.render(self.image_size), "proprio": proprio.astype(np.float32)}
+
+    def _info(self):
+        return {"success": self.success, "t": self.t}
+
+    def body_pos(self, name) -> np.ndarray:
+        return self.data.body(name).xpos.copy()
+
+    def set_object_pose(self, name, pos, yaw=0.0):
+        """Put free body `name` at `pos` with rotation `yaw` about z, at rest (resets, tests)."""
+        m, d = self.model, self.data
+        j = m.body(name).jntadr[0]
+        qadr, vadr = m.jnt_qposadr[j], m.jnt_dofadr[j]
+        d.qpos[qadr:qadr + 7] = np.r_[pos, np.cos(yaw / 2), 0, 0, np.sin(yaw / 2)]
+        d.qvel[vadr:vadr + 6] = 0
+        mujoco.mj_forward(m, d)
+
+
+# ----------------------------------------------------------------------------------------------
+# Expert plans: waypoints joined by smooth (smoothstep) segments, with noise on every waypoint,
+# every segment duration, and a little smooth jitter on top.
+
+class Plan:
+    """Accumulates per-arm keyframes; `actions()` returns the dense (T, A) action sequence."""
+
+    def __init__(self, starts, grips, rng):
+        self.rng = rng
+        self.keys = [[(0, np.asarray(p, float), g)] for p, g in zip(starts, grips)]
+        self.t = 0
+
+    def move(self, arm, target, steps, grip=None, others_hold=True):
+        """Arm `arm` goes to `target` over `steps` (+-1 random) control steps; others hold."""
+        steps = max(1, steps + int(self.rng.integers(-1, 2)))
+        self.t += steps
+        last = self.keys[arm][-1]
+        self.keys[arm].append((self.t, np.asarray(target, float), last[2] if grip is None else grip))
+        return self
+
+    def wait(self, steps):
+        """Advance the clock by `steps` (+-1). PITFALL: an arm holds still only once `sync()` gives it
+        a keyframe at the new time; otherwise its next `move` is stretched over the wait."""
+        self.t += max(1, steps + int(self.rng.integers(-1, 2)))
+        return self
+
+    def sync(self):
+        """Align every arm's last keyframe time with the plan's clock (they hold still meanwhile)."""
+        for keys in self.keys:
+            if keys[-1][0] < self.t:
+                keys.append((self.t, keys[-1][1], keys[-1][2]))
+        return self
+
+    def actions(self, tail=10, jitter=0.002) -> np.ndarray:
+        """`jitter`: scale of the smooth route noise, one number or one per axis (x, y, z)."""
+        self.sync()
+        T = self.t + tail
+        out = []
+        for keys in self.keys:
+            arm = np.zeros((T, 4))
+            for (t0, p0, g0), (t1, p1, g1) in zip(keys[:-1], keys[1:]):
+                u = (np.arange(t0, t1) + 1 - t0) / max(1, t1 - t0)
+                u = u * u * (3 - 2 * u)                                  # smoothstep: no jerks at waypoints
+                arm[t0:t1, :3] = p0 + (p1 - p0) * u[:, None]
+                arm[t0:t1, 3] = g1
+            arm[keys[-1][0]:, :3] = keys[-1][1]
+            arm[keys[-1][0]:, 3] = keys[-1][2]
+            # smooth jitter: low-pass filtered noise so the route varies without shaking the grasp
+            n = self.rng.normal(0, 1, (T, 3)) * jitter
+            for k in range(1, T):
+                n[k] = 0.7 * n[k - 1] + 0.3 * n[k]
+            arm[:, :3] += n * 3
+            out.append(arm)
+        return np.concatenate(out, axis=1).astype(np.float32)

@@ -1,0 +1,161 @@
+"""The optimisation loop both training stages share (encoder.py's stage 1 and head.py's stage 3).
+
+Idea: nothing here is specific to PTP. It is Diffusion Policy's recipe, AdamW with betas (0.9, 0.95),
+linear warm-up then a cosine learning rate, gradient clipping and an EMA of the weights (the EMA is what
+gets saved and evaluated), plus what a long run on a shared 2-core machine needs:
+
+- a NaN or infinite loss stops training BEFORE the bad step is applied, and nothing is saved;
+- Ctrl-C / SIGTERM finish the current step, save a resumable state and exit (deferred_interrupt);
+- that state is also saved every --save-every steps, and `--resume` continues from it BIT-IDENTICALLY
+  to an uninterrupted run (load_resume refuses a state made with other flags or inputs);
+- the final checkpoint replaces the resumable state only once it is safely on disk (save_final).
+
+Each stage passes its own loss (head.head_loss) and its own obs_fn: cached embeddings for the head,
+the encoder applied to freshly cropped frames for stage 1. Shapes: B batch, To observation steps,
+H action tokens, A action dim, E+P features of one observation step.
+"""
+import copy
+import math
+import os
+import signal
+import threading
+import time
+from dataclasses import asdict
+
+import numpy as np
+import torch
+import torch.nn as nn
+from tqdm import tqdm
+
+import cli
+
+
+def fit(cfg, model, sched, loss_fn, obs_fn, actions, win, resume_path=None, run_config=None, generators=None):
+    """AdamW + warm-up/cosine lr + EMA. loss_fn(model, sched, obs, act, pad_before, generator) -> scalar
+    (head.head_loss); obs_fn(obs_idx (B,To)) -> (B,To,E+P); actions (N,A) in [-1,1]; win: data.window_indices
+    as tensors. Returns (ema model, curve [(step, mean loss, seconds)], seconds).
+
+    Faults (encoder.py trains through here too): a NaN/inf loss or gradient stops training BEFORE the step is
+    applied, and nothing is saved, so an older checkpoint stays as it was. With resume_path, the whole training
+    state is saved there every cfg.save_every steps and on Ctrl-C / SIGTERM, and cfg.resume restores it: model,
+    EMA, AdamW, lr schedule, the batch RNG, the noise generator and `generators` (e.g. the encoder's crops),
+    so a resumed run ends BIT-IDENTICAL to an uninterrupted one. run_config (default: cfg, plus whatever
+    the caller adds, e.g. input hashes) must equal the saved one for a resume."""
+    rng = np.random.default_rng(cfg.seed)  # which samples make each batch
+    gen = torch.Generator(actions.device).manual_seed(cfg.seed)  # diffusion noise and steps
+    gens = {"noise": gen, **(generators or {})}
+    ema = copy.deepcopy(model).requires_grad_(False)
+    opt = torch.optim.AdamW(model.parameters(), lr=cfg.lr, betas=(0.9, 0.95), weight_decay=cfg.weight_decay)
+    warm = max(1, min(cfg.warmup, cfg.steps // 10))
+    cosine = lambda s: 0.5 * (1 + math.cos(math.pi * (s - warm) / max(1, cfg.steps - warm)))
+    lr_sched = torch.optim.lr_scheduler.LambdaLR(opt, lambda s: (s + 1) / warm if s < warm else cosine(s))
+    run_config = run_config or asdict(cfg)
+    n, start, curve, running, spent = win["obs_idx"].shape[0], 0, [], 0.0, 0.0
+    if resume_path and cfg.resume:
+        st = load_resume(resume_path, run_config)
+        for obj, key in ((model, "model"), (ema, "ema"), (opt, "opt"), (lr_sched, "lr_sched")):
+            obj.load_state_dict(st[key])
+        rng.bit_generator.state = st["batch_rng"]
+        for k, g in gens.items():
+            g.set_state(st["generators"][k])
+        start, curve, running, spent = st["step"], [tuple(c) for c in st["curve"]], st["running"], st["seconds"]
+        print(f"resuming at step {start} of {cfg.steps} from {resume_path}")
+    elif resume_path and os.path.exists(resume_path):  # never silently overwrite an interrupted run's progress
+        raise cli.UserError(f"{resume_path} holds an interrupted run: add --resume to continue it, or delete it "
+                            f"to start over")
+
+    def save_resume(done):  # the state after `done` complete steps: all a resume needs to continue identically
+        cli.atomic_save({"config": run_config, "step": done, "model": model.state_dict(), "ema": ema.state_dict(),
+                         "opt": opt.state_dict(), "lr_sched": lr_sched.state_dict(),
+                         "batch_rng": rng.bit_generator.state, "curve": curve, "running": running,
+                         "generators": {k: g.get_state() for k, g in gens.items()},
+                         "seconds": time.time() - t0}, resume_path)
+
+    t0 = time.time() - spent
+    bar = tqdm(range(start, cfg.steps), initial=start, total=cfg.steps, desc=f"head To={model.cfg.n_obs}",
+               mininterval=1.0)
+    with deferred_interrupt(enabled=resume_path is not None) as stop:
+        for step in bar:
+            idx = torch.from_numpy(rng.integers(0, n, cfg.batch_size)).to(actions.device)  # (B,)
+            obs = obs_fn(win["obs_idx"][idx])  # (B, To, E+P)
+            act = actions[win["act_idx"][idx]]  # (B, H, A)
+            loss = loss_fn(model, sched, obs, act, win["act_pad_before"][idx], gen)
+            opt.zero_grad(set_to_none=True)
+            loss.backward()
+            loss_value, grad_norm = loss.item(), float(nn.utils.clip_grad_norm_(model.parameters(), cfg.grad_clip))
+            if not math.isfinite(loss_value + grad_norm):  # checked before opt.step: the weights are still good
+                bar.close()
+                kept = f" (then delete {resume_path}, the state at an earlier step)" \
+                    if resume_path and os.path.exists(resume_path) else ""
+                raise cli.UserError(f"training diverged at step {step + 1} (loss {loss_value}, gradient norm "
+                                    f"{grad_norm}); stopped without saving, earlier checkpoints are untouched; "
+                                    f"try a lower --lr{kept}")
+            opt.step()
+            lr_sched.step()
+            with torch.no_grad():  # EMA with DP's warm-up: early on the average follows the raw weights closely
+                decay = min(1 - (1 + step) ** -cfg.ema_power, 0.9999)
+                for p_ema, p in zip(ema.parameters(), model.parameters()):
+                    p_ema.lerp_(p, 1 - decay)
+            running += loss_value
+            bar.set_postfix(loss=f"{loss_value:.4f}", refresh=False)
+            if (step + 1) % cfg.log_every == 0 or step + 1 == cfg.steps:
+                k = (step % cfg.log_every) + 1  # steps since the last log line
+                curve.append((step + 1, running / k, time.time() - t0))
+                tqdm.write(f"step {step + 1:6d} | loss {running / k:.4f} | lr {lr_sched.get_last_lr()[0]:.2e} "
+                           f"| {curve[-1][2]:.0f} s")
+                running = 0.0
+            if stop or (resume_path and cfg.save_every and (step + 1) % cfg.save_every == 0 and step + 1 < cfg.steps):
+                save_resume(step + 1)  # periodic: a SIGKILL loses at most save_every steps
+            if stop:
+                bar.close()
+                raise cli.Interrupted(f"interrupted at step {step + 1} of {cfg.steps}; the training state is in "
+                                      f"{resume_path}: rerun the same command with --resume to continue")
+    return ema, curve, time.time() - t0
+
+
+class deferred_interrupt:
+    """Ctrl-C / SIGTERM only set a flag, read between two steps, so the saved state is never half a step.
+    A second Ctrl-C stops at once (the last periodic save remains). Signals can only be caught in the main
+    thread; elsewhere, or when disabled, Ctrl-C behaves as usual."""
+
+    def __init__(self, enabled=True):
+        self.enabled, self.hits, self.old = enabled and threading.current_thread() is threading.main_thread(), [], {}
+
+    def handler(self, signum, frame):
+        if self.hits:
+            raise KeyboardInterrupt
+        self.hits.append(signum)
+        tqdm.write("interrupt: saving a resumable state after this step (Ctrl-C again to quit at once)")
+
+    def __enter__(self):
+        if self.enabled:
+            self.old = {s: signal.signal(s, self.handler) for s in (signal.SIGINT, signal.SIGTERM)}
+        return self.hits  # a list: empty (falsy) until a signal arrives
+
+    def __exit__(self, *exc):
+        for s, h in self.old.items():
+            signal.signal(s, h)
+
+
+def load_resume(path, run_config):
+    """The saved training state, refused when it was made with other settings or inputs."""
+    if not os.path.exists(path):
+        raise cli.UserError(f"--resume: there is no interrupted run to continue ({path} not found); "
+                            f"drop --resume to start afresh")
+    st = cli.load_torch(path, "resumable training state", f"rm {path} && the same command without --resume",
+                        keys=("config", "step", "model", "ema", "opt", "lr_sched", "batch_rng", "generators"))
+    ignore = {"resume", "save_every"}  # may differ between the two runs without changing a single weight
+    old = st["config"]
+    diff = [f"{k}: {old.get(k)} then, {run_config.get(k)} now"
+            for k in sorted(set(old) | set(run_config)) if k not in ignore and old.get(k) != run_config.get(k)]
+    if diff:
+        raise cli.UserError(f"{path} was made with other settings or inputs ({'; '.join(diff)}); rerun with the "
+                            f"original flags, or delete it to start over")
+    return st
+
+
+def save_final(ckpt, path, resume_path):
+    """Write the finished checkpoint, then drop the resumable state it supersedes (in that order)."""
+    cli.atomic_save(ckpt, path)
+    if os.path.exists(resume_path):
+        os.remove(resume_path)
