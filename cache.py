@@ -7,7 +7,8 @@ multistage recipe). The head then trains on (N, E) floats instead of (N, S, S, 3
 Reads   runs/<task>/encoder.pt, runs/<task>/demos.npz
 Writes  runs/<task>/cache.npz = {emb (N, E) float32, encoder_hash, demos_hash}
 
-    python cache.py --task lh_aloha       # head.py also builds it on the way when missing or stale
+    python cache.py --task lh_aloha       # 2.6 s for 7,090 frames on 2 idle cores; head.py also builds it
+                                          # on the way when it is missing or stale
 
 PITFALL: the cache must come from the encoder in eval mode (centre crop, no augmentation) - the
 same function infer.py applies to live frames. A cache built from another encoder, or from other

@@ -9,7 +9,8 @@ Reads   runs/<task>/demos.npz (made on the way by data.py's defaults when missin
 Writes  runs/<task>/encoder.pt = {config, model_config, encoder (EMA weights), stats, demos_hash, curve}
         runs/<task>/encoder.resume.pt while training (every --save-every steps and on Ctrl-C; removed at the end)
 
-    python encoder.py --task lh_aloha          # measured time: see README
+    python encoder.py --task lh_aloha          # 6.0 min on 2 idle cores (5000 steps, batch 32), after 12.1 s
+                                               # collecting the 100 demos when they are missing
     python encoder.py --task lh_aloha --resume # continue an interrupted run, bit-identically
 
 Shapes: B batch, To = 2 observation steps, S image side, C crop side, E embedding dim.
@@ -20,8 +21,8 @@ Notable choices
 - Spatial softmax: each feature map becomes the expected (x, y) of its activation - a keypoint.
   Positions are what a manipulation policy needs, and a keypoint is translation-equivariant.
 - Random crop (train) / centre crop (eval) of CROP of the S-pixel frame: a few pixels of shift.
-- The short-context policy is head.py's own Denoiser and training loop: one implementation of
-  the diffusion policy, used at both context lengths.
+- The short-context policy is head.py's own Denoiser and head_loss, fitted by train.py's loop: one
+  implementation of the diffusion policy, used at both context lengths.
 """
 from __future__ import annotations
 
@@ -149,7 +150,7 @@ class Config:
 
 
 class ShortContextPolicy(nn.Module):
-    """Encoder + head.py's Denoiser behind the Denoiser's interface, so head.train can fit both."""
+    """Encoder + head.py's Denoiser behind the Denoiser's interface, so train.fit can fit both."""
 
     def __init__(self, enc: Encoder, denoiser):
         super().__init__()
@@ -167,7 +168,7 @@ class ShortContextPolicy(nn.Module):
 
 
 def main(cfg: Config):
-    import head
+    import head  # here, not at the top: head.py imports this file (load_encoder, for --no-cache)
     To = 2
     F = data.FUTURE_TOKENS[To]                     # horizon 16 = 1 past + current + 14 future
     for flag, value in [("--subsample", cfg.subsample), ("--steps", cfg.steps), ("--batch-size", cfg.batch_size),

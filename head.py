@@ -1,16 +1,18 @@
 """Stage 3 of PTP: train the long-context diffusion head with Past-Token Prediction on cached embeddings.
 
-A transformer denoiser reads To observation steps (frame embedding + proprio, subsampled every s steps)
+Idea: a transformer denoiser reads To observation steps (frame embedding + proprio, subsampled every s steps)
 and denoises H = To + F action tokens: the To-1 *past* actions (the PTP auxiliary target), the current
 one and F future ones. At test time B candidates are drawn in one batch and the one whose past tokens
-best match the actions really executed is kept (verify_select, called by infer.py).
+best match the actions really executed is kept (verify_select, called by infer.py). The noise schedule
+and samplers are in diffusion.py, the optimisation loop (AdamW, EMA, resume, NaN guard) in train.py.
 
 Reads   runs/<task>/demos.npz, runs/<task>/cache.npz (one embedding per frame, cache.py builds it);
         with --no-cache: runs/<task>/encoder.pt and the raw frames instead of the cache
 Writes  runs/<task>/head_<name>.pt     name = h16_ptp_s0, h16_noptp_s0, h2_ptp_s0, h16_reg_ptp_s0, ...
         runs/<task>/head_<name>.resume.pt while training (every --save-every steps and on Ctrl-C; removed at the end)
 
-    python head.py --history 16                    # full PTP, ~8 min on 2 idle CPU cores (6000 steps)
+    python head.py --history 16                    # full PTP: 7.3 min on 2 idle cores (6000 steps, batch 128),
+                                                   # after 2.6 s building cache.npz when it is missing
     python head.py --history 16 --past-tokens 0    # no-PTP baseline
     python head.py --history 2                     # no-history baseline
     python head.py --history 16 --regression       # regression PTP baseline
