@@ -1247,3 +1247,107 @@ def test_bench_quick_writes_every_section(tmp_path):
     assert set(saved["environment"]) == set(envs.TASKS)
     assert all(saved["stages"][s]["seconds"] is None and "not recorded" in saved["stages"][s]["note"]
                for s in ("demos", "encoder", "cache", "head", "eval"))  # no runs folder: nothing to read
+
+
+# ==============================================================================================
+# README.md and diagram.py: the links, the commands and the picture cannot rot silently
+# ==============================================================================================
+import fnmatch
+import importlib
+import re
+import shlex
+
+import diagram
+
+README = open(os.path.join(HERE, "README.md")).read()
+STAGE_SCRIPTS = ["data.py", "encoder.py", "cache.py", "head.py", "infer.py", "bench.py", "diagram.py"]
+
+
+def definition_lines(path, dotted):
+    """The 1-based lines of `path` that define `dotted`: a def, a class, a module-level assignment or a
+    dataclass field. "fit" must be top-level; "DiffusionSchedule.sample" or "Config.lr" must sit inside
+    that class; a leading module name ("encoder.main" in encoder.py) is dropped."""
+    *outer, name = dotted.split(".")
+    if outer and outer[0] + ".py" == os.path.basename(path):
+        outer = outer[1:]
+    n = re.escape(name)
+    defines = re.compile(rf"^(\s*)(?:(?:async\s+)?def\s+{n}\b|class\s+{n}\b|{n}\s*(?::[^=]*)?=(?!=))")
+    lines, found = open(path).read().split("\n"), []
+    for i, line in enumerate(lines):
+        m = defines.match(line)
+        if not m:
+            continue
+        enclosing, level = [], len(m.group(1))  # the names of the defs and classes around line i, outermost first
+        for prev in reversed(lines[:i]):
+            pm = re.match(r"^(\s*)(?:async\s+)?(?:def|class)\s+(\w+)", prev)
+            if pm and len(pm.group(1)) < level:
+                enclosing.insert(0, pm.group(2))
+                level = len(pm.group(1))
+        if enclosing == outer:
+            found.append(i + 1)
+    return found
+
+
+def test_readme_source_links_point_at_the_definitions():
+    """Every [name](file.py#Lnn) opens the line where `name` is defined; every relative link exists."""
+    for target in re.findall(r"\]\(([^)#\s]+)(?:#[^)]*)?\)", README):
+        assert target.startswith("http") or os.path.exists(os.path.join(HERE, target)), target
+    links = re.findall(r"\[([^\]]+)\]\(([\w.-]+\.py)#L(\d+)\)", README)
+    assert len(links) >= 30
+    for text, path, line in links:
+        name = text.strip("`").removesuffix("()")
+        assert re.fullmatch(r"[A-Za-z_][\w.]*", name), f"link text {text!r} is not a name"
+        where = definition_lines(os.path.join(HERE, path), name)
+        assert int(line) in where, f"[{text}]({path}#L{line}): {name} is defined at line(s) {where} of {path}"
+    linked = {text.strip("`").split(".")[-1] for text, _, _ in links}
+    assert {"head_loss", "build_cache", "verify_select"} <= linked  # the PTP loss, the cache, the verifier
+
+
+def readme_commands():
+    """(script, argv) of every `python <script>.py ...` in README.md's code blocks."""
+    found = []
+    for block in re.findall(r"```[^\n]*\n(.*?)```", README, re.S):
+        for part in re.split(r"&&|;|\n", block):
+            if part.strip().startswith("python ") and ".py" in part.split()[1]:
+                words = shlex.split(part, comments=True)
+                found.append((words[1], words[2:]))
+    return found
+
+
+def test_readme_commands_parse():
+    """Each command the README shows is accepted by that script's own argument parser (nothing runs)."""
+    commands = readme_commands()
+    assert {s for s, _ in commands} == set(STAGE_SCRIPTS)
+    for script, argv in commands:
+        config_class = re.search(r"cli\.parse_config\((\w+)", open(os.path.join(HERE, script)).read()).group(1)
+        cls = getattr(importlib.import_module(script[:-3]), config_class)
+        try:
+            cli.parse_config(cls, argv)
+        except SystemExit:
+            pytest.fail(f"README command does not parse: python {script} {' '.join(argv)}")
+
+
+def test_every_stage_help_exits_0():
+    results = run_cli_cases([[os.path.join(HERE, s), "--help"] for s in STAGE_SCRIPTS])
+    for script, (code, stderr) in zip(STAGE_SCRIPTS, results):
+        assert code == 0 and not stderr.strip(), f"{script} --help: exit {code}, stderr: {stderr}"
+
+
+def test_pipeline_png_is_what_diagram_py_draws():
+    from PIL import Image
+    committed = Image.open(os.path.join(HERE, "assets", "pipeline.png")).convert("RGB")
+    drawn = diagram.draw()
+    assert committed.size == drawn.size and committed.tobytes() == drawn.tobytes(), \
+        "assets/pipeline.png is stale: redraw it with python diagram.py"
+
+
+def test_pipeline_diagram_names_the_files_a_run_writes_and_the_readme_times(tiny_runs):
+    written = os.listdir(os.path.join(tiny_runs, "lh_aloha"))
+    patterns = [re.sub(r"<[^>]+>", "*", f) for files, _ in diagram.ARTEFACTS for f in files]
+    for p in patterns:
+        assert any(fnmatch.fnmatch(f, p) for f in written), f"the diagram names {p}, which no stage writes"
+    for f in written:
+        assert any(fnmatch.fnmatch(f, p) for p in patterns), f"{f} is written but missing from the diagram"
+    rows = [line for line in README.split("\n") if line.startswith("| ")]
+    for script, _, _, seconds in diagram.STAGES:  # the time in each box is the Quickstart table's
+        assert any(f"`{script}" in r and f"| {seconds} |" in r for r in rows), (script, seconds)
