@@ -245,6 +245,7 @@ def verify_select(candidates, executed_past, past_valid):
     return err.sum(-1).argmin(dim=1)  # (N,); no valid past -> all ties -> candidate 0 (argmin takes the first)
 
 
+# -------------------------------------------------------------------------------- STAGE 3: THE COMMAND
 def variant_name(cfg):  # h16_ptp_s0, h16_noptp_s0, h16_reg_ptp_c8_s0, h16_ptp_s0_nocache, ...
     To, c = cfg.history, cfg.past_tokens
     kind = "noptp" if c == 0 else "ptp" if c == To - 1 else f"ptp_c{c}"

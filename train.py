@@ -31,9 +31,10 @@ import cli
 
 
 def fit(cfg, model, sched, loss_fn, obs_fn, actions, win, resume_path=None, run_config=None, generators=None):
-    """AdamW + warm-up/cosine lr + EMA. loss_fn(model, sched, obs, act, pad_before, generator) -> scalar
-    (head.head_loss); obs_fn(obs_idx (B,To)) -> (B,To,E+P); actions (N,A) in [-1,1]; win: data.window_indices
-    as tensors. Returns (ema model, curve [(step, mean loss, seconds)], seconds).
+    """AdamW + warm-up/cosine lr + EMA, with the training fields of cfg (a head.Config: steps, batch_size, lr, ...).
+    loss_fn(model, sched, obs, act, pad_before, generator) -> scalar loss (head.head_loss); obs_fn(obs_idx (B,To))
+    -> (B,To,E+P); actions (N,A) in [-1,1]; win: data.window_indices as tensors.
+    Returns (ema model, curve [(step, mean loss, seconds)], seconds).
 
     Faults (encoder.py trains through here too): a NaN/inf loss or gradient stops training BEFORE the step is
     applied, and nothing is saved, so an older checkpoint stays as it was. With resume_path, the whole training
