@@ -2,12 +2,13 @@
 
 Idea: the README's picture of the pipeline is generated, not hand-drawn, so that it is redrawn when the
 pipeline changes: test_all.py checks that every file it names is one a real (tiny) run writes, that every
-file such a run writes is in it, and that the committed PNG is what this script draws.
+file such a run writes is in it, that its times are the README's, and that the committed PNG is what this
+script draws.
 
 Reads   nothing (Pillow and its bundled font only)
 Writes  assets/pipeline.png
 
-    python diagram.py            # well under a second
+    python diagram.py            # 0.4 s
 """
 from __future__ import annotations
 
