@@ -9,7 +9,8 @@ Reads   runs/<task>/demos.npz (made on the way by data.py's defaults when missin
 Writes  runs/<task>/encoder.pt = {config, model_config, encoder (EMA weights), stats, demos_hash, curve}
         runs/<task>/encoder.resume.pt while training (every --save-every steps and on Ctrl-C; removed at the end)
 
-    python encoder.py --task lh_aloha          # measured time: see README
+    python encoder.py --task lh_aloha          # 6.0 min on 2 idle cores (5000 steps, batch 32), after 12.1 s
+                                               # collecting the 100 demos when they are missing
     python encoder.py --task lh_aloha --resume # continue an interrupted run, bit-identically
 
 Shapes: B batch, To = 2 observation steps, S image side, C crop side, E embedding dim.
@@ -20,8 +21,8 @@ Notable choices
 - Spatial softmax: each feature map becomes the expected (x, y) of its activation - a keypoint.
   Positions are what a manipulation policy needs, and a keypoint is translation-equivariant.
 - Random crop (train) / centre crop (eval) of CROP of the S-pixel frame: a few pixels of shift.
-- The short-context policy is head.py's own Denoiser and training loop: one implementation of
-  the diffusion policy, used at both context lengths.
+- The short-context policy is head.py's own Denoiser and head_loss, fitted by train.py's loop: one
+  implementation of the diffusion policy, used at both context lengths.
 """
 from __future__ import annotations
 
@@ -32,7 +33,10 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as Fn
 
+import cli
 import data
+import diffusion
+import train
 
 
 @dataclass
@@ -113,12 +117,12 @@ def load_encoder(path: str, device="cpu", task: str | None = None, demos_hash: s
     """Rebuild the frozen encoder from encoder.pt -> (Encoder in eval mode, checkpoint dict).
     With demos_hash: refuse an encoder trained on other demos (its features would not match them)."""
     make = f"python encoder.py --task {task or '<task>'}"
-    ckpt = data.load_torch(path, "encoder checkpoint", make, keys=("model_config", "encoder", "demos_hash"))
+    ckpt = cli.load_torch(path, "encoder checkpoint", make, keys=("model_config", "encoder", "demos_hash"))
     if task is not None and ckpt.get("config", {}).get("task", task) != task:
-        raise data.UserError(f"{path} is an encoder for task {ckpt['config']['task']!r}, not {task!r}; "
-                             f"make one with: {make}")
+        raise cli.UserError(f"{path} is an encoder for task {ckpt['config']['task']!r}, not {task!r}; "
+                            f"make one with: {make}")
     if demos_hash is not None and ckpt["demos_hash"] != demos_hash:
-        raise data.UserError(f"{path} was trained on other demos than the current ones; retrain it with: {make}")
+        raise cli.UserError(f"{path} was trained on other demos than the current ones; retrain it with: {make}")
     mc = dict(ckpt["model_config"])
     mc["channels"] = tuple(mc["channels"])
     enc = Encoder(EncoderModelConfig(**mc)).to(device)
@@ -147,7 +151,7 @@ class Config:
 
 
 class ShortContextPolicy(nn.Module):
-    """Encoder + head.py's Denoiser behind the Denoiser's interface, so head.train can fit both."""
+    """Encoder + head.py's Denoiser behind the Denoiser's interface, so train.fit can fit both."""
 
     def __init__(self, enc: Encoder, denoiser):
         super().__init__()
@@ -165,20 +169,20 @@ class ShortContextPolicy(nn.Module):
 
 
 def main(cfg: Config):
-    import head
+    import head  # here, not at the top: head.py imports this file (load_encoder, for --no-cache)
     To = 2
     F = data.FUTURE_TOKENS[To]                     # horizon 16 = 1 past + current + 14 future
     for flag, value in [("--subsample", cfg.subsample), ("--steps", cfg.steps), ("--batch-size", cfg.batch_size),
                         ("--emb-dim", cfg.emb_dim)]:
-        data.check_range(flag, value, 1)
-    data.check_range("--lr", cfg.lr, 1e-8, 1.0)
-    data.check_range("--save-every", cfg.save_every, 0)
-    data.check_range("--seed", cfg.seed, 0)
-    device = data.pick_device(cfg.device)
+        cli.check_range(flag, value, 1)
+    cli.check_range("--lr", cfg.lr, 1e-8, 1.0)
+    cli.check_range("--save-every", cfg.save_every, 0)
+    cli.check_range("--seed", cfg.seed, 0)
+    device = cli.pick_device(cfg.device)
     path_demos = data.ensure_demos(cfg.runs, cfg.task)
     demos = data.load_demos(path_demos, images=True, task=cfg.task)
     data.check_window(To, cfg.subsample, demos["episode_ends"])
-    data.check_writable(data.task_dir(cfg.runs, cfg.task))
+    cli.check_writable(data.task_dir(cfg.runs, cfg.task))
     actions, proprio, win, stats = data.training_tensors(demos, To, cfg.subsample, F, device)  # (N, A), (N, P)
     images = torch.from_numpy(demos["image"])                                                 # (N, S, S, 3)
 
@@ -205,16 +209,15 @@ def main(cfg: Config):
     path = os.path.join(data.task_dir(cfg.runs, cfg.task), "encoder.pt")
     resume_path = path[:-len(".pt")] + ".resume.pt"
     # the crop generator is part of the training state: a resumed run must draw the same crops
-    ema, curve, seconds = head.train(hcfg, policy, head.DiffusionSchedule(), obs_fn, actions, win, resume_path,
-                                     run_config={**asdict(cfg), "demos_hash": demos["hash"]},
-                                     generators={"crop": crop_gen})
-    head.save_final({"config": asdict(cfg), "model_config": asdict(mcfg),
-                     "encoder": ema.encoder.state_dict(), "demos_hash": demos["hash"],
-                     "stats": stats,
-                     "curve": curve, "train_seconds": seconds, "step": cfg.steps}, path, resume_path)
+    ema, curve, seconds = train.fit(hcfg, policy, diffusion.DiffusionSchedule(), head.head_loss, obs_fn, actions,
+                                    win, resume_path, run_config={**asdict(cfg), "demos_hash": demos["hash"]},
+                                    generators={"crop": crop_gen})
+    train.save_final({"config": asdict(cfg), "model_config": asdict(mcfg), "encoder": ema.encoder.state_dict(),
+                      "demos_hash": demos["hash"], "stats": stats, "curve": curve, "train_seconds": seconds,
+                      "step": cfg.steps}, path, resume_path)
     print(f"done encoder {cfg.task}: {cfg.steps} steps in {seconds / 60:.1f} min, "
           f"final loss {curve[-1][1]:.4f} -> {path}")
 
 
 if __name__ == "__main__":
-    data.run_main(main, data.parse_config(Config))
+    cli.run_main(main, cli.parse_config(Config))

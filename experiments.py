@@ -40,6 +40,7 @@ from dataclasses import asdict, dataclass, field, replace
 import numpy as np
 import torch
 
+import cli
 import data
 import encoder
 import head
@@ -126,7 +127,7 @@ class Plan:
 
         def check():
             ck, demos = _load(path), data.demos_path(runs, task)
-            return bool(ck) and os.path.exists(demos) and ck.get("demos_hash") == data.file_hash(demos) \
+            return bool(ck) and os.path.exists(demos) and ck.get("demos_hash") == cli.file_hash(demos) \
                 and ck["config"].get("no_ptp", False) == no_ptp and ck["config"]["steps"] == self.cfg.encoder_steps
         argv = ["encoder.py", "--task", task] + (["--no-ptp"] if no_ptp else [])
         argv += ["--steps", str(self.cfg.encoder_steps)] if self.cfg.encoder_steps != encoder.Config.steps else []
@@ -149,7 +150,7 @@ class Plan:
 
         def check():
             ck, enc = _load(path), os.path.join(runs, task, "encoder.pt")
-            if not ck or not os.path.exists(enc) or ck.get("encoder_hash") != data.file_hash(enc):
+            if not ck or not os.path.exists(enc) or ck.get("encoder_hash") != cli.file_hash(enc):
                 return False
             got = ck["config"]
             return all(got.get(k) == getattr(want, k) for k in
@@ -171,7 +172,7 @@ class Plan:
 
         def check():
             res = report.read_json(stem + ".json")
-            if not res or not os.path.exists(icfg.head) or res.get("head_hash") != data.file_hash(icfg.head):
+            if not res or not os.path.exists(icfg.head) or res.get("head_hash") != cli.file_hash(icfg.head):
                 return False
             return all(res["config"].get(k, "none") == v for k, v in asdict(icfg).items()
                        if k in ("samples", "select", "chunk", "episodes", "corrupt_history", "method", "denoise_steps"))
@@ -187,8 +188,8 @@ class Plan:
         def check():
             res = report.read_json(out)
             return bool(res) and set(res["rollouts"]) == set(files) and all(
-                os.path.exists(f) and res["rollouts"][f]["hash"] == data.file_hash(f) for f in files) \
-                and res["expert"]["hash"] == data.file_hash(data.demos_path(self.cfg.runs, task))
+                os.path.exists(f) and res["rollouts"][f]["hash"] == cli.file_hash(f) for f in files) \
+                and res["expert"]["hash"] == cli.file_hash(data.demos_path(self.cfg.runs, task))
         deps = [k for k, j in self.jobs.items() if j.argv[0] == "infer.py" and
                 any(k.endswith(os.path.basename(s)) and k.startswith(f"{self.cfg.runs}/{task} ") for s in stems)]
         argv = ["predictability.py", "--task", task, "--rollouts", ",".join(files), "--out", out,
@@ -296,7 +297,7 @@ def run_jobs(cfg: Config, plan: Plan, ledger_path: str) -> list:
             ledger["jobs"][k] = {"command": job.command, "experiment": job.experiment, "seconds": round(seconds, 1),
                                  "returncode": proc.returncode, "threads": threads, "parallel_jobs": cfg.jobs,
                                  "finished": time.strftime("%Y-%m-%d %H:%M:%S")}
-            data.atomic_write_bytes(ledger_path, json.dumps(ledger, indent=1).encode())
+            cli.atomic_write_bytes(ledger_path, json.dumps(ledger, indent=1).encode())
             left = len(pending) + len(running)
             print(f"[{time.strftime('%H:%M:%S')}] {'done' if ok else 'FAILED'} {job.command} in {seconds:.0f} s "
                   f"({n_done} finished, {left} left, {(time.time() - t_start) / 60:.1f} min so far)"
@@ -305,7 +306,7 @@ def run_jobs(cfg: Config, plan: Plan, ledger_path: str) -> list:
                                "experiments": sorted({plan.jobs[k].experiment for k in plan.jobs}),
                                "jobs_run": n_done, "failed": failed, "parallel_jobs": cfg.jobs,
                                "argv": sys.argv[1:]})
-    data.atomic_write_bytes(ledger_path, json.dumps(ledger, indent=1).encode())
+    cli.atomic_write_bytes(ledger_path, json.dumps(ledger, indent=1).encode())
     return failed
 
 
@@ -313,18 +314,18 @@ def parse_list(value, allowed, flag):
     items = [v for v in value.split(",") if v] or list(allowed)
     for v in items:
         if v not in allowed:
-            raise data.UserError(f"{flag}: unknown {v!r}; choose from {', '.join(allowed)}")
+            raise cli.UserError(f"{flag}: unknown {v!r}; choose from {', '.join(allowed)}")
     return items
 
 
 def main(cfg: Config):
     experiments, tasks = parse_list(cfg.only, EXPERIMENTS, "--only"), parse_list(cfg.task, TASKS, "--task")
-    data.check_range("--seeds", cfg.seeds, 1, 10)
-    data.check_range("--episodes", cfg.episodes, 1, 10_000)
-    data.check_range("--jobs", cfg.jobs, 1, 16)
-    data.check_range("--head-steps", cfg.head_steps, 1)
-    data.check_range("--encoder-steps", cfg.encoder_steps, 1)
-    data.check_writable(cfg.runs)
+    cli.check_range("--seeds", cfg.seeds, 1, 10)
+    cli.check_range("--episodes", cfg.episodes, 1, 10_000)
+    cli.check_range("--jobs", cfg.jobs, 1, 16)
+    cli.check_range("--head-steps", cfg.head_steps, 1)
+    cli.check_range("--encoder-steps", cfg.encoder_steps, 1)
+    cli.check_writable(cfg.runs)
     ledger_path = os.path.join(cfg.runs, "experiments.json")
     failed = []
     if not cfg.report:
@@ -335,9 +336,9 @@ def main(cfg: Config):
     path = report.write(cfg, full, ledger_path)
     print(f"report -> {path}")
     if failed:
-        raise data.UserError(f"{len(failed)} job(s) failed: {', '.join(failed)}; their logs are in "
+        raise cli.UserError(f"{len(failed)} job(s) failed: {', '.join(failed)}; their logs are in "
                              f"{os.path.join(cfg.runs, 'logs')}")
 
 
 if __name__ == "__main__":
-    data.run_main(main, data.parse_config(Config))
+    cli.run_main(main, cli.parse_config(Config))

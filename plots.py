@@ -11,7 +11,7 @@ import math
 
 from PIL import Image, ImageDraw, ImageFont
 
-import data
+import cli
 
 PALETTE = [(31, 119, 180), (255, 127, 14), (44, 160, 44), (214, 39, 40), (148, 103, 189), (140, 86, 75),
            (227, 119, 194), (127, 127, 127)]
@@ -50,7 +50,7 @@ def _legend(draw, names):
 def _save(img, path):
     buf = io.BytesIO()
     img.save(buf, format="PNG", optimize=True)
-    data.atomic_write_bytes(path, buf.getvalue())
+    cli.atomic_write_bytes(path, buf.getvalue())
 
 
 def bars(path, title, groups: dict, ylabel="success rate", ymax=1.0):

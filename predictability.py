@@ -32,6 +32,7 @@ import numpy as np
 import torch
 import torch.nn as nn
 
+import cli
 import data
 
 
@@ -71,7 +72,7 @@ def holdout_error(actions, episode_ends, K, steps=1500, seed=0, holdout=0.2, hid
     n_test = max(1, int(round(holdout * len(episodes))))
     test = np.isin(ep, episodes[:n_test])
     if test.all() or not test.any():
-        raise data.UserError(f"need at least 2 episodes longer than K={K} steps to hold some out")
+        raise cli.UserError(f"need at least 2 episodes longer than K={K} steps to hold some out")
     Xtr, Ytr, Xte, Yte = (torch.from_numpy(v) for v in (X[~test], Y[~test], X[test], Y[test]))
     torch.manual_seed(seed)
     mlp = nn.Sequential(nn.Linear(X.shape[1], hidden), nn.ReLU(), nn.Linear(hidden, Y.shape[1]))
@@ -90,14 +91,14 @@ def holdout_error(actions, episode_ends, K, steps=1500, seed=0, holdout=0.2, hid
 
 
 def measure(cfg: Config, quiet=False) -> dict:
-    data.check_task(cfg.task)
-    data.check_range("--steps", cfg.steps, 1)
+    cli.check_task(cfg.task)
+    cli.check_range("--steps", cfg.steps, 1)
     try:
         windows = [int(k) for k in cfg.windows.split(",")]
     except ValueError:
-        raise data.UserError(f"--windows must be comma-separated integers like 1,15 (got {cfg.windows!r})")
+        raise cli.UserError(f"--windows must be comma-separated integers like 1,15 (got {cfg.windows!r})")
     for k in windows:
-        data.check_range("--windows", k, 1, 64)
+        cli.check_range("--windows", k, 1, 64)
     files = [f for f in cfg.rollouts.split(",") if f]
     demos = data.load_demos(data.demos_path(cfg.runs, cfg.task), task=cfg.task)
     lo, hi = demos["action"].min(0), demos["action"].max(0)              # the expert's units, for every file
@@ -109,11 +110,11 @@ def measure(cfg: Config, quiet=False) -> dict:
            "rollouts": {}}
     for f in files:
         if not os.path.isfile(f):
-            raise data.UserError(f"--rollouts: {f} does not exist; infer.py writes it (python infer.py ...)")
+            raise cli.UserError(f"--rollouts: {f} does not exist; infer.py writes it (python infer.py ...)")
         with np.load(f) as z:
             act, ends = z["action"], z["episode_ends"]
         eps = {str(k): holdout_error(scale(act), ends, k, cfg.steps, cfg.seed) for k in windows}
-        out["rollouts"][f] = {"hash": data.file_hash(f), "eps": eps,
+        out["rollouts"][f] = {"hash": cli.file_hash(f), "eps": eps,
                               "ratio": {k: out["expert"]["eps"][k] / max(e, 1e-12) for k, e in eps.items()}}
     if not quiet:
         print(f"{'actions':48s} " + " ".join(f"eps K={k:<3d} ratio K={k:<3d}" for k in windows))
@@ -122,9 +123,9 @@ def measure(cfg: Config, quiet=False) -> dict:
             print(f"{os.path.basename(f):48s} " + " ".join(f"{r['eps'][str(k)]:9.5f} {r['ratio'][str(k)]:11.2f}"
                                                              for k in windows))
     if cfg.out:
-        data.atomic_write_bytes(cfg.out, json.dumps(out, indent=1).encode())
+        cli.atomic_write_bytes(cfg.out, json.dumps(out, indent=1).encode())
     return out
 
 
 if __name__ == "__main__":
-    data.run_main(measure, data.parse_config(Config))
+    cli.run_main(measure, cli.parse_config(Config))

@@ -13,6 +13,7 @@ import time
 import numpy as np
 import torch
 
+import cli
 import infer
 import plots
 
@@ -279,8 +280,7 @@ def write(cfg, plan, ledger_path) -> str:
                + (f", FAILED: {', '.join(s['failed'])}" if s["failed"] else "") for s in ledger["sessions"]]
     md.append("\n## Every command\n\n```\n" + "\n".join(j.command for j in plan.jobs.values()) + "\n```\n")
     path = os.path.join(out_dir, "results.md")
-    import data
-    data.atomic_write_bytes(path, "\n".join(md).encode())
+    cli.atomic_write_bytes(path, "\n".join(md).encode())
     return path
 
 
