@@ -15,7 +15,8 @@ rewrites the report.
                     and an under-trained (1,000-step) head
     predictability  eps_expert / eps_policy, K = 1 and 15, for c = none/half/full     Fig. 2, 5
     caching         success vs training minutes, cached vs uncached (--no-cache)      Fig. 8
-    ablations       encoder- vs decoder-PTP (A.1), chunk 1 vs 8 (A.2)                 App. A
+    ablations       encoder- vs decoder-PTP (A.1), chunk 1 vs 8 (A.2), past actions   App. A
+                    as inputs with and without PTP (A.3)
 
     python experiments.py --only main                   # the main table, one training seed, 3 tasks
     python experiments.py --only main --task lh_square  # one task
@@ -96,16 +97,18 @@ def head_file(runs, task, name):
     return os.path.join(runs, task, f"head_{name}.pt")
 
 
-def head_args(task, history, steps, seed=0, past_tokens=-1, regression=False, no_cache=False, name=""):
+def head_args(task, history, steps, seed=0, past_tokens=-1, regression=False, no_cache=False, past_actions=False,
+              name=""):
     argv = ["head.py", "--task", task, "--history", str(history)]
     argv += ["--past-tokens", str(past_tokens)] if past_tokens >= 0 else []
     argv += ["--regression"] if regression else []
     argv += ["--seed", str(seed)] if seed else []
     argv += ["--steps", str(steps)] if steps != head.Config.steps else []
     argv += ["--no-cache"] if no_cache else []
+    argv += ["--past-actions"] if past_actions else []
     argv += ["--name", name] if name else []
     cfg = head.Config(task=task, history=history, seed=seed, past_tokens=past_tokens, regression=regression,
-                      steps=steps, no_cache=no_cache)
+                      steps=steps, no_cache=no_cache, past_actions=past_actions)
     c = history - 1 if past_tokens < 0 else past_tokens
     resolved = replace(cfg, past_tokens=c, future=data.FUTURE_TOKENS[history])
     return argv, name or head.variant_name(resolved), resolved
@@ -153,8 +156,9 @@ class Plan:
             if not ck or not os.path.exists(enc) or ck.get("encoder_hash") != cli.file_hash(enc):
                 return False
             got = ck["config"]
-            return all(got.get(k) == getattr(want, k) for k in
-                       ("history", "seed", "past_tokens", "regression", "steps", "no_cache", "subsample", "future"))
+            return all(got.get(k, getattr(head.Config, k)) == getattr(want, k) for k in  # older heads lack new flags
+                       ("history", "seed", "past_tokens", "regression", "steps", "no_cache", "subsample", "future",
+                        "past_actions"))
         key = self.add(Job(f"{runs}/{task} head {name}", argv + ["--runs", runs], exp, deps, check))
         self.heads[key] = path
         return key, name
@@ -251,6 +255,8 @@ def build_plan(cfg: Config, experiments, tasks) -> Plan:
                 for h in (ptp16, p.head(task, exp, 16, past_tokens=0)):
                     for chunk in (1, 8):
                         p.eval(task, exp, h, chunk=chunk)
+                for c in (-1, 0):                                                  # A.3: + past actions
+                    p.eval(task, exp, p.head(task, exp, 16, past_tokens=c, past_actions=True))
     return p
 
 

@@ -76,6 +76,8 @@ class Config:
     past_tokens: int = field(default=-1, metadata={"help": "c: supervise the c latest past tokens (-1 all, 0 no-PTP)"})
     regression: bool = field(default=False, metadata={"help": "regression baseline: MSE on actions, one pass"})
     no_cache: bool = field(default=False, metadata={"help": "run the frozen encoder on raw frames in the loop"})
+    past_actions: bool = field(default=False, metadata={"help": "ablation (paper A.3): each past observation token "
+                                                                 "also carries the action executed at its time"})
     # ---- model. Measured, idle box, To=16 (H=32, E+P=78), 2 threads / 1 thread: training samples/s at batch 128
     # (step only) | query latency for B=5 candidates x 10 DDIM steps:
     #   D=32  L=2 0.05M: 4150 / 2870 |  8 /  9 ms      D=96  L=3 0.54M: 1240 /  770 | 24 / 26 ms
@@ -246,11 +248,20 @@ def verify_select(candidates, executed_past, past_valid):
 
 
 # -------------------------------------------------------------------------------- STAGE 3: THE COMMAND
+def with_past_actions(obs, past_act, past_valid):
+    """Paper A.3: append to each observation token the action executed at its time. obs (B, To, E+P),
+    past_act (B, To-1, A) at the past frame times, past_valid (B, To-1) -> (B, To, E+P+A). The current
+    slot gets zeros (its action is what the policy is about to choose), and so do slots before the start."""
+    past = past_act * past_valid[..., None]
+    return torch.cat([obs, torch.cat([past, torch.zeros_like(past[:, :1])], dim=1)], dim=-1)
+
+
 def variant_name(cfg):  # h16_ptp_s0, h16_noptp_s0, h16_reg_ptp_c8_s0, h16_ptp_s0_nocache, ...
     To, c = cfg.history, cfg.past_tokens
     kind = "noptp" if c == 0 else "ptp" if c == To - 1 else f"ptp_c{c}"
     extra = "" if cfg.subsample == Config.subsample else f"_st{cfg.subsample}"
     extra += "" if cfg.future == data.FUTURE_TOKENS.get(To) else f"_f{cfg.future}"
+    extra += "_pa" if getattr(cfg, "past_actions", False) else ""
     return f"h{To}_{'reg_' if cfg.regression else ''}{kind}{extra}_s{cfg.seed}{'_nocache' if cfg.no_cache else ''}"
 
 
@@ -314,6 +325,9 @@ def main(cfg):
             emb, cache_hash, src_hash = torch.from_numpy(z["emb"]), cli.file_hash(cache_path), str(z["encoder_hash"])
         feats = torch.cat([emb.float().to(device), proprio], dim=-1)  # (N, E+P): one row per demo frame
         obs_fn, obs_dim = (lambda oi: feats[oi]), feats.shape[1]  # (B, To) -> (B, To, E+P)
+    if cfg.past_actions:  # oi[:, -1] is the sample's own frame, so obs_pad[oi[:, -1]] is its padding
+        frames_fn, obs_dim = obs_fn, obs_dim + actions.shape[1]
+        obs_fn = lambda oi: with_past_actions(frames_fn(oi), actions[oi[:, :-1]], ~win["obs_pad"][oi[:, -1], :-1])
 
     mcfg = HeadConfig(obs_dim, actions.shape[1], To, To + F, cfg.width, cfg.layers, cfg.heads, c, cfg.regression)
     torch.manual_seed(cfg.seed)

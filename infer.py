@@ -195,6 +195,8 @@ def evaluate(cfg: Config, quiet: bool = False) -> dict:
             valid = (times[:-1] >= 0).expand(len(idx), -1)             # (n, To-1) past tokens that exist
             seen, valid = corrupt(ct, valid, cfg.corrupt_history, s, gen)  # (n, To) the frames the head is shown
             tokens = torch.cat([emb[ti[:, None], seen], prop[ti[:, None], seen]], dim=-1)   # (n, To, E+P)
+            if hc.get("past_actions"):                                  # paper A.3: + the executed actions
+                tokens = head.with_past_actions(tokens, done_act[ti[:, None], seen[:, :-1]], valid)
             q0 = time.perf_counter()
             cand = head.sample_actions(model, sched, tokens, cfg.samples, gen, cfg.method,
                                        cfg.denoise_steps, past_valid=valid)                 # (n, B, H, A)

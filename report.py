@@ -232,18 +232,18 @@ def write(cfg, plan, ledger_path) -> str:
     md.append("\n## 6. Ablations (paper App. A)\n\nEncoder- vs decoder-PTP (A.1): encoder-PTP = the stage-1 "
               "encoder trained with PTP, head without; decoder-PTP = encoder trained WITHOUT PTP "
               "(`encoder.py --no-ptp`, in runs/ablation_encoder_noptp/), head with PTP. Chunk 1 vs 8 (A.2). "
-              "Past-action conditioning (A.3) is not implemented yet.\n")
+              "Past actions as inputs (A.3, `head.py --past-actions`): every past observation token also "
+              "carries the action executed at its time, with and without PTP. B = 1 throughout.\n")
     from experiments import ABLATION_RUNS
     abl = os.path.join(cfg.runs, ABLATION_RUNS)
-    rows = []
-    for task in TASKS:
-        rows.append([TASK_TITLE[task],
-                     cell(R.get(task=task, exp="ablations", name="h16_ptp_s0", runs=cfg.runs, chunk=8)),
-                     cell(R.get(task=task, exp="ablations", name="h16_noptp_s0", runs=cfg.runs, chunk=8)),
-                     cell(R.get(task=task, exp="ablations", name="h16_ptp_s0", runs=abl, chunk=8)),
-                     *[cell(R.get(task=task, exp="ablations", name=n, runs=cfg.runs, chunk=1))
-                       for n in ("h16_ptp_s0", "h16_noptp_s0")]])
-    md.append(table(["task", "full PTP", "encoder-PTP", "decoder-PTP", "PTP chunk 1", "no-PTP chunk 1"], rows))
+    cols = [("full PTP", dict(name="h16_ptp_s0", chunk=8)), ("encoder-PTP", dict(name="h16_noptp_s0", chunk=8)),
+            ("decoder-PTP", dict(name="h16_ptp_s0", chunk=8, runs=abl)),
+            ("PTP chunk 1", dict(name="h16_ptp_s0", chunk=1)), ("no-PTP chunk 1", dict(name="h16_noptp_s0", chunk=1)),
+            ("PTP + past actions", dict(name="h16_ptp_pa_s0", chunk=8)),
+            ("no-PTP + past actions", dict(name="h16_noptp_pa_s0", chunk=8))]
+    rows = [[TASK_TITLE[task]] + [cell(R.get(task=task, exp="ablations", samples=1, **{"runs": cfg.runs, **kw}))
+                                  for _, kw in cols] for task in TASKS]
+    md.append(table(["task"] + [c for c, _ in cols], rows))
 
     # ---- 7. diagnostic
     md.append("\n## 7. Does the policy use its history? (ours)\n\nThe h16 PTP head evaluated with its past frames "

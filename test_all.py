@@ -1438,3 +1438,38 @@ def test_experiments_tiny_main_table_and_report(tmp_path):
     assert len(ledger["jobs"]) == 14 and all(j["returncode"] == 0 for j in ledger["jobs"].values())
     r = run_script(*args)                                                       # everything current: nothing reruns
     assert r.returncode == 0 and "14 already done, 0 to run" in r.stdout
+
+
+def test_past_action_tokens_carry_the_executed_actions(tmp_path, monkeypatch):
+    """--past-actions (paper A.3): slot j of a window gets the action at its frame's time, zeros before the
+    episode start and for the current slot (its action is the one being chosen)."""
+    runs, task = fake_runs(tmp_path)
+    seen = {}
+    real_fit = train.fit
+
+    def spy(cfg, model, sched, loss_fn, obs_fn, actions, win, *a, **kw):
+        seen.update(obs_fn=obs_fn, actions=actions, win=win)
+        return real_fit(cfg, model, sched, loss_fn, obs_fn, actions, win, *a, **kw)
+    monkeypatch.setattr(train, "fit", spy)
+    head.main(head.Config(task=task, runs=runs, history=4, steps=2, batch_size=4, width=16, layers=1, heads=2,
+                          past_actions=True))
+    _, _, ckpt = head.load_head(f"{runs}/{task}/head_h4_ptp_pa_s0.pt")
+    assert ckpt["model_config"]["obs_dim"] == 8 + 2 + 3 and ckpt["config"]["past_actions"]
+    win, actions = seen["win"], seen["actions"]
+    for n in (0, 4, 9, 30 + 7):                                        # samples near and far from a start
+        oi = win["obs_idx"][n:n + 1]
+        extra = seen["obs_fn"](oi)[0, :, -3:]                            # (To, A)
+        for j in range(3):
+            want = torch.zeros(3) if win["obs_pad"][n, j] else actions[oi[0, j]]
+            assert torch.equal(extra[j], want), (n, j)
+        assert torch.equal(extra[3], torch.zeros(3))
+
+
+def test_past_action_head_evaluates(tiny_runs):
+    r = run_script(os.path.join(HERE, "head.py"), "--task", "lh_aloha", "--history", "4", "--steps", "2",
+                   "--batch-size", "8", "--past-actions", "--runs", tiny_runs)
+    assert r.returncode == 0, r.stderr[-2000:]
+    path = os.path.join(tiny_runs, "lh_aloha", "head_h4_ptp_pa_s0.pt")
+    res = infer.evaluate(infer.Config(task="lh_aloha", runs=tiny_runs, head=path, episodes=1, samples=2, gifs=0),
+                         quiet=True)
+    assert res["head_config"]["past_actions"] and len(res["episodes"]) == 1
