@@ -118,7 +118,7 @@ class Plan:
     """The ordered jobs of the chosen experiments; shared jobs (the PTP h16 head) appear once."""
 
     def __init__(self, cfg: Config):
-        self.cfg, self.jobs, self.evals, self.heads = cfg, {}, [], {}
+        self.cfg, self.jobs, self.evals, self.heads, self.eval_key = cfg, {}, [], {}, {}
 
     def add(self, job: Job):
         self.jobs.setdefault(job.key, job)
@@ -183,6 +183,7 @@ class Plan:
         key = self.add(Job(f"{runs}/{task} eval {os.path.basename(stem)}", argv, exp, [head_key], check))
         self.evals.append(dict(task=task, exp=exp, name=name, samples=samples, select=select, chunk=chunk,
                                corrupt=corrupt, runs=runs, stem=stem, key=key, head_key=head_key))
+        self.eval_key[stem] = key
         return stem
 
     def predictability(self, task, exp, stems):
@@ -194,8 +195,7 @@ class Plan:
             return bool(res) and set(res["rollouts"]) == set(files) and all(
                 os.path.exists(f) and res["rollouts"][f]["hash"] == cli.file_hash(f) for f in files) \
                 and res["expert"]["hash"] == cli.file_hash(data.demos_path(self.cfg.runs, task))
-        deps = [k for k, j in self.jobs.items() if j.argv[0] == "infer.py" and
-                any(k.endswith(os.path.basename(s)) and k.startswith(f"{self.cfg.runs}/{task} ") for s in stems)]
+        deps = [self.eval_key[s] for s in stems]
         argv = ["predictability.py", "--task", task, "--rollouts", ",".join(files), "--out", out,
                 "--runs", self.cfg.runs]
         self.add(Job(f"{self.cfg.runs}/{task} predictability", argv, exp, deps, check))
@@ -274,6 +274,7 @@ def run_jobs(cfg: Config, plan: Plan, ledger_path: str) -> list:
            "MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl")}
     ledger = report.read_json(ledger_path) or {"jobs": {}, "sessions": []}
     running, failed, done_keys, n_done, t_start = {}, [], set(plan.jobs) - set(pending), 0, time.time()
+    waiting = {k: len(dependents(plan, k)) for k in pending}  # an encoder unblocks a task's every job: start it first
     os.makedirs(os.path.join(cfg.runs, "logs"), exist_ok=True)
     while pending or running:
         for k in [k for k in pending if any(d in failed for d in plan.jobs[k].deps)]:
@@ -281,6 +282,7 @@ def run_jobs(cfg: Config, plan: Plan, ledger_path: str) -> list:
             failed.append(k)
             print(f"skip {k}: an input failed")
         ready = [k for k in pending if all(d in done_keys for d in plan.jobs[k].deps)]
+        ready.sort(key=lambda k: -waiting[k])  # stable: the job most others wait for first, then plan order
         while ready and len(running) < cfg.jobs:
             k = ready.pop(0)
             pending.remove(k)
@@ -314,6 +316,18 @@ def run_jobs(cfg: Config, plan: Plan, ledger_path: str) -> list:
                                "argv": sys.argv[1:]})
     cli.atomic_write_bytes(ledger_path, json.dumps(ledger, indent=1).encode())
     return failed
+
+
+def dependents(plan, key):
+    """Every job that waits, directly or not, for `key`."""
+    out, todo = set(), [key]
+    while todo:
+        k = todo.pop()
+        for other, job in plan.jobs.items():
+            if k in job.deps and other not in out:
+                out.add(other)
+                todo.append(other)
+    return out
 
 
 def parse_list(value, allowed, flag):

@@ -15,7 +15,7 @@ import cli
 
 PALETTE = [(31, 119, 180), (255, 127, 14), (44, 160, 44), (214, 39, 40), (148, 103, 189), (140, 86, 75),
            (227, 119, 194), (127, 127, 127)]
-W, H, LEFT, RIGHT, TOP, BOTTOM = 760, 420, 60, 190, 40, 50  # canvas and margins in pixels
+W, H, LEFT, RIGHT, TOP, BOTTOM = 760, 430, 60, 190, 52, 50  # canvas and margins in pixels
 
 
 def _font(size=13):
@@ -35,7 +35,7 @@ def _axes(draw, title, ylabel, ymax, ticks=5):
         draw.text((x0 - 8, y), f"{ymax * i / ticks:.2g}", fill="black", font=font, anchor="rm")
     draw.line([(x0, y0), (x1, y0)], fill="black")
     draw.line([(x0, y0), (x0, y1)], fill="black")
-    draw.text((12, (y0 + y1) / 2), ylabel, fill="black", font=font, anchor="lm")
+    draw.text((x0, y1 - 6), ylabel, fill="black", font=font, anchor="lb")
     return x0, y0, x1, y1
 
 
@@ -53,8 +53,9 @@ def _save(img, path):
     cli.atomic_write_bytes(path, buf.getvalue())
 
 
-def bars(path, title, groups: dict, ylabel="success rate", ymax=1.0):
-    """groups {group label: {series name: value or None}} -> grouped bar chart PNG."""
+def bars(path, title, groups: dict, ylabel="success rate", ymax=1.0, refs=None, ref_label="paper"):
+    """groups {group label: {series name: value or None}} -> grouped bar chart PNG. refs, in the same
+    layout, draws a black tick across each bar at a reference value (the paper's number)."""
     img = Image.new("RGB", (W, H), "white")
     draw = ImageDraw.Draw(img)
     x0, y0, x1, y1 = _axes(draw, title, ylabel, ymax)
@@ -73,7 +74,16 @@ def bars(path, title, groups: dict, ylabel="success rate", ymax=1.0):
             top = y0 - (y0 - y1) * min(v, ymax) / ymax
             draw.rectangle([bx + 1, top, bx + bw - 1, y0], fill=PALETTE[si % len(PALETTE)])
             draw.text((bx + bw / 2, top - 2), f"{v:.2f}", fill="black", font=font, anchor="mb")
+        for si, name in enumerate(series):
+            ref, bx = (refs or {}).get(glabel, {}).get(name), gx + si * bw
+            if ref is not None:
+                y = y0 - (y0 - y1) * min(ref, ymax) / ymax
+                draw.line([(bx - 1, y), (bx + bw + 1, y)], fill="black", width=3)
     _legend(draw, series)
+    if refs:
+        y = TOP + 6 + 20 * len(series)
+        draw.line([(W - RIGHT + 13, y + 6), (W - RIGHT + 29, y + 6)], fill="black", width=3)
+        draw.text((W - RIGHT + 33, y + 6), ref_label, fill="black", font=_font(), anchor="lm")
     _save(img, path)
 
 

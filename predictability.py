@@ -101,8 +101,8 @@ def measure(cfg: Config, quiet=False) -> dict:
         cli.check_range("--windows", k, 1, 64)
     files = [f for f in cfg.rollouts.split(",") if f]
     demos = data.load_demos(data.demos_path(cfg.runs, cfg.task), task=cfg.task)
-    lo, hi = demos["action"].min(0), demos["action"].max(0)              # the expert's units, for every file
-    scale = lambda a: 2 * (a - lo) / np.maximum(hi - lo, 1e-6) - 1
+    stats = data.minmax_stats(demos["action"])                            # the expert's units, for every file
+    scale = lambda a: data.normalize(np.asarray(a, np.float32), stats)
     out = {"task": cfg.task, "windows": windows, "steps": cfg.steps, "seed": cfg.seed,
            "expert": {"file": data.demos_path(cfg.runs, cfg.task), "hash": demos["hash"],
                       "eps": {str(k): holdout_error(scale(demos["action"]), demos["episode_ends"], k, cfg.steps,

@@ -142,7 +142,8 @@ def write(cfg, plan, ledger_path) -> str:
             groups[TASK_TITLE[task]][label] = float(np.mean(rates)) if rates else None
         rows.append(row)
     md.append(table(["method"] + [f"{TASK_TITLE[t]} {w}" for t in TASKS for w in ("(ours)", "(paper)")], rows))
-    plots.bars(fig("main"), "Main table: success rate (ours)", groups)
+    refs = {TASK_TITLE[t]: {m: float(PAPER[m][t].split(" ± ")[0]) for m in PAPER} for t in TASKS}
+    plots.bars(fig("main"), "Main table: success rate (bars: ours; black ticks: the paper)", groups, refs=refs)
     md.append(f"\n![main table](fig_main.png)\n\nTraining seeds: {cfg.seeds} (the paper: 3). One encoder per task "
               f"(seed 0) is shared by all heads. How each policy succeeds and fails (first episodes of its eval):\n")
     rows = []
