@@ -1473,3 +1473,22 @@ def test_past_action_head_evaluates(tiny_runs):
     res = infer.evaluate(infer.Config(task="lh_aloha", runs=tiny_runs, head=path, episodes=1, samples=2, gifs=0),
                          quiet=True)
     assert res["head_config"]["past_actions"] and len(res["episodes"]) == 1
+
+
+def test_predictability_ratio_with_a_constant_expert_dimension(tmp_path):
+    """measure() end to end: the expert's actions are scaled with data.normalize, so a dimension the
+    expert never moves (an idle gripper) gets unit range instead of blowing a policy's error up."""
+    x, ends = ar1(0.9, 0.1, episodes=20, T=60, A=2)
+    expert = np.concatenate([x, np.ones((len(x), 1))], axis=1).astype(np.float32)   # dim 2 constant
+    d = tmp_path / "lh_aloha"
+    d.mkdir()
+    cli.atomic_savez(str(d / "demos.npz"), image=np.zeros((len(x), 4, 4, 3), np.uint8),
+                     proprio=np.zeros((len(x), 1), np.float32), action=expert, episode_ends=ends,
+                     seeds=np.arange(len(ends)), task=np.array("lh_aloha"), settings=np.array("{}"))
+    policy = expert.copy()
+    policy[:, 2] += np.random.default_rng(0).normal(0, 1e-3, len(x))    # a policy never exactly constant
+    cli.atomic_savez(str(d / "eval_p_1.npz"), action=policy, episode_ends=ends)
+    out = predictability.measure(predictability.Config(task="lh_aloha", runs=str(tmp_path), windows="1",
+                                                       steps=400, rollouts=str(d / "eval_p_1.npz")), quiet=True)
+    ratio = out["rollouts"][str(d / "eval_p_1.npz")]["ratio"]["1"]
+    assert 0.7 < ratio < 1.4, ratio
