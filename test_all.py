@@ -1492,3 +1492,12 @@ def test_predictability_ratio_with_a_constant_expert_dimension(tmp_path):
                                                        steps=400, rollouts=str(d / "eval_p_1.npz")), quiet=True)
     ratio = out["rollouts"][str(d / "eval_p_1.npz")]["ratio"]["1"]
     assert 0.7 < ratio < 1.4, ratio
+
+
+def test_readme_file_tree_lists_every_source_file():
+    readme = open(os.path.join(HERE, "README.md")).read()
+    tree = readme[readme.index("### The files"):]
+    tree = tree[tree.index("```") + 3:]
+    listed = {line.split()[0] for line in tree[:tree.index("```")].splitlines() if line.strip()}
+    sources = {f for f in os.listdir(HERE) if f.endswith(".py")}
+    assert sources <= listed, f"README's file tree misses {sorted(sources - listed)}"
