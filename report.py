@@ -113,10 +113,23 @@ def table(header, rows):
 
 
 def experiment_time(plan, ledger, exp, task):
-    """Seconds that the ledger measured for this experiment's own jobs on this task, and how many lack one."""
-    keys = [k for k, j in plan.jobs.items() if j.experiment == exp and f"/{task} " in k]
-    got = [ledger["jobs"][k]["seconds"] for k in keys if k in ledger.get("jobs", {})]
-    return sum(got), len(keys) - len(got)
+    """Minutes of this experiment's own jobs on this task: the ledger's wall time of each job, else (a model
+    trained by hand or before the ledger) the training time its checkpoint records. -> (seconds, untimed)."""
+    total, untimed = 0.0, 0
+    for k, job in plan.jobs.items():
+        if job.experiment != exp or f"/{task} " not in k:
+            continue
+        if k in ledger.get("jobs", {}):
+            total += ledger["jobs"][k]["seconds"]
+            continue
+        path = {"encoder.py": os.path.join(job.argv[-1], task, "encoder.pt"),  # argv ends with --runs <dir>
+                "head.py": plan.heads.get(k)}.get(job.argv[0])
+        ck = torch.load(path, map_location="cpu", weights_only=False) if path and os.path.exists(path) else None
+        if ck and ck.get("train_seconds"):
+            total += ck["train_seconds"]
+        else:
+            untimed += 1
+    return total, untimed
 
 
 def write(cfg, plan, ledger_path) -> str:
@@ -264,14 +277,15 @@ def write(cfg, plan, ledger_path) -> str:
 
     # ---- times and commands
     md.append("\n## Wall time of each experiment\n\nSummed from `experiments.json` (each job's own wall time; "
-              "jobs ran `parallel_jobs` at a time, so the elapsed time of a run is shorter than the sum). Jobs "
-              "made before the ledger existed, or by hand, are counted as 'not timed'.\n")
+              "jobs ran `parallel_jobs` at a time, so the elapsed time of a run is shorter than the sum). A model "
+              "trained by hand or before the ledger existed counts with the training time in its checkpoint; "
+              "evaluations made that way are counted as 'not timed'.\n")
     rows = []
     for exp in EXPERIMENTS:
         row = [exp]
         for task in TASKS:
             sec, missing = experiment_time(plan, ledger, exp, task)
-            row.append(f"{sec / 60:.1f} min" + (f" (+{missing} not timed)" if missing else ""))
+            row.append(f"{sec / 60:.1f} min" + (f" (+{missing} jobs not timed)" if missing else ""))
         rows.append(row)
     md.append(table(["experiment"] + [TASK_TITLE[t] for t in TASKS], rows))
     if ledger["sessions"]:
