@@ -10,7 +10,7 @@ rewrites the report.
     experiment      what it trains / evaluates (per task)                           paper
     main            diffusion & regression x {PTP, no-PTP, no-history}, B=1, chunk 8  Table 1
     history         PTP heads at history 2, 4, 8, 16                                  Fig. 6
-    diagnostic      the PTP h16 head with its history shuffled / truncated at test    (ours)
+    diagnostic      h16 heads (PTP, no-PTP) with the history shuffled / truncated     (ours)
     verify          B = 1, 3, 5, 10, PTP pick vs random pick: closed loop (chunk 1)   Fig. 7
                     and an under-trained (1,000-step) head
     predictability  eps_expert / eps_policy, K = 1 and 15, for c = none/half/full     Fig. 2, 5
@@ -226,9 +226,10 @@ def build_plan(cfg: Config, experiments, tasks) -> Plan:
             elif exp == "history":
                 for h in (2, 4, 8, 16):
                     p.eval(task, exp, p.head(task, exp, h))
-            elif exp == "diagnostic":
-                for mode in ("none", "shuffle", "truncate"):
-                    p.eval(task, exp, ptp16, corrupt=mode)
+            elif exp == "diagnostic":  # the PTP and the no-PTP head, each with its history intact / corrupted
+                for h in (ptp16, p.head(task, exp, 16, past_tokens=0)):
+                    for mode in ("none", "shuffle", "truncate"):
+                        p.eval(task, exp, h, corrupt=mode)
                 p.eval(task, exp, p.head(task, exp, 2))
             elif exp == "verify":
                 under = p.head(task, exp, 16, steps=UNDER_TRAINED_STEPS, name=f"h16_ptp_s0_{UNDER_TRAINED_STEPS}steps")

@@ -260,18 +260,23 @@ def write(cfg, plan, ledger_path) -> str:
     md.append(table(["task"] + [c for c, _ in cols], rows))
 
     # ---- 7. diagnostic
-    md.append("\n## 7. Does the policy use its history? (ours)\n\nThe h16 PTP head evaluated with its past frames "
+    md.append("\n## 7. Does the policy use its history? (ours)\n\nThe h16 heads evaluated with their past frames "
               "shuffled, or truncated to the last one (`infer.py --corrupt-history`), beside the no-history "
               "head. A policy that relies on its memory should fall towards the no-history level.\n")
     rows, groups = [], {}
+    modes = (("none", "intact"), ("shuffle", "shuffled"), ("truncate", "truncated"))
     for task in TASKS:
-        vals = [R.get(task=task, exp="diagnostic", name="h16_ptp_s0", corrupt=m, samples=1, chunk=8)
-                for m in ("none", "shuffle", "truncate")]
-        vals.append(R.get(task=task, exp="diagnostic", name="h2_ptp_s0", samples=1, chunk=8))
-        rows.append([TASK_TITLE[task]] + [cell(v) for v in vals])
-        groups[TASK_TITLE[task]] = {n: (v["success_rate"] if v else None) for n, v in
-                                    zip(("h16 intact", "h16 shuffled", "h16 truncated", "no-history h2"), vals)}
-    md.append(table(["task", "h16 intact", "h16 shuffled", "h16 truncated", "no-history (h2)"], rows))
+        row, groups[TASK_TITLE[task]] = [TASK_TITLE[task]], {}
+        for name, label in (("h16_ptp_s0", "PTP h16"), ("h16_noptp_s0", "no-PTP h16")):
+            for mode, how in modes:
+                v = R.get(task=task, exp="diagnostic", name=name, corrupt=mode, samples=1, chunk=8)
+                row.append(cell(v))
+                groups[TASK_TITLE[task]][f"{label} {how}"] = v["success_rate"] if v else None
+        v = R.get(task=task, exp="diagnostic", name="h2_ptp_s0", samples=1, chunk=8)
+        rows.append(row + [cell(v)])
+        groups[TASK_TITLE[task]]["no-history h2"] = v["success_rate"] if v else None
+    md.append(table(["task"] + [f"{label} {how}" for label in ("PTP h16", "no-PTP h16") for _, how in modes]
+                    + ["no-history (h2)"], rows))
     plots.bars(fig("diagnostic"), "History diagnostic (B=1, chunk 8)", groups)
     md.append("\n![diagnostic](fig_diagnostic.png)\n")
 
