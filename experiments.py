@@ -273,7 +273,6 @@ def run_jobs(cfg: Config, plan: Plan, ledger_path: str) -> list:
     threads = max(1, (os.cpu_count() or 2) // cfg.jobs)
     env = {**os.environ, "OMP_NUM_THREADS": str(threads), "LP_NUM_THREADS": str(threads),
            "MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl")}
-    ledger = report.read_json(ledger_path) or {"jobs": {}, "sessions": []}
     running, failed, done_keys, n_done, t_start = {}, [], set(plan.jobs) - set(pending), 0, time.time()
     waiting = {k: len(dependents(plan, k)) for k in pending}  # an encoder unblocks a task's every job: start it first
     os.makedirs(os.path.join(cfg.runs, "logs"), exist_ok=True)
@@ -303,20 +302,30 @@ def run_jobs(cfg: Config, plan: Plan, ledger_path: str) -> list:
             ok = proc.returncode == 0 and job.check()
             (done_keys.add if ok else failed.append)(k)
             n_done += 1
-            ledger["jobs"][k] = {"command": job.command, "experiment": job.experiment, "seconds": round(seconds, 1),
-                                 "returncode": proc.returncode, "threads": threads, "parallel_jobs": cfg.jobs,
-                                 "finished": time.strftime("%Y-%m-%d %H:%M:%S")}
-            cli.atomic_write_bytes(ledger_path, json.dumps(ledger, indent=1).encode())
+            record(ledger_path, "jobs", {k: {"command": job.command, "experiment": job.experiment,
+                                             "seconds": round(seconds, 1), "returncode": proc.returncode,
+                                             "threads": threads, "parallel_jobs": cfg.jobs,
+                                             "finished": time.strftime("%Y-%m-%d %H:%M:%S")}})
             left = len(pending) + len(running)
             print(f"[{time.strftime('%H:%M:%S')}] {'done' if ok else 'FAILED'} {job.command} in {seconds:.0f} s "
                   f"({n_done} finished, {left} left, {(time.time() - t_start) / 60:.1f} min so far)"
                   + ("" if ok else f": see {log}"), flush=True)
-    ledger["sessions"].append({"finished": time.strftime("%Y-%m-%d %H:%M:%S"), "wall_seconds": round(time.time() - t_start, 1),
-                               "experiments": sorted({plan.jobs[k].experiment for k in plan.jobs}),
-                               "jobs_run": n_done, "failed": failed, "parallel_jobs": cfg.jobs,
-                               "argv": sys.argv[1:]})
-    cli.atomic_write_bytes(ledger_path, json.dumps(ledger, indent=1).encode())
+    record(ledger_path, "sessions", [{"finished": time.strftime("%Y-%m-%d %H:%M:%S"),
+                                      "wall_seconds": round(time.time() - t_start, 1),
+                                      "experiments": sorted({plan.jobs[k].experiment for k in plan.jobs}),
+                                      "jobs_run": n_done, "failed": failed, "parallel_jobs": cfg.jobs,
+                                      "argv": sys.argv[1:]}])
     return failed
+
+
+def record(ledger_path, section, entries):
+    """Add entries to runs/experiments.json, re-reading it first: another experiments.py may be writing too."""
+    ledger = report.read_json(ledger_path) or {"jobs": {}, "sessions": []}
+    if section == "jobs":
+        ledger["jobs"].update(entries)
+    else:
+        ledger["sessions"] += entries
+    cli.atomic_write_bytes(ledger_path, json.dumps(ledger, indent=1).encode())
 
 
 def dependents(plan, key):
