@@ -65,6 +65,7 @@ class Config:
     seeds: int = field(default=1, metadata={"help": "training seeds of the main table's heads (paper: 3)"})
     episodes: int = field(default=50, metadata={"help": "held-out episodes per evaluation (the same seeds for all)"})
     jobs: int = field(default=2, metadata={"help": "jobs run side by side (each gets cores/jobs threads)"})
+    threads: int = field(default=0, metadata={"help": "torch threads per job (0: cores/jobs; 1 beside another run)"})
     runs: str = field(default="runs", metadata={"help": "root folder of all artefacts"})
     head_steps: int = field(default=head.Config.steps, metadata={"help": "optimiser steps of every full-length head (head.py's default)"})
     encoder_steps: int = field(default=encoder.Config.steps, metadata={"help": "optimiser steps of every encoder (encoder.py's default)"})
@@ -270,7 +271,7 @@ def run_jobs(cfg: Config, plan: Plan, ledger_path: str) -> list:
         for k in pending:
             print(f"  [{plan.jobs[k].experiment}] {plan.jobs[k].command}")
         return []
-    threads = max(1, (os.cpu_count() or 2) // cfg.jobs)
+    threads = cfg.threads or max(1, (os.cpu_count() or 2) // cfg.jobs)
     env = {**os.environ, "OMP_NUM_THREADS": str(threads), "LP_NUM_THREADS": str(threads),
            "MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl")}
     running, failed, done_keys, n_done, t_start = {}, [], set(plan.jobs) - set(pending), 0, time.time()
@@ -353,6 +354,7 @@ def main(cfg: Config):
     cli.check_range("--seeds", cfg.seeds, 1, 10)
     cli.check_range("--episodes", cfg.episodes, 1, 10_000)
     cli.check_range("--jobs", cfg.jobs, 1, 16)
+    cli.check_range("--threads", cfg.threads, 0, 64)
     cli.check_range("--head-steps", cfg.head_steps, 1)
     cli.check_range("--encoder-steps", cfg.encoder_steps, 1)
     cli.check_writable(cfg.runs)
