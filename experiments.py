@@ -46,6 +46,7 @@ import data
 import encoder
 import head
 import infer
+import predictability
 import report
 
 EXPERIMENTS = ("main", "history", "diagnostic", "verify", "predictability", "caching", "ablations")
@@ -193,8 +194,9 @@ class Plan:
 
         def check():
             res = report.read_json(out)
-            return bool(res) and set(res["rollouts"]) == set(files) and all(
-                os.path.exists(f) and res["rollouts"][f]["hash"] == cli.file_hash(f) for f in files) \
+            if not res or res.get("folds") != predictability.Config.folds or set(res["rollouts"]) != set(files):
+                return False
+            return all(os.path.exists(f) and res["rollouts"][f]["hash"] == cli.file_hash(f) for f in files) \
                 and res["expert"]["hash"] == cli.file_hash(data.demos_path(self.cfg.runs, task))
         deps = [self.eval_key[s] for s in stems]
         argv = ["predictability.py", "--task", task, "--rollouts", ",".join(files), "--out", out,

@@ -3,7 +3,7 @@
 Idea: how well does the current action follow from the previous ones alone? Train a 2-layer MLP to
 predict a_t from the K previous actions a_{t-K..t-1} (K = 1 in the paper's main text, K = 15 in its
 appendix) on some episodes of a set of rollouts, and measure its mean-squared error eps on the held-out
-episodes. Do the same on the expert demos. The ratio
+episodes (5-fold cross-validation by episode, median over folds). Do the same on the expert demos. The ratio
 
     ratio = eps_expert / eps_policy      > 1: the policy is MORE predictable than the expert (a copycat)
                                          < 1: its actions depend on its past less than the expert's do
@@ -17,7 +17,7 @@ Writes  the table on stdout; with --out, a JSON with each file's hash (experimen
 
     python predictability.py --task lh_aloha --rollouts runs/lh_aloha/eval_h16_ptp_s0_1.npz,runs/lh_aloha/eval_h16_noptp_s0_1.npz
 
-About 2 s per (file, K) on one CPU core. Actions are scaled to [-1, 1] with the EXPERT's min/max for
+About 10 s per (file, K) on one CPU core (5 folds). Actions are scaled to [-1, 1] with the EXPERT's min/max for
 every file, so the errors of all policies are in the same units.
 PITFALL: split by episode, never by step: neighbouring steps of one episode are nearly the same pair,
 and a step-wise split measures memorisation instead of predictability.
@@ -44,6 +44,7 @@ class Config:
     rollouts: str = field(default="", metadata={"help": "comma-separated eval_*.npz files written by infer.py"})
     windows: str = field(default="1,15", metadata={"help": "K: comma-separated numbers of previous actions"})
     steps: int = field(default=1500, metadata={"help": "optimiser steps of each MLP"})
+    folds: int = field(default=5, metadata={"help": "cross-validation folds, by episode (the median is kept)"})
     seed: int = field(default=0, metadata={"help": "seed of the episode split and the MLP"})
     out: str = field(default="", metadata={"help": "also write the results as JSON here"})
 
@@ -63,36 +64,42 @@ def pairs(actions, episode_ends, K):
     return np.concatenate(X), np.concatenate(Y), np.concatenate(ep)
 
 
-def holdout_error(actions, episode_ends, K, steps=1500, seed=0, holdout=0.2, hidden=256, batch=256):
-    """Train a 2-layer MLP a[t-K..t-1] -> a[t] on (1 - holdout) of the episodes; MSE on the rest (mean over
-    dims). actions (N, A) float, already in the units to compare."""
+def holdout_error(actions, episode_ends, K, steps=1500, seed=0, folds=5, hidden=256, batch=256):
+    """Cross-validated by episode: split the episodes into `folds` groups; for each, train a 2-layer MLP
+    a[t-K..t-1] -> a[t] on the others and take its MSE (mean over dims) on that group. -> the MEDIAN over
+    folds. actions (N, A) float, already in the units to compare.
+    PITFALL: one split is not enough. On 50 rollouts a single 80/20 split once gave a K=15 error 10x that
+    of two other splits of the same file (one MLP extrapolating badly on an unusual held-out episode); the
+    median over 5 folds is robust to such a fold, and every episode is held out once."""
     X, Y, ep = pairs(np.asarray(actions, np.float32), np.asarray(episode_ends), K)
-    rng = np.random.default_rng(seed)
-    episodes = rng.permutation(np.unique(ep))
-    n_test = max(1, int(round(holdout * len(episodes))))
-    test = np.isin(ep, episodes[:n_test])
-    if test.all() or not test.any():
-        raise cli.UserError(f"need at least 2 episodes longer than K={K} steps to hold some out")
-    Xtr, Ytr, Xte, Yte = (torch.from_numpy(v) for v in (X[~test], Y[~test], X[test], Y[test]))
-    torch.manual_seed(seed)
-    mlp = nn.Sequential(nn.Linear(X.shape[1], hidden), nn.ReLU(), nn.Linear(hidden, Y.shape[1]))
-    opt = torch.optim.Adam(mlp.parameters(), lr=1e-3)
-    sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, steps)
-    gen = torch.Generator().manual_seed(seed)
-    for _ in range(steps):
-        i = torch.randint(0, len(Xtr), (min(batch, len(Xtr)),), generator=gen)
-        loss = ((mlp(Xtr[i]) - Ytr[i]) ** 2).mean()
-        opt.zero_grad(set_to_none=True)
-        loss.backward()
-        opt.step()
-        sched.step()
-    with torch.no_grad():
-        return float(((mlp(Xte) - Yte) ** 2).mean())
+    episodes = np.random.default_rng(seed).permutation(np.unique(ep))
+    if len(episodes) < folds:
+        raise cli.UserError(f"need at least {folds} episodes longer than K={K} steps to cross-validate")
+    errors = []
+    for f, held in enumerate(np.array_split(episodes, folds)):
+        test = np.isin(ep, held)
+        Xtr, Ytr, Xte, Yte = (torch.from_numpy(v) for v in (X[~test], Y[~test], X[test], Y[test]))
+        torch.manual_seed(seed + f)
+        mlp = nn.Sequential(nn.Linear(X.shape[1], hidden), nn.ReLU(), nn.Linear(hidden, Y.shape[1]))
+        opt = torch.optim.Adam(mlp.parameters(), lr=1e-3)
+        sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, steps)
+        gen = torch.Generator().manual_seed(seed + f)
+        for _ in range(steps):
+            i = torch.randint(0, len(Xtr), (min(batch, len(Xtr)),), generator=gen)
+            loss = ((mlp(Xtr[i]) - Ytr[i]) ** 2).mean()
+            opt.zero_grad(set_to_none=True)
+            loss.backward()
+            opt.step()
+            sched.step()
+        with torch.no_grad():
+            errors.append(float(((mlp(Xte) - Yte) ** 2).mean()))
+    return float(np.median(errors))
 
 
 def measure(cfg: Config, quiet=False) -> dict:
     cli.check_task(cfg.task)
     cli.check_range("--steps", cfg.steps, 1)
+    cli.check_range("--folds", cfg.folds, 2, 20)
     try:
         windows = [int(k) for k in cfg.windows.split(",")]
     except ValueError:
@@ -103,17 +110,17 @@ def measure(cfg: Config, quiet=False) -> dict:
     demos = data.load_demos(data.demos_path(cfg.runs, cfg.task), task=cfg.task)
     stats = data.minmax_stats(demos["action"])                            # the expert's units, for every file
     scale = lambda a: data.normalize(np.asarray(a, np.float32), stats)
-    out = {"task": cfg.task, "windows": windows, "steps": cfg.steps, "seed": cfg.seed,
+    out = {"task": cfg.task, "windows": windows, "steps": cfg.steps, "folds": cfg.folds, "seed": cfg.seed,
            "expert": {"file": data.demos_path(cfg.runs, cfg.task), "hash": demos["hash"],
                       "eps": {str(k): holdout_error(scale(demos["action"]), demos["episode_ends"], k, cfg.steps,
-                                                    cfg.seed) for k in windows}},
+                                                    cfg.seed, cfg.folds) for k in windows}},
            "rollouts": {}}
     for f in files:
         if not os.path.isfile(f):
             raise cli.UserError(f"--rollouts: {f} does not exist; infer.py writes it (python infer.py ...)")
         with np.load(f) as z:
             act, ends = z["action"], z["episode_ends"]
-        eps = {str(k): holdout_error(scale(act), ends, k, cfg.steps, cfg.seed) for k in windows}
+        eps = {str(k): holdout_error(scale(act), ends, k, cfg.steps, cfg.seed, cfg.folds) for k in windows}
         out["rollouts"][f] = {"hash": cli.file_hash(f), "eps": eps,
                               "ratio": {k: out["expert"]["eps"][k] / max(e, 1e-12) for k, e in eps.items()}}
     if not quiet:

@@ -1379,12 +1379,12 @@ def test_predictability_of_ar1_is_its_noise_variance():
     white noise of variance 0.25 stays unpredictable (error = its variance)."""
     x, ends = ar1(0.9, 0.1)
     for K in (1, 15):
-        eps = predictability.holdout_error(x, ends, K, steps=600)
+        eps = predictability.holdout_error(x, ends, K, steps=600, folds=2)
         assert 0.0085 < eps < 0.0125, (K, eps)
     w = np.random.default_rng(1).normal(0, 0.5, x.shape)
-    assert 0.22 < predictability.holdout_error(w, ends, 1, steps=600) < 0.29
+    assert 0.22 < predictability.holdout_error(w, ends, 1, steps=600, folds=2) < 0.29
     # the ratio the paper plots: the AR(1) "expert" is far more predictable than white noise
-    assert predictability.holdout_error(x, ends, 1, steps=600) / 0.25 < 0.1
+    assert predictability.holdout_error(x, ends, 1, steps=600, folds=2) / 0.25 < 0.1
 
 
 def test_corrupt_history_shuffle_and_truncate():
@@ -1488,7 +1488,7 @@ def test_predictability_ratio_with_a_constant_expert_dimension(tmp_path):
     policy = expert.copy()
     policy[:, 2] += np.random.default_rng(0).normal(0, 1e-3, len(x))    # a policy never exactly constant
     cli.atomic_savez(str(d / "eval_p_1.npz"), action=policy, episode_ends=ends)
-    out = predictability.measure(predictability.Config(task="lh_aloha", runs=str(tmp_path), windows="1",
+    out = predictability.measure(predictability.Config(task="lh_aloha", runs=str(tmp_path), windows="1", folds=2,
                                                        steps=400, rollouts=str(d / "eval_p_1.npz")), quiet=True)
     ratio = out["rollouts"][str(d / "eval_p_1.npz")]["ratio"]["1"]
     assert 0.7 < ratio < 1.4, ratio
