@@ -53,9 +53,10 @@ def _save(img, path):
     cli.atomic_write_bytes(path, buf.getvalue())
 
 
-def bars(path, title, groups: dict, ylabel="success rate", ymax=1.0, refs=None, ref_label="paper"):
+def bars(path, title, groups: dict, ylabel="success rate", ymax=1.0, refs=None, ref_label="paper", hline=None):
     """groups {group label: {series name: value or None}} -> grouped bar chart PNG. refs, in the same
-    layout, draws a black tick across each bar at a reference value (the paper's number)."""
+    layout, draws a black tick across each bar at a reference value (the paper's number); hline, a dashed
+    line across the chart (the expert's ratio, 1)."""
     img = Image.new("RGB", (W, H), "white")
     draw = ImageDraw.Draw(img)
     x0, y0, x1, y1 = _axes(draw, title, ylabel, ymax)
@@ -79,6 +80,10 @@ def bars(path, title, groups: dict, ylabel="success rate", ymax=1.0, refs=None, 
             if ref is not None:
                 y = y0 - (y0 - y1) * min(ref, ymax) / ymax
                 draw.line([(bx - 1, y), (bx + bw + 1, y)], fill="black", width=3)
+    if hline is not None:
+        y = y0 - (y0 - y1) * min(hline, ymax) / ymax
+        for x in range(int(x0), int(x1), 12):
+            draw.line([(x, y), (min(x + 6, x1), y)], fill="black", width=1)
     _legend(draw, series)
     if refs:
         y = TOP + 6 + 20 * len(series)

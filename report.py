@@ -189,8 +189,8 @@ def write(cfg, plan, ledger_path) -> str:
         md.append(table(["actions", "success"] + [f"K={k}" for k in pj["windows"]], rows) + "\n")
     if groups:
         ymax = max([v for g in groups.values() for v in g.values()] + [1.0]) * 1.15
-        plots.bars(fig("predictability"), "Predictability ratio eps_expert/eps_policy (K=15)", groups,
-                   ylabel="ratio", ymax=ymax)
+        plots.bars(fig("predictability"), "Predictability ratio eps_expert/eps_policy (K=15; dashed: the expert)",
+                   groups, ylabel="ratio", ymax=ymax, hline=1.0)
         md.append("![predictability](fig_predictability.png)\n")
 
     # ---- 3. history length
