@@ -1260,7 +1260,8 @@ import shlex
 import diagram
 
 README = open(os.path.join(HERE, "README.md")).read()
-STAGE_SCRIPTS = ["data.py", "encoder.py", "cache.py", "head.py", "infer.py", "bench.py", "diagram.py"]
+STAGE_SCRIPTS = ["data.py", "encoder.py", "cache.py", "head.py", "infer.py", "predictability.py", "experiments.py",
+                 "bench.py", "diagram.py"]
 
 
 def definition_lines(path, dotted):
