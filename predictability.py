@@ -17,8 +17,9 @@ Writes  the table on stdout; with --out, a JSON with each file's hash (experimen
 
     python predictability.py --task lh_aloha --rollouts runs/lh_aloha/eval_h16_ptp_s0_1.npz,runs/lh_aloha/eval_h16_noptp_s0_1.npz
 
-About 10-20 s per (file, K) on one CPU core (5 folds; 5.6 min for a task's 8 files x 2 windows beside other jobs). Actions are scaled to [-1, 1] with the EXPERT's min/max for
-every file, so the errors of all policies are in the same units.
+About 10-20 s per (file, K) on one CPU core with 5 folds: 5.6 min for a task's 8 files x 2 windows,
+beside other jobs. Actions are scaled to [-1, 1] with the EXPERT's min/max for every file, so the
+errors of all policies are in the same units.
 PITFALL: split by episode, never by step: neighbouring steps of one episode are nearly the same pair,
 and a step-wise split measures memorisation instead of predictability.
 """
