@@ -82,6 +82,7 @@ class Job:
     experiment: str          # the first experiment that asked for it (its time is counted there)
     deps: list = field(default_factory=list)
     check: object = None     # () -> True when the job's artefact exists and matches its inputs
+    artefact: str = ""       # the model file a training job writes (its checkpoint records the training time)
 
     @property
     def command(self):
@@ -120,15 +121,15 @@ class Plan:
     """The ordered jobs of the chosen experiments; shared jobs (the PTP h16 head) appear once."""
 
     def __init__(self, cfg: Config):
-        self.cfg, self.jobs, self.evals, self.heads, self.eval_key = cfg, {}, [], {}, {}
+        self.cfg, self.jobs, self.evals, self.eval_key = cfg, {}, [], {}
 
     def add(self, job: Job):
         self.jobs.setdefault(job.key, job)
         return job.key
 
-    def encoder(self, task, exp, runs=None, no_ptp=False):
+    def encoder(self, task, exp, runs=None):
         runs = runs or self.cfg.runs
-        path = os.path.join(runs, task, "encoder.pt")
+        path, no_ptp = os.path.join(runs, task, "encoder.pt"), runs.endswith(ABLATION_RUNS)  # A.1's encoder
 
         def check():
             ck, demos = _load(path), data.demos_path(runs, task)
@@ -137,12 +138,12 @@ class Plan:
         argv = ["encoder.py", "--task", task] + (["--no-ptp"] if no_ptp else [])
         argv += ["--steps", str(self.cfg.encoder_steps)] if self.cfg.encoder_steps != encoder.Config.steps else []
         argv += ["--runs", runs]
-        return self.add(Job(f"{runs}/{task} encoder", argv, exp, [], check))
+        return self.add(Job(f"{runs}/{task} encoder", argv, exp, [], check, path))
 
     def cache(self, task, exp, runs=None):
         import cache
         runs = runs or self.cfg.runs
-        enc = self.encoder(task, exp, runs, no_ptp=runs.endswith(ABLATION_RUNS))
+        enc = self.encoder(task, exp, runs)
         return self.add(Job(f"{runs}/{task} cache", ["cache.py", "--task", task, "--runs", runs], exp, [enc],
                             lambda: os.path.exists(os.path.join(runs, task, "encoder.pt"))
                             and cache.check_cache(runs, task) is None))
@@ -151,7 +152,7 @@ class Plan:
         runs = runs or self.cfg.runs
         argv, name, want = head_args(task, history, kw.pop("steps", self.cfg.head_steps), **kw)
         path = head_file(runs, task, name)
-        deps = [self.encoder(task, exp, runs, runs.endswith(ABLATION_RUNS)) if want.no_cache else self.cache(task, exp, runs)]
+        deps = [self.encoder(task, exp, runs) if want.no_cache else self.cache(task, exp, runs)]
 
         def check():
             ck, enc = _load(path), os.path.join(runs, task, "encoder.pt")
@@ -161,9 +162,7 @@ class Plan:
             return all(got.get(k, getattr(head.Config, k)) == getattr(want, k) for k in  # older heads lack new flags
                        ("history", "seed", "past_tokens", "regression", "steps", "no_cache", "subsample", "future",
                         "past_actions"))
-        key = self.add(Job(f"{runs}/{task} head {name}", argv + ["--runs", runs], exp, deps, check))
-        self.heads[key] = path
-        return key, name
+        return self.add(Job(f"{runs}/{task} head {name}", argv + ["--runs", runs], exp, deps, check, path)), name
 
     def eval(self, task, exp, head_key_name, samples=1, select="ptp", chunk=8, corrupt="none", runs=None):
         runs = runs or self.cfg.runs
@@ -180,7 +179,7 @@ class Plan:
             res = report.read_json(stem + ".json")
             if not res or not os.path.exists(icfg.head) or res.get("head_hash") != cli.file_hash(icfg.head):
                 return False
-            return all(res["config"].get(k, "none") == v for k, v in asdict(icfg).items()
+            return all(res["config"].get(k, getattr(infer.Config, k)) == v for k, v in asdict(icfg).items()
                        if k in ("samples", "select", "chunk", "episodes", "corrupt_history", "method", "denoise_steps"))
         key = self.add(Job(f"{runs}/{task} eval {os.path.basename(stem)}", argv, exp, [head_key], check))
         self.evals.append(dict(task=task, exp=exp, name=name, samples=samples, select=select, chunk=chunk,
@@ -254,9 +253,7 @@ def build_plan(cfg: Config, experiments, tasks) -> Plan:
             elif exp == "ablations":
                 abl = os.path.join(cfg.runs, ABLATION_RUNS)
                 p.eval(task, exp, p.head(task, exp, 16, runs=abl), runs=abl)       # decoder-PTP
-                p.eval(task, exp, p.head(task, exp, 16, past_tokens=0))            # encoder-PTP
-                p.eval(task, exp, ptp16)                                           # both
-                for h in (ptp16, p.head(task, exp, 16, past_tokens=0)):
+                for h in (ptp16, p.head(task, exp, 16, past_tokens=0)):            # full PTP, encoder-PTP
                     for chunk in (1, 8):
                         p.eval(task, exp, h, chunk=chunk)
                 for c in (-1, 0):                                                  # A.3: + past actions

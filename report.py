@@ -68,7 +68,7 @@ class Results:
     def head_seconds(self, head_key):
         if not self.current(head_key):
             return None
-        ck = torch.load(self.plan.heads[head_key], map_location="cpu", weights_only=False)
+        ck = torch.load(self.plan.jobs[head_key].artefact, map_location="cpu", weights_only=False)
         return ck.get("train_seconds")
 
 
@@ -122,8 +122,7 @@ def experiment_time(plan, ledger, exp, task):
         if k in ledger.get("jobs", {}):
             total += ledger["jobs"][k]["seconds"]
             continue
-        path = {"encoder.py": os.path.join(job.argv[-1], task, "encoder.pt"),  # argv ends with --runs <dir>
-                "head.py": plan.heads.get(k)}.get(job.argv[0])
+        path = job.artefact
         ck = torch.load(path, map_location="cpu", weights_only=False) if path and os.path.exists(path) else None
         if ck and ck.get("train_seconds"):
             total += ck["train_seconds"]
