@@ -5,7 +5,8 @@ also reconstructs the past actions (PTP), and the candidate whose reconstruction
 actions the robot really executed is the one run (paper eq. 3). `--select random` is the control.
 
 Reads   runs/<task>/head_<name>.pt, runs/<task>/encoder.pt (the head records which one it used)
-Writes  runs/<task>/eval_<name>_<B>.json  (config, the head's and encoder's hashes; per episode: seed, success, steps)
+Writes  runs/<task>/eval_<name>_<B>.json  (config, the head's and encoder's hashes; per episode: seed, success, steps;
+                                          flags off their defaults add to the name: _random, _chunk1, _n200, ...)
         runs/<task>/eval_<name>_<B>.npz   (executed actions of every episode, for the diagnostics)
         runs/<task>/eval_<name>_<B>_ep<i>_<success|fail>.gif  (the first --gifs episodes)
 
@@ -88,6 +89,7 @@ def output_stem(cfg: Config, head_name: str) -> str:
     extra += "" if (cfg.method, cfg.denoise_steps) == ("ddim", 10) else f"_{cfg.method}{cfg.denoise_steps}"
     extra += "" if cfg.corrupt_history == "none" else f"_{cfg.corrupt_history}"
     extra += "" if cfg.seed == 0 else f"_seed{cfg.seed}"
+    extra += "" if cfg.episodes == Config.episodes else f"_n{cfg.episodes}"  # never overwrite the 50-episode eval
     return os.path.join(cfg.runs, cfg.task, f"eval_{head_name}_{cfg.samples}{extra}")
 
 

@@ -223,7 +223,10 @@ def write(cfg, plan, ledger_path) -> str:
             md.append(f"![verify {task}](fig_verify_{task}.png)\n")
 
     # ---- 5. caching
-    md.append("\n## 5. Caching (paper Fig. 8): success vs training wall-clock, cached vs uncached\n")
+    md.append("\n## 5. Caching (paper Fig. 8): success vs training wall-clock, cached vs uncached\n\n"
+              "Minutes are each run's own wall clock. A cached h16 head alone on 2 idle cores runs ~11-14 steps/s; "
+              "a lower steps/s means the run shared the cores with other jobs, so its minutes overstate the "
+              "recipe's cost.\n")
     for task in TASKS:
         rows, series = [], {"cached": [], "uncached (--no-cache)": []}
         for steps, name, recipe in ([(s, f"h16_ptp_s0_{s}steps", "cached") for s in CACHED_STEPS] +
@@ -232,11 +235,12 @@ def write(cfg, plan, ledger_path) -> str:
             e = R.find(task=task, exp="caching", name=name)
             res = R.get(task=task, exp="caching", name=name)
             sec = R.head_seconds(e["head_key"]) if e else None
-            rows.append([recipe, steps, "—" if sec is None else f"{sec / 60:.1f}", cell(res)])
+            rate = "—" if sec is None else f"{steps / sec:.1f}"  # low: the run shared the cores with other jobs
+            rows.append([recipe, steps, "—" if sec is None else f"{sec / 60:.1f}", rate, cell(res)])
             if sec is not None and res:
                 series[recipe].append((round(sec / 60, 1), res["success_rate"]))
         md.append(f"**{TASK_TITLE[task]}**\n")
-        md.append(table(["recipe", "steps", "training minutes", "success"], rows) + "\n")
+        md.append(table(["recipe", "steps", "training minutes", "steps/s", "success"], rows) + "\n")
         if any(series.values()):
             plots.lines(fig(f"caching_{task}"), f"Caching: {TASK_TITLE[task]}", series, "training minutes")
             md.append(f"![caching {task}](fig_caching_{task}.png)\n")

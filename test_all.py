@@ -8,6 +8,7 @@ import math
 import os
 import subprocess
 import sys
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -690,14 +691,14 @@ def test_tiny_end_to_end_artefacts(tiny_runs):
     assert h["config"]["history"] == 4 and h["config"]["past_tokens"] == 3
     assert h["model_config"]["horizon"] == 4 + data.FUTURE_TOKENS[4]
     assert h["cache_hash"] == cli.file_hash(os.path.join(d, "cache.npz"))
-    ev = json.load(open(os.path.join(d, "eval_h4_ptp_s0_3.json")))
+    ev = json.load(open(os.path.join(d, "eval_h4_ptp_s0_3_n2.json")))
     assert [e["seed"] for e in ev["episodes"]] == [data.EVAL_SEED_BASE, data.EVAL_SEED_BASE + 1]
     assert all(1 <= e["steps"] <= 160 for e in ev["episodes"])
     lo, hi = ev["ci95"]
     assert 0 <= lo <= ev["success_rate"] <= hi <= 1
-    roll = np.load(os.path.join(d, "eval_h4_ptp_s0_3.npz"))
+    roll = np.load(os.path.join(d, "eval_h4_ptp_s0_3_n2.npz"))
     assert roll["episode_ends"][-1] == len(roll["action"]) == sum(e["steps"] for e in ev["episodes"])
-    assert any(f.startswith("eval_h4_ptp_s0_3_ep0_") and f.endswith(".gif") for f in os.listdir(d))
+    assert any(f.startswith("eval_h4_ptp_s0_3_n2_ep0_") and f.endswith(".gif") for f in os.listdir(d))
 
 
 def test_cache_equals_encoder_on_the_same_frames(tiny_runs):
@@ -1136,12 +1137,24 @@ def test_ctrl_c_through_the_cli_saves_a_resumable_state(bad_runs, tmp_path):
     assert snapshot(d)["head_h4_ptp_s0.pt"] == before["head_h4_ptp_s0.pt"]   # the finished head, untouched
 
 
+def test_eval_names_keep_results_apart():
+    """Every flag that changes an evaluation's result changes its file name: a 200-episode run or a random-pick
+    control never overwrites the default 50-episode eval that experiments.py and the report read."""
+    base = infer.Config(task="lh_aloha")
+    changes = [{}, {"episodes": 200}, {"select": "random"}, {"chunk": 1}, {"seed": 1}, {"corrupt_history": "shuffle"},
+               {"method": "ddpm"}, {"denoise_steps": 20}, {"samples": 1}]
+    stems = [infer.output_stem(replace(base, **kw), "h16_ptp_s0") for kw in changes]
+    assert len(set(stems)) == len(changes)
+    assert stems[0] == os.path.join("runs", "lh_aloha", "eval_h16_ptp_s0_5")
+    assert stems[1].endswith("eval_h16_ptp_s0_5_n200")
+
+
 def test_eval_records_what_it_evaluated(tiny_runs):
     d = os.path.join(tiny_runs, "lh_aloha")
-    ev = json.load(open(os.path.join(d, "eval_h4_ptp_s0_3.json")))
+    ev = json.load(open(os.path.join(d, "eval_h4_ptp_s0_3_n2.json")))
     assert ev["head_hash"] == cli.file_hash(os.path.join(d, "head_h4_ptp_s0.pt"))
     assert ev["encoder_hash"] == cli.file_hash(os.path.join(d, "encoder.pt"))
-    assert ev["rollouts_hash"] == cli.file_hash(os.path.join(d, "eval_h4_ptp_s0_3.npz"))
+    assert ev["rollouts_hash"] == cli.file_hash(os.path.join(d, "eval_h4_ptp_s0_3_n2.npz"))
 
 
 def test_damaged_cache_is_rebuilt(tmp_path, bad_runs, capsys):
