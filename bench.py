@@ -46,11 +46,18 @@ busy 2-core machine: shares are indicative, absolute times are not)
   dispatch ~1/3 of the CPU time. That fixed cost is why B = 5 costs less than 5x B = 1.
 - Policy query, B = 5: the same calls on 5x the rows; matrix products (~40%) and attention kernels
   (~22%) now dominate, GELU ~10%, layer norm ~7%. Recomputing the memory's cross-attention keys/values
-  at every step (the only per-step work that could be hoisted) is ~3-4% of a forward: not worth a
-  second code path.
+  at every step (the only per-step work that could be hoisted) is ~3-4% of a forward. A prototype that
+  computes them once per query (same outputs, max difference 0.0) measured B = 1 9.47 ms, B = 5
+  15.72 ms against 9.39 / 15.65 ms as it is: no gain, so there is no second code path for it. The
+  B-proportional cost is the self-attention and the MLP over the 32 action tokens of each candidate.
 - Cached training step (To 16, batch 128): matrix products forward and backward ~40%, attention forward
   + backward ~20%, reshaping copies ~8%, GELU forward + backward ~8%, layer norm ~6%, AdamW + EMA ~5%;
   gathering the batch from the cache ~0.4%. The uncached step adds B x To = 2,048 encoder forwards.
+  Tried on the step and measured (alternating, same process, 2 threads): foreach AdamW + foreach EMA
+  0.93x and foreach + hand-written attention instead of SDPA 0.92x (72.9 / 78.3 / 79.3 ms); bf16
+  autocast 0.40x (80 vs 202 ms: at width 64 the casts cost more than this CPU's AMX matrix units save),
+  though it makes the conv encoder's training step 1.4x faster (55 vs 39 ms, batch 64). So the eager
+  step is close to what PyTorch gives here; kernel fusion (torch.compile) is the untried lever.
 """
 from __future__ import annotations
 
