@@ -256,6 +256,7 @@ def build_plan(cfg: Config, experiments, tasks) -> Plan:
                 for h in (ptp16, p.head(task, exp, 16, past_tokens=0)):            # full PTP, encoder-PTP
                     for chunk in (1, 8):
                         p.eval(task, exp, h, chunk=chunk)
+                p.eval(task, exp, p.head(task, exp, 2), chunk=1)                   # A.2: short context, closed loop
                 for c in (-1, 0):                                                  # A.3: + past actions
                     p.eval(task, exp, p.head(task, exp, 16, past_tokens=c, past_actions=True))
     return p

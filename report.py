@@ -248,7 +248,8 @@ def write(cfg, plan, ledger_path) -> str:
     # ---- 6. ablations
     md.append("\n## 6. Ablations (paper App. A)\n\nEncoder- vs decoder-PTP (A.1): encoder-PTP = the stage-1 "
               "encoder trained with PTP, head without; decoder-PTP = encoder trained WITHOUT PTP "
-              "(`encoder.py --no-ptp`, in runs/ablation_encoder_noptp/), head with PTP. Chunk 1 vs 8 (A.2). "
+              "(`encoder.py --no-ptp`, in runs/ablation_encoder_noptp/), head with PTP. Chunk 1 vs 8 (A.2), and the "
+              "2-frame head in closed loop (the paper's short-context short-chunk policy). "
               "Past actions as inputs (A.3, `head.py --past-actions`): every past observation token also "
               "carries the action executed at its time, with and without PTP. B = 1 throughout.\n")
     from experiments import ABLATION_RUNS
@@ -256,6 +257,7 @@ def write(cfg, plan, ledger_path) -> str:
     cols = [("full PTP", dict(name="h16_ptp_s0", chunk=8)), ("encoder-PTP", dict(name="h16_noptp_s0", chunk=8)),
             ("decoder-PTP", dict(name="h16_ptp_s0", chunk=8, runs=abl)),
             ("PTP chunk 1", dict(name="h16_ptp_s0", chunk=1)), ("no-PTP chunk 1", dict(name="h16_noptp_s0", chunk=1)),
+            ("2 frames chunk 1", dict(name="h2_ptp_s0", chunk=1)),
             ("PTP + past actions", dict(name="h16_ptp_pa_s0", chunk=8)),
             ("no-PTP + past actions", dict(name="h16_noptp_pa_s0", chunk=8))]
     rows = [[TASK_TITLE[task]] + [cell(R.get(task=task, exp="ablations", samples=1, **{"runs": cfg.runs, **kw}))
