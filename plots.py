@@ -92,18 +92,21 @@ def bars(path, title, groups: dict, ylabel="success rate", ymax=1.0, refs=None, 
     _save(img, path)
 
 
-def lines(path, title, series: dict, xlabel, ylabel="success rate", ymax=1.0, log_x=False):
-    """series {name: [(x, y or None), ...]} -> line chart PNG; x positions spaced evenly by rank when log_x."""
+def lines(path, title, series: dict, xlabel, ylabel="success rate", ymax=1.0, log_x=False, ticks=None):
+    """series {name: [(x, y or None), ...]} -> line chart PNG; x positions spaced evenly by rank when log_x.
+    ticks: the x values labelled (default: every x of the data); the axis spans both."""
     img = Image.new("RGB", (W, H), "white")
     draw = ImageDraw.Draw(img)
     x0, y0, x1, y1 = _axes(draw, title, ylabel, ymax)
     xs = sorted({x for pts in series.values() for x, _ in pts})
+    ticks = xs if ticks is None else sorted(ticks)
+    span = sorted(set(xs) | set(ticks))
     f = (lambda x: math.log(x)) if log_x else (lambda x: x)
-    lo, hi = (f(xs[0]), f(xs[-1])) if xs else (0, 1)
+    lo, hi = (f(span[0]), f(span[-1])) if span else (0, 1)
     px = lambda x: x0 + 20 + (x1 - x0 - 40) * ((f(x) - lo) / (hi - lo) if hi > lo else 0.5)
     py = lambda y: y0 - (y0 - y1) * min(y, ymax) / ymax
     font = _font()
-    for x in xs:
+    for x in ticks:
         draw.text((px(x), y0 + 6), f"{x:g}", fill="black", font=font, anchor="mt")
     draw.text(((x0 + x1) / 2, y0 + 26), xlabel, fill="black", font=font, anchor="mt")
     for si, (name, pts) in enumerate(series.items()):

@@ -6,6 +6,7 @@ or stale is shown as "—" with the command that makes it, so the report never m
 from __future__ import annotations
 
 import json
+import math
 import os
 import platform
 import time
@@ -226,23 +227,29 @@ def write(cfg, plan, ledger_path) -> str:
     md.append("\n## 5. Caching (paper Fig. 8): success vs training wall-clock, cached vs uncached\n\n"
               "Minutes are each run's own wall clock. A cached h16 head alone on 2 idle cores runs ~11-14 steps/s; "
               "a lower steps/s means the run shared the cores with other jobs, so its minutes overstate the "
-              "recipe's cost.\n")
+              "recipe's cost. The figure therefore puts each run at its steps divided by the FASTEST steps/s "
+              "its recipe reached on this task: the minutes the run needs uncontended.\n")
     for task in TASKS:
-        rows, series = [], {"cached": [], "uncached (--no-cache)": []}
+        rows, runs_done = [], []
         for steps, name, recipe in ([(s, f"h16_ptp_s0_{s}steps", "cached") for s in CACHED_STEPS] +
                                     [(6000, "h16_ptp_s0", "cached")] +
                                     [(s, f"h16_ptp_s0_nocache_{s}steps", "uncached (--no-cache)") for s in UNCACHED_STEPS]):
             e = R.find(task=task, exp="caching", name=name)
             res = R.get(task=task, exp="caching", name=name)
             sec = R.head_seconds(e["head_key"]) if e else None
-            rate = "—" if sec is None else f"{steps / sec:.1f}"  # low: the run shared the cores with other jobs
+            rate = "—" if sec is None else f"{steps / sec:.1f}"
             rows.append([recipe, steps, "—" if sec is None else f"{sec / 60:.1f}", rate, cell(res)])
             if sec is not None and res:
-                series[recipe].append((round(sec / 60, 1), res["success_rate"]))
+                runs_done.append((recipe, steps, steps / sec, res["success_rate"]))
         md.append(f"**{TASK_TITLE[task]}**\n")
         md.append(table(["recipe", "steps", "training minutes", "steps/s", "success"], rows) + "\n")
-        if any(series.values()):
-            plots.lines(fig(f"caching_{task}"), f"Caching: {TASK_TITLE[task]}", series, "training minutes")
+        if runs_done:
+            fastest = {r: max(v for r2, _, v, _ in runs_done if r2 == r) for r, _, _, _ in runs_done}
+            series = {r: [(steps / fastest[r] / 60, y) for r2, steps, _, y in runs_done if r2 == r]
+                      for r in ("cached", "uncached (--no-cache)")}
+            top = max(x for pts in series.values() for x, _ in pts)
+            plots.lines(fig(f"caching_{task}"), f"Caching: {TASK_TITLE[task]}", series,
+                        "training minutes at the recipe's uncontended speed", ticks=range(0, math.ceil(top) + 1, 2))
             md.append(f"![caching {task}](fig_caching_{task}.png)\n")
 
     # ---- 6. ablations
