@@ -230,7 +230,7 @@ def write(cfg, plan, ledger_path) -> str:
               "recipe's cost. The figure therefore puts each run at its steps divided by the FASTEST steps/s "
               "its recipe reached on this task: the minutes the run needs uncontended.\n")
     for task in TASKS:
-        rows, runs_done = [], []
+        rows, done = [], {"cached": [], "uncached (--no-cache)": []}  # recipe -> [(steps, steps/s, success)]
         for steps, name, recipe in ([(s, f"h16_ptp_s0_{s}steps", "cached") for s in CACHED_STEPS] +
                                     [(6000, "h16_ptp_s0", "cached")] +
                                     [(s, f"h16_ptp_s0_nocache_{s}steps", "uncached (--no-cache)") for s in UNCACHED_STEPS]):
@@ -240,13 +240,11 @@ def write(cfg, plan, ledger_path) -> str:
             rate = "—" if sec is None else f"{steps / sec:.1f}"
             rows.append([recipe, steps, "—" if sec is None else f"{sec / 60:.1f}", rate, cell(res)])
             if sec is not None and res:
-                runs_done.append((recipe, steps, steps / sec, res["success_rate"]))
+                done[recipe].append((steps, steps / sec, res["success_rate"]))
         md.append(f"**{TASK_TITLE[task]}**\n")
         md.append(table(["recipe", "steps", "training minutes", "steps/s", "success"], rows) + "\n")
-        if runs_done:
-            fastest = {r: max(v for r2, _, v, _ in runs_done if r2 == r) for r, _, _, _ in runs_done}
-            series = {r: [(steps / fastest[r] / 60, y) for r2, steps, _, y in runs_done if r2 == r]
-                      for r in ("cached", "uncached (--no-cache)")}
+        if any(done.values()):  # x: a run's steps at its recipe's fastest steps/s here, its minutes uncontended
+            series = {r: [(n / max(v for _, v, _ in pts) / 60, y) for n, _, y in pts] for r, pts in done.items()}
             top = max(x for pts in series.values() for x, _ in pts)
             plots.lines(fig(f"caching_{task}"), f"Caching: {TASK_TITLE[task]}", series,
                         "training minutes at the recipe's uncontended speed", ticks=range(0, math.ceil(top) + 1, 2))
