@@ -3,6 +3,7 @@
     python bench.py            # the full benchmark -> runs/bench.json; ~3-5 min on 2 idle cores (estimated
                                # from its timed parts, not yet measured end to end)
     python bench.py --quick    # fewer repeats: a smoke run, rough numbers; 42 s niced on a busy 2-core box
+    python bench.py --levers compile,bf16   # + section 6: the training step with each of these levers
 
 Prints ONE table and writes it, with the raw numbers, to --out (atomically). Machines are noisy, so
 every number is a median over repeats, the compared variants ALTERNATE within one run (A B B A ...,
@@ -57,7 +58,13 @@ busy 2-core machine: shares are indicative, absolute times are not)
   0.93x and foreach + hand-written attention instead of SDPA 0.92x (72.9 / 78.3 / 79.3 ms); bf16
   autocast 0.40x (80 vs 202 ms: at width 64 the casts cost more than this CPU's AMX matrix units save),
   though it makes the conv encoder's training step 1.4x faster (55 vs 39 ms, batch 64). So the eager
-  step is close to what PyTorch gives here; kernel fusion (torch.compile) is the untried lever.
+  step is close to what PyTorch gives here. Kernel fusion does not change that: torch.compile (inductor,
+  gcc 12) measured 1.04x in its default mode and 0.94x with mode="max-autotune" (96-103 ms eager, 2 threads,
+  a standalone prototype of this step), after 22-41 s of compilation. Section 6 (--levers) re-measures
+  torch.compile and bf16 through train.fit itself.
+6. Levers (only with --levers compile,bf16): train.fit's cached To = 16 step, as it is vs with
+   torch.compile(model) vs under bf16 autocast, the variants alternating round by round in this process
+   (synthetic cache, default head, batch 128); each variant's first call (compilation) is timed apart.
 """
 from __future__ import annotations
 
@@ -90,6 +97,7 @@ CANDIDATES = (1, 5, 10)           # B: verification samples per query
 A = P = 8                         # lh_aloha: [x, y, z, grip] per arm, two arms (actions and proprio)
 EPISODE_LEN = 70                  # synthetic demos: about lh_aloha's mean episode length (7,090 frames / 100)
 SYN_TASK = "synthetic"            # the task name of the synthetic runs folder
+LEVERS = ("compile", "bf16")      # --levers: torch.compile (inductor), bf16 autocast
 
 
 @dataclass
@@ -110,10 +118,13 @@ class Config:
     encoder_reps: int = field(default=30, metadata={"help": "rolling buffer: timed steps per variant (50 envs: 1/5)"})
     env_rounds: int = field(default=5, metadata={"help": "environment: interleaved rounds over the tasks"})
     env_steps: int = field(default=100, metadata={"help": "environment: control steps per task and round"})
+    levers: str = field(default="", metadata={"help": "also time the cached training step with these levers, "
+                                                      f"comma-separated: {', '.join(LEVERS)} (default none)"})
+    lever_steps: int = field(default=12, metadata={"help": "levers: training steps per variant and round"})
 
 
 QUICK = dict(rounds=1, cached_steps=8, uncached_steps=3, frames=1400, queries=12, encoder_reps=5,
-             env_rounds=2, env_steps=40)
+             env_rounds=2, env_steps=40, lever_steps=4)
 
 
 def resolve(cfg: Config) -> Config:
@@ -138,7 +149,15 @@ def check_config(cfg: Config) -> tuple:
     cli.check_range("--uncached-steps", cfg.uncached_steps, 2)
     cli.check_range("--frames", cfg.frames, 2 * EPISODE_LEN, 1_000_000)
     cli.check_range("--threads", cfg.threads, 0)
+    cli.check_range("--lever-steps", cfg.lever_steps, 3)  # a step time needs two log lines after the warm-up one
+    for lever in parse_levers(cfg):
+        if lever not in LEVERS:
+            raise cli.UserError(f"--levers: unknown {lever!r}; choose from {', '.join(LEVERS)}")
     return hs
+
+
+def parse_levers(cfg: Config) -> list:
+    return [v for v in cfg.levers.split(",") if v]
 
 
 # ----------------------------------------------------------------------------------------------
@@ -449,6 +468,49 @@ def stages(cfg: Config) -> dict:
 
 
 # ----------------------------------------------------------------------------------------------
+# 6. levers (--levers): the cached training step with one more speed-up switched on
+
+def levers(cfg: Config) -> dict:
+    """train.fit's cached To = 16 step (batch 128, default head, synthetic cache) as it is vs with each lever,
+    the variants alternating round by round in this one process. Each variant has its own model, so a
+    compiled one stays compiled; its first call (the compilation) is timed apart and never counted."""
+    To, hc = HISTORIES[-1], head.Config()
+    H, E, N = To + data.FUTURE_TOKENS[To], encoder.EncoderModelConfig().emb_dim, 2_000
+    g = torch.Generator().manual_seed(0)
+    feats, actions = torch.randn(N, E + P, generator=g), torch.rand(N, A, generator=g) * 2 - 1  # (N, E+P), (N, A)
+    win = {"obs_idx": torch.randint(0, N, (N, To), generator=g), "act_idx": torch.randint(0, N, (N, H), generator=g),
+           "act_pad_before": torch.zeros(N, H, dtype=torch.bool)}
+    sched, fit_cfg = diffusion.DiffusionSchedule(), replace(hc, steps=cfg.lever_steps, log_every=1, save_every=0)
+
+    def variant(lever):  # -> () -> per-step seconds of one fit call, the first step (lazy init) dropped
+        torch.manual_seed(0)
+        model = head.Denoiser(head.HeadConfig(E + P, A, To, H, hc.width, hc.layers, hc.heads, To - 1))
+        net = torch.compile(model) if lever == "compile" else model  # shares model's parameters
+
+        def loss_fn(_, *args):
+            with torch.autocast("cpu", dtype=torch.bfloat16, enabled=lever == "bf16"):
+                return head.head_loss(net, *args)
+
+        def run():
+            with contextlib.redirect_stdout(io.StringIO()), contextlib.redirect_stderr(io.StringIO()):  # tqdm
+                _, curve, _ = train.fit(fit_cfg, model, sched, loss_fn, lambda oi: feats[oi], actions, win)
+            return np.diff([sec for _, _, sec in curve])
+        return run
+
+    names = ["as it is"] + parse_levers(cfg)
+    runs, first_s, steps = {n: variant(n) for n in names}, {}, {n: [] for n in names}
+    for n in names:  # warm-up call: compiles, allocates
+        first_s[n] = timed(runs[n])
+    for r in range(cfg.rounds):
+        for n in rotated(names, r):
+            steps[n].append(float(np.median(runs[n]())))
+    base = np.median(steps["as it is"])
+    return {"batch": hc.batch_size, "To": To, "by_lever": {
+        n: {"step_ms": float(1000 * np.median(steps[n])), "speedup": float(base / np.median(steps[n])),
+            "first_call_s": first_s[n]} for n in names}}
+
+
+# ----------------------------------------------------------------------------------------------
 # The table
 
 def verdict(ok: bool) -> str:
@@ -495,10 +557,19 @@ def table_rows(rep: dict, hs: tuple) -> list:
     for task, r in rep["environment"].items():
         rows.append(("env", f"{task} step + 64-px render", f"{r['steps_per_s']:,.0f} steps/s",
                      f"target >= 500: {verdict(r['steps_per_s'] >= 500)}"))
+    rows += lever_rows(rep["levers"]) if "levers" in rep else []
     for stage in ("demos", "encoder", "cache", "head", "eval"):
         s = rep["stages"][stage]
         val = "-" if s["seconds"] is None else f"{s['seconds']:.0f} s ({s['seconds'] / 60:.1f} min)"
         rows.append(("stages", stage, val, s["note"]))
+    return rows
+
+
+def lever_rows(res: dict) -> list:
+    rows = []
+    for n, r in res["by_lever"].items():
+        note = f"first call {r['first_call_s']:.1f} s" + ("" if n == "as it is" else f"; {r['speedup']:.2f}x as it is")
+        rows.append(("levers", f"To={res['To']} cached step, {n}", f"{r['step_ms']:.1f} ms", note))
     return rows
 
 
@@ -526,9 +597,10 @@ def main(cfg: Config) -> dict:
           f"{'  (machine busy: timings are inflated and noisy)' if load > 0.5 * cores else ''}"
           f"{' | --quick: rough numbers' if cfg.quick else ''}")
     t0, rep = time.time(), {}
-    for name, fn in (("caching", lambda: caching(cfg, hs)), ("verification", lambda: verification(cfg)),
-                     ("rolling_buffer", lambda: rolling_buffer(cfg)), ("environment", lambda: environment(cfg)),
-                     ("stages", lambda: stages(cfg))):
+    sections = [("caching", lambda: caching(cfg, hs)), ("verification", lambda: verification(cfg)),
+                ("rolling_buffer", lambda: rolling_buffer(cfg)), ("environment", lambda: environment(cfg)),
+                ("stages", lambda: stages(cfg))] + ([("levers", lambda: levers(cfg))] if cfg.levers else [])
+    for name, fn in sections:
         t1 = time.time()
         rep[name] = fn()
         print(f"  {name}: {time.time() - t1:.1f} s", flush=True)

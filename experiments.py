@@ -20,6 +20,7 @@ rewrites the report.
 
     python experiments.py --only main                   # the main table, one training seed, 3 tasks
     python experiments.py --only main --task lh_square  # one task
+    python experiments.py --only main --seeds 3 --family diffusion   # + seeds 1, 2 of the diffusion rows
     python experiments.py                               # everything (see README for the times)
     python experiments.py --report                      # only rewrite runs/results.md and the figures
     python experiments.py --dry-run                     # list the jobs still to run, run nothing
@@ -55,6 +56,7 @@ SAMPLES = (1, 3, 5, 10)              # verification budgets
 UNDER_TRAINED_STEPS = 1000           # the "under-trained checkpoint" of the verification experiment
 CACHED_STEPS = (1000, 2000, 4000)    # caching curve: shorter cached runs (+ the main 6000-step head) ...
 UNCACHED_STEPS = (150, 300)          # ... against uncached runs of comparable wall-clock time
+REPORT_SEEDS = 3                     # the main table shows every training seed 0..2 that exists (paper: 3)
 ABLATION_RUNS = "ablation_encoder_noptp"  # runs/<this>/<task>/: an encoder trained WITHOUT PTP, and its heads
 
 
@@ -64,6 +66,8 @@ class Config:
     only: str = field(default="", metadata={"help": f"comma-separated experiments (default all): {', '.join(EXPERIMENTS)}"})
     task: str = field(default="", metadata={"help": f"comma-separated tasks (default all): {', '.join(TASKS)}"})
     seeds: int = field(default=1, metadata={"help": "training seeds of the main table's heads (paper: 3)"})
+    family: str = field(default="", metadata={"help": "main table: train only the 'diffusion' or the 'regression' "
+                                                      "rows (default both)"})
     episodes: int = field(default=50, metadata={"help": "held-out episodes per evaluation (the same seeds for all)"})
     jobs: int = field(default=2, metadata={"help": "jobs run side by side (each gets cores/jobs threads)"})
     threads: int = field(default=0, metadata={"help": "torch threads per job (0: cores/jobs; 1 beside another run)"})
@@ -223,7 +227,9 @@ def build_plan(cfg: Config, experiments, tasks) -> Plan:
             ptp16 = p.head(task, exp, 16)
             if exp == "main":
                 for seed in range(cfg.seeds):
-                    for _, kw in MAIN:
+                    for label, kw in MAIN:
+                        if cfg.family and not label.lower().startswith(cfg.family):
+                            continue
                         p.eval(task, exp, p.head(task, exp, seed=seed, **kw))
             elif exp == "history":
                 for h in (2, 4, 8, 16):
@@ -352,6 +358,8 @@ def parse_list(value, allowed, flag):
 def main(cfg: Config):
     experiments, tasks = parse_list(cfg.only, EXPERIMENTS, "--only"), parse_list(cfg.task, TASKS, "--task")
     cli.check_range("--seeds", cfg.seeds, 1, 10)
+    if cfg.family not in ("", "diffusion", "regression"):
+        raise cli.UserError(f"--family: expected diffusion or regression, got {cfg.family!r}")
     cli.check_range("--episodes", cfg.episodes, 1, 10_000)
     cli.check_range("--jobs", cfg.jobs, 1, 16)
     cli.check_range("--threads", cfg.threads, 0, 64)
@@ -364,7 +372,8 @@ def main(cfg: Config):
         failed = run_jobs(cfg, build_plan(cfg, experiments, tasks), ledger_path)
     if cfg.dry_run:
         return
-    full = build_plan(cfg, EXPERIMENTS, TASKS)  # the report shows every experiment: what is missing says so
+    # the report shows every experiment and at least the paper's 3 seeds: what is missing says so
+    full = build_plan(replace(cfg, seeds=max(cfg.seeds, REPORT_SEEDS), family=""), EXPERIMENTS, TASKS)
     path = report.write(cfg, full, ledger_path)
     print(f"report -> {path}")
     if failed:

@@ -91,7 +91,34 @@ def seeds_cell(results):
     rates = [r["success_rate"] for r in results]
     k, n = sum(sum(e["success"] for e in r["episodes"]) for r in results), sum(len(r["episodes"]) for r in results)
     lo, hi = infer.wilson(k, n)
-    return f"{np.mean(rates):.2f} ± {np.std(rates):.2f} ({len(rates)} seeds, pooled CI {lo:.2f}–{hi:.2f})"
+    each = ", ".join(f"{r:.2f}" for r in rates)
+    return f"{np.mean(rates):.2f} ± {np.std(rates):.2f} ({len(rates)} seeds: {each}; pooled CI {lo:.2f}–{hi:.2f})"
+
+
+def discordant(a, b):
+    """Two evals of the same held-out seeds, paired by seed -> (episodes only a solves, episodes only b solves)."""
+    sa, sb = ({e["seed"]: bool(e["success"]) for e in r["episodes"]} for r in (a, b))
+    if set(sa) != set(sb):
+        raise ValueError("the two evaluations ran different initial states; they cannot be paired")
+    return sum(sa[s] and not sb[s] for s in sa), sum(sb[s] and not sa[s] for s in sa)
+
+
+def sign_test(wins, losses):
+    """Two-sided exact sign test on the discordant pairs (the episodes both or neither solve carry no
+    information about which policy is better): P(a split at least this uneven | both equally good)."""
+    n = wins + losses
+    return min(1.0, 2 * sum(math.comb(n, k) for k in range(min(wins, losses) + 1)) / 2 ** n) if n else 1.0
+
+
+def paired_line(pairs):
+    """[(a, b), ...] eval pairs -> 'mean gain +x pts, discordant w:l, sign test p = ...' (a against b)."""
+    pairs = [(a, b) for a, b in pairs if a and b]
+    if not pairs:
+        return "—"
+    w, l = map(sum, zip(*(discordant(a, b) for a, b in pairs)))
+    gain = 100 * np.mean([a["success_rate"] - b["success_rate"] for a, b in pairs])
+    return f"{len(pairs)} paired evals, mean gain {gain:+.1f} pts, discordant episodes {w}:{l}, sign test p = " \
+           f"{sign_test(w, l):.3f}"
 
 
 def gif_links(res, rel):
@@ -149,7 +176,7 @@ def write(cfg, plan, ledger_path) -> str:
         row = [label]
         for task in TASKS:
             res = [R.get(task=task, exp="main", name=plan_name(plan, task, "main", kw, s), samples=1, chunk=8)
-                   for s in range(cfg.seeds)]
+                   for s in range(plan.cfg.seeds)]
             row += [seeds_cell(res), PAPER[label][task]]
             rates = [r["success_rate"] for r in res if r]
             groups[TASK_TITLE[task]][label] = float(np.mean(rates)) if rates else None
@@ -157,8 +184,18 @@ def write(cfg, plan, ledger_path) -> str:
     md.append(table(["method"] + [f"{TASK_TITLE[t]} {w}" for t in TASKS for w in ("(ours)", "(paper)")], rows))
     refs = {TASK_TITLE[t]: {m: float(PAPER[m][t].split(" ± ")[0]) for m in PAPER} for t in TASKS}
     plots.bars(fig("main"), "Main table: success rate (bars: ours; black ticks: the paper)", groups, refs=refs)
-    md.append(f"\n![main table](fig_main.png)\n\nTraining seeds: {cfg.seeds} (the paper: 3). One encoder per task "
-              f"(seed 0) is shared by all heads. How each policy succeeds and fails (first episodes of its eval):\n")
+    md.append("\nPTP against no-PTP, each training seed's two heads paired by held-out seed (the episodes only "
+              "one of them solves decide a sign test):\n")
+    for family in ("Diffusion", "Regression"):
+        kws = dict(MAIN)[f"{family} PTP"], dict(MAIN)[f"{family} no-PTP"]
+        for task in TASKS:
+            pairs = [tuple(R.get(task=task, exp="main", name=plan_name(plan, task, "main", kw, s), samples=1, chunk=8)
+                           for kw in kws) for s in range(plan.cfg.seeds)]
+            md.append(f"- {family}, {TASK_TITLE[task]}: {paired_line(pairs)}")
+    md.append(f"\n![main table](fig_main.png)\n\nTraining seeds: a cell with ± is the mean ± std (numpy's, over "
+              f"seeds) of the head seeds that exist, 0 to {plan.cfg.seeds - 1}; a cell without is one seed (the paper: "
+              f"3 seeds). One encoder per task (seed 0) is shared by all heads. How each policy succeeds and fails "
+              f"(first episodes of its eval):\n")
     rows = []
     for label, kw in MAIN:
         rows.append([label] + [gif_links(R.get(task=t, exp="main", name=plan_name(plan, t, "main", kw, 0), samples=1,
@@ -208,10 +245,11 @@ def write(cfg, plan, ledger_path) -> str:
     md.append(f"\n## 4. Verification budget (paper Fig. 7): B candidates, PTP pick vs random pick\n\nTwo settings "
               f"where a pick can matter: the h16 PTP head run closed loop (chunk 1), and an under-trained head "
               f"({UNDER_TRAINED_STEPS} steps instead of 6000) at chunk 8. B = 1 is plain sampling.\n")
+    settings, verify_pairs = (("closed loop", "h16_ptp_s0", 1),
+                              ("under-trained", f"h16_ptp_s0_{UNDER_TRAINED_STEPS}steps", 8)), []
     for task in TASKS:
         rows, series = [], {}
-        for setting, name, chunk in (("closed loop", "h16_ptp_s0", 1),
-                                     ("under-trained", f"h16_ptp_s0_{UNDER_TRAINED_STEPS}steps", 8)):
+        for setting, name, chunk in settings:
             for sel in ("ptp", "random"):
                 pts = [(b, R.rate(task=task, exp="verify", name=name, chunk=chunk, samples=b,
                                   select="ptp" if b == 1 else sel)) for b in SAMPLES]
@@ -219,9 +257,16 @@ def write(cfg, plan, ledger_path) -> str:
                 rows.append([setting, sel] + ["—" if y is None else f"{y:.2f}" for _, y in pts])
         md.append(f"**{TASK_TITLE[task]}**\n")
         md.append(table(["setting", "pick"] + [f"B={b}" for b in SAMPLES], rows) + "\n")
+        pairs = [tuple(R.get(task=task, exp="verify", name=name, chunk=chunk, samples=b, select=sel)
+                       for sel in ("ptp", "random")) for _, name, chunk in settings for b in SAMPLES[1:]]
+        verify_pairs += pairs
+        md.append(f"PTP pick against random pick, B > 1, paired by seed: {paired_line(pairs)}\n")
         if any(y is not None for pts in series.values() for _, y in pts):
             plots.lines(fig(f"verify_{task}"), f"Verification budget: {TASK_TITLE[task]}", series, "samples B")
             md.append(f"![verify {task}](fig_verify_{task}.png)\n")
+
+    md.append(f"All tasks pooled: {paired_line(verify_pairs)}. (Pooling treats the same held-out seeds at several B "
+              f"as independent episodes, which they are not quite: read it as a summary, not an exact test.)\n")
 
     # ---- 5. caching
     md.append("\n## 5. Caching (paper Fig. 8): success vs training wall-clock, cached vs uncached\n\n"

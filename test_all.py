@@ -1262,6 +1262,23 @@ def test_bench_quick_writes_every_section(tmp_path):
                for s in ("demos", "encoder", "cache", "head", "eval"))  # no runs folder: nothing to read
 
 
+
+def test_bench_levers_time_the_real_training_step():
+    """--levers: each variant runs train.fit's cached step in this process; the baseline is 1.0x by definition,
+    and its rows reach the table. (compile is left out here: inductor's compilation alone takes ~20-40 s.)"""
+    cfg = bench.Config(levers="bf16", lever_steps=3, rounds=2)
+    bench.check_config(cfg)
+    res = bench.levers(cfg)
+    assert list(res["by_lever"]) == ["as it is", "bf16"] and res["To"] == 16 and res["batch"] == head.Config.batch_size
+    base, bf16 = res["by_lever"]["as it is"], res["by_lever"]["bf16"]
+    assert base["speedup"] == 1.0 and base["step_ms"] > 0 and base["first_call_s"] > 0
+    assert math.isclose(bf16["speedup"], base["step_ms"] / bf16["step_ms"], rel_tol=1e-9)
+    rows = bench.lever_rows(res)
+    assert [r[1] for r in rows] == ["To=16 cached step, as it is", "To=16 cached step, bf16"]
+    assert rows[1][3].endswith(f"; {bf16['speedup']:.2f}x as it is")
+    with pytest.raises(cli.UserError, match="--levers"):
+        bench.check_config(bench.Config(levers="bf16,fused"))
+
 # ==============================================================================================
 # README.md and diagram.py: the links, the commands and the picture cannot rot silently
 # ==============================================================================================
@@ -1368,6 +1385,7 @@ def test_pipeline_diagram_names_the_files_a_run_writes_and_the_readme_times(tiny
 # ------------------------------------------------------------------------------ EXPERIMENTS AND REPORT
 import experiments  # noqa: E402
 import predictability  # noqa: E402
+import report  # noqa: E402
 
 
 def ar1(phi, sigma, episodes=30, T=100, A=2, seed=0):
@@ -1427,6 +1445,20 @@ def test_experiments_plan_pairs_every_policy_and_shares_jobs():
         experiments.parse_list("main,nope", experiments.EXPERIMENTS, "--only")
 
 
+def test_paired_sign_test_counts_only_the_discordant_episodes():
+    ep = lambda won: {"episodes": [{"seed": 1_000_000 + i, "success": won(i)} for i in range(20)],
+                      "success_rate": sum(map(won, range(20))) / 20}
+    a, b = ep(lambda i: i < 12), ep(lambda i: 2 <= i < 4 or i >= 18)   # both solve 2, 3; only a 10, only b 2
+    assert report.discordant(a, b) == (10, 2) and report.discordant(b, a) == (2, 10)
+    assert math.isclose(report.sign_test(10, 2), 2 * (1 + 12 + 66) / 2 ** 12)   # P(<= 2 of 12 fair coin flips), x2
+    assert report.sign_test(10, 2) == report.sign_test(2, 10) and report.sign_test(5, 5) == 1.0
+    assert report.sign_test(0, 0) == 1.0 and report.sign_test(10, 0) == 2 / 2 ** 10
+    line = report.paired_line([(a, b), (a, None)])                                # a missing eval is skipped
+    assert line.startswith("1 paired evals, mean gain +40.0 pts, discordant episodes 10:2, sign test p = 0.039")
+    with pytest.raises(ValueError, match="different initial states"):
+        report.discordant(a, {"episodes": a["episodes"][:-1]})
+
+
 def test_experiments_tiny_main_table_and_report(tmp_path):
     """The main table at a tiny budget through experiments.py: trains, evaluates, skips what is done, and
     writes the report's table with our numbers beside the paper's."""
@@ -1452,6 +1484,14 @@ def test_experiments_tiny_main_table_and_report(tmp_path):
     assert len(ledger["jobs"]) == 14 and all(j["returncode"] == 0 for j in ledger["jobs"].values())
     r = run_script(*args)                                                       # everything current: nothing reruns
     assert r.returncode == 0 and "14 already done, 0 to run" in r.stdout
+    r = run_script(*args, "--seeds", "2", "--family", "diffusion")              # + seed 1 of the diffusion rows
+    assert r.returncode == 0 and "14 jobs planned, 8 already done, 6 to run" in r.stdout, r.stdout[-2000:]
+    rows = [l for l in open(os.path.join(runs, "results.md")).read().splitlines() if l.startswith("| ")]
+    rate = lambda name: json.load(open(os.path.join(d, f"eval_{name}_1_n2.json")))["success_rate"]  # B=1, 2 episodes
+    rates = {"Diffusion PTP": [rate("h16_ptp_s0"), rate("h16_ptp_s1")], "Regression PTP": [rate("h16_reg_ptp_s0")]}
+    ptp, reg = (next(l for l in rows if l.startswith(f"| {m} |")) for m in ("Diffusion PTP", "Regression PTP"))
+    assert f"{np.mean(rates['Diffusion PTP']):.2f} ± {np.std(rates['Diffusion PTP']):.2f} (2 seeds: " in ptp
+    assert "seeds" not in reg and f"{rates['Regression PTP'][0]:.2f} (" in reg  # one seed: no ± and no count
 
 
 def test_past_action_tokens_carry_the_executed_actions(tmp_path, monkeypatch):
