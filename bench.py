@@ -1,7 +1,7 @@
 """Benchmark: what each speed-up of the pipeline buys on this CPU, every comparison measured side by side.
 
-    python bench.py            # the full benchmark -> runs/bench.json; ~3-5 min on 2 idle cores (estimated
-                               # from its timed parts, not yet measured end to end)
+    python bench.py            # the full benchmark -> runs/bench.json; 226-262 s measured on 2 idle cores
+                               # (430 s with --levers on a slow day)
     python bench.py --quick    # fewer repeats: a smoke run, rough numbers; 42 s niced on a busy 2-core box
     python bench.py --levers compile,bf16   # + section 6: the training step with each of these levers
 
@@ -60,8 +60,9 @@ busy 2-core machine: shares are indicative, absolute times are not)
   though it makes the conv encoder's training step 1.4x faster (55 vs 39 ms, batch 64). So the eager
   step is close to what PyTorch gives here. Kernel fusion does not change that: torch.compile (inductor,
   gcc 12) measured 1.04x in its default mode and 0.94x with mode="max-autotune" (96-103 ms eager, 2 threads,
-  a standalone prototype of this step), after 22-41 s of compilation. Section 6 (--levers) re-measures
-  torch.compile and bf16 through train.fit itself.
+  a standalone prototype of this step), after 22-41 s of compilation with an empty inductor cache.
+  Section 6 (--levers) re-measures torch.compile and bf16 through train.fit itself: 0.99x and 0.40x
+  (104.5 / 105.9 / 262.8 ms, session 4).
 6. Levers (only with --levers compile,bf16): train.fit's cached To = 16 step, as it is vs with
    torch.compile(model) vs under bf16 autocast, the variants alternating round by round in this process
    (synthetic cache, default head, batch 128); each variant's first call (compilation) is timed apart.
