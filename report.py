@@ -171,12 +171,14 @@ def write(cfg, plan, ledger_path) -> str:
 
     # ---- 1. main table
     md.append("## 1. Main table (paper Table 1): history 16, chunk 8, one sample per query\n")
+    main_res = {(label, task): [R.get(task=task, exp="main", name=plan_name(plan, task, "main", kw, s), samples=1,
+                                      chunk=8) for s in range(plan.cfg.seeds)]  # one eval (or None) per head seed
+                for label, kw in MAIN for task in TASKS}
     rows, groups = [], {TASK_TITLE[t]: {} for t in TASKS}
-    for label, kw in MAIN:
+    for label, _ in MAIN:
         row = [label]
         for task in TASKS:
-            res = [R.get(task=task, exp="main", name=plan_name(plan, task, "main", kw, s), samples=1, chunk=8)
-                   for s in range(plan.cfg.seeds)]
+            res = main_res[label, task]
             row += [seeds_cell(res), PAPER[label][task]]
             rates = [r["success_rate"] for r in res if r]
             groups[TASK_TITLE[task]][label] = float(np.mean(rates)) if rates else None
@@ -187,19 +189,16 @@ def write(cfg, plan, ledger_path) -> str:
     md.append("\nPTP against no-PTP, each training seed's two heads paired by held-out seed (the episodes only "
               "one of them solves decide a sign test):\n")
     for family in ("Diffusion", "Regression"):
-        kws = dict(MAIN)[f"{family} PTP"], dict(MAIN)[f"{family} no-PTP"]
-        for task in TASKS:
-            pairs = [tuple(R.get(task=task, exp="main", name=plan_name(plan, task, "main", kw, s), samples=1, chunk=8)
-                           for kw in kws) for s in range(plan.cfg.seeds)]
+        for task in TASKS:  # seed s of the PTP head against seed s of the no-PTP head
+            pairs = zip(main_res[f"{family} PTP", task], main_res[f"{family} no-PTP", task])
             md.append(f"- {family}, {TASK_TITLE[task]}: {paired_line(pairs)}")
     md.append(f"\n![main table](fig_main.png)\n\nTraining seeds: a cell with ± is the mean ± std (numpy's, over "
               f"seeds) of the head seeds that exist, 0 to {plan.cfg.seeds - 1}; a cell without is one seed (the paper: "
               f"3 seeds). One encoder per task (seed 0) is shared by all heads. How each policy succeeds and fails "
               f"(first episodes of its eval):\n")
     rows = []
-    for label, kw in MAIN:
-        rows.append([label] + [gif_links(R.get(task=t, exp="main", name=plan_name(plan, t, "main", kw, 0), samples=1,
-                                               chunk=8), out_dir) for t in TASKS])
+    for label, _ in MAIN:
+        rows.append([label] + [gif_links(main_res[label, t][0], out_dir) for t in TASKS])  # seed 0's GIFs
     md.append(table(["method"] + [TASK_TITLE[t] for t in TASKS], rows))
 
     # ---- 2. predictability
@@ -248,17 +247,17 @@ def write(cfg, plan, ledger_path) -> str:
     settings, verify_pairs = (("closed loop", "h16_ptp_s0", 1),
                               ("under-trained", f"h16_ptp_s0_{UNDER_TRAINED_STEPS}steps", 8)), []
     for task in TASKS:
-        rows, series = [], {}
+        rows, series, pairs = [], {}, []
         for setting, name, chunk in settings:
-            for sel in ("ptp", "random"):
-                pts = [(b, R.rate(task=task, exp="verify", name=name, chunk=chunk, samples=b,
-                                  select="ptp" if b == 1 else sel)) for b in SAMPLES]
+            got = {sel: [R.get(task=task, exp="verify", name=name, chunk=chunk, samples=b,
+                               select="ptp" if b == 1 else sel) for b in SAMPLES] for sel in ("ptp", "random")}
+            pairs += list(zip(got["ptp"][1:], got["random"][1:]))  # B > 1: the same B, the two picks
+            for sel, res in got.items():
+                pts = [(b, None if r is None else r["success_rate"]) for b, r in zip(SAMPLES, res)]
                 series[f"{setting}, {sel}"] = pts
                 rows.append([setting, sel] + ["—" if y is None else f"{y:.2f}" for _, y in pts])
         md.append(f"**{TASK_TITLE[task]}**\n")
         md.append(table(["setting", "pick"] + [f"B={b}" for b in SAMPLES], rows) + "\n")
-        pairs = [tuple(R.get(task=task, exp="verify", name=name, chunk=chunk, samples=b, select=sel)
-                       for sel in ("ptp", "random")) for _, name, chunk in settings for b in SAMPLES[1:]]
         verify_pairs += pairs
         md.append(f"PTP pick against random pick, B > 1, paired by seed: {paired_line(pairs)}\n")
         if any(y is not None for pts in series.values() for _, y in pts):

@@ -1262,7 +1262,6 @@ def test_bench_quick_writes_every_section(tmp_path):
                for s in ("demos", "encoder", "cache", "head", "eval"))  # no runs folder: nothing to read
 
 
-
 def test_bench_levers_time_the_real_training_step():
     """--levers: each variant runs train.fit's cached step in this process; the baseline is 1.0x by definition,
     and its rows reach the table. (compile is left out here: inductor's compilation alone takes ~20-40 s.)"""
@@ -1278,6 +1277,7 @@ def test_bench_levers_time_the_real_training_step():
     assert rows[1][3].endswith(f"; {bf16['speedup']:.2f}x as it is")
     with pytest.raises(cli.UserError, match="--levers"):
         bench.check_config(bench.Config(levers="bf16,fused"))
+
 
 # ==============================================================================================
 # README.md and diagram.py: the links, the commands and the picture cannot rot silently
