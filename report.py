@@ -117,7 +117,8 @@ def paired_line(pairs):
         return "—"
     w, l = map(sum, zip(*(discordant(a, b) for a, b in pairs)))
     gain = 100 * np.mean([a["success_rate"] - b["success_rate"] for a, b in pairs])
-    return f"{len(pairs)} paired evals, mean gain {gain:+.1f} pts, discordant episodes {w}:{l}, sign test p = " \
+    evals = "1 paired eval" if len(pairs) == 1 else f"{len(pairs)} paired evals"
+    return f"{evals}, mean gain {gain:+.1f} pts, discordant episodes {w}:{l}, sign test p = " \
            f"{sign_test(w, l):.3f}"
 
 

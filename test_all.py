@@ -1454,7 +1454,7 @@ def test_paired_sign_test_counts_only_the_discordant_episodes():
     assert report.sign_test(10, 2) == report.sign_test(2, 10) and report.sign_test(5, 5) == 1.0
     assert report.sign_test(0, 0) == 1.0 and report.sign_test(10, 0) == 2 / 2 ** 10
     line = report.paired_line([(a, b), (a, None)])                                # a missing eval is skipped
-    assert line.startswith("1 paired evals, mean gain +40.0 pts, discordant episodes 10:2, sign test p = 0.039")
+    assert line.startswith("1 paired eval, mean gain +40.0 pts, discordant episodes 10:2, sign test p = 0.039")
     with pytest.raises(ValueError, match="different initial states"):
         report.discordant(a, {"episodes": a["episodes"][:-1]})
 
