@@ -17,6 +17,8 @@ rewrites the report.
     caching         success vs training minutes, cached vs uncached (--no-cache)      Fig. 8
     ablations       encoder- vs decoder-PTP (A.1), chunk 1 vs 8 (A.2), past actions   App. A
                     as inputs with and without PTP (A.3)
+    budget          the diffusion rows of the main table at twice the head steps,       (ours)
+                    on the two history tasks: is 6000 steps what holds PTP below 0.90?
 
     python experiments.py --only main                   # the main table, one training seed, 3 tasks
     python experiments.py --only main --task lh_square  # one task
@@ -50,7 +52,7 @@ import infer
 import predictability
 import report
 
-EXPERIMENTS = ("main", "history", "diagnostic", "verify", "predictability", "caching", "ablations")
+EXPERIMENTS = ("main", "history", "diagnostic", "verify", "predictability", "caching", "ablations", "budget")
 TASKS = ("lh_aloha", "lh_square", "square")
 SAMPLES = (1, 3, 5, 10)              # verification budgets
 UNDER_TRAINED_STEPS = 1000           # the "under-trained checkpoint" of the verification experiment
@@ -58,6 +60,8 @@ CACHED_STEPS = (1000, 2000, 4000)    # caching curve: shorter cached runs (+ the
 UNCACHED_STEPS = (150, 300)          # ... against uncached runs of comparable wall-clock time
 REPORT_SEEDS = 3                     # the main table shows every training seed 0..2 that exists (paper: 3)
 ABLATION_RUNS = "ablation_encoder_noptp"  # runs/<this>/<task>/: an encoder trained WITHOUT PTP, and its heads
+BUDGET_FACTOR = 2                    # budget: head steps x this, for every diffusion row alike (fair baselines)
+BUDGET_TASKS = ("lh_aloha", "lh_square")  # where the 0.90 bar applies
 
 
 @dataclass
@@ -224,6 +228,8 @@ def build_plan(cfg: Config, experiments, tasks) -> Plan:
         if exp not in experiments:
             continue
         for task in tasks:
+            if exp == "budget" and task not in BUDGET_TASKS:
+                continue
             ptp16 = p.head(task, exp, 16)
             if exp == "main":
                 for seed in range(cfg.seeds):
@@ -265,6 +271,12 @@ def build_plan(cfg: Config, experiments, tasks) -> Plan:
                 p.eval(task, exp, p.head(task, exp, 2), chunk=1)                   # A.2: short context, closed loop
                 for c in (-1, 0):                                                  # A.3: + past actions
                     p.eval(task, exp, p.head(task, exp, 16, past_tokens=c, past_actions=True))
+            elif exp == "budget":  # each diffusion row at the main budget (shared with main) and at x2
+                steps = cfg.head_steps * BUDGET_FACTOR
+                for _, kw in MAIN[:3]:
+                    p.eval(task, exp, p.head(task, exp, **kw))
+                    name = head_args(task, steps=cfg.head_steps, **kw)[1] + f"_{steps}steps"
+                    p.eval(task, exp, p.head(task, exp, steps=steps, name=name, **kw))
     return p
 
 

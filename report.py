@@ -161,7 +161,8 @@ def experiment_time(plan, ledger, exp, task):
 
 
 def write(cfg, plan, ledger_path) -> str:
-    from experiments import MAIN, SAMPLES, CACHED_STEPS, UNCACHED_STEPS, UNDER_TRAINED_STEPS, TASKS, EXPERIMENTS
+    from experiments import (MAIN, SAMPLES, CACHED_STEPS, UNCACHED_STEPS, UNDER_TRAINED_STEPS, TASKS, EXPERIMENTS,
+                             BUDGET_FACTOR, BUDGET_TASKS)
     R, out_dir, ledger = Results(plan), cfg.runs, read_json(ledger_path) or {"jobs": {}, "sessions": []}
     fig = lambda name: os.path.join(out_dir, f"fig_{name}.png")
     md = [f"# Results\n\nWritten by `python experiments.py` on {time.strftime('%Y-%m-%d %H:%M')} "
@@ -334,6 +335,32 @@ def write(cfg, plan, ledger_path) -> str:
                     + ["no-history (h2)"], rows))
     plots.bars(fig("diagnostic"), "History diagnostic (B=1, chunk 8)", groups)
     md.append("\n![diagnostic](fig_diagnostic.png)\n")
+
+    # ---- 8. training budget
+    steps = plan.cfg.head_steps
+    md.append(f"\n## 8. Training budget (ours): the diffusion rows at {steps} and at {steps * BUDGET_FACTOR} head "
+              f"steps\n\nEvery diffusion row of the main table trained again, training seed 0, with "
+              f"{BUDGET_FACTOR}x the optimiser steps (the cosine schedule stretched to the new length); the "
+              f"baselines get the same budget as PTP. Does the short budget hold the PTP head below 0.90? Minutes are "
+              f"each run's own wall clock: a run that shared the cores with another job shows more.\n")
+    for task in BUDGET_TASKS:
+        rows, got = [], {}
+        for label, kw in MAIN[:3]:
+            short = plan_name(plan, task, "main", kw, 0)
+            for n, name in ((steps, short), (steps * BUDGET_FACTOR, f"{short}_{steps * BUDGET_FACTOR}steps")):
+                e, res = R.find(task=task, exp="budget", name=name), R.get(task=task, exp="budget", name=name)
+                sec = R.head_seconds(e["head_key"]) if e else None
+                got[label, n] = res
+                rows.append([label, n, "—" if sec is None else f"{sec / 60:.1f}", cell(res)])
+        md.append(f"**{TASK_TITLE[task]}**\n")
+        md.append(table(["method", "head steps", "training minutes", "success"], rows) + "\n")
+        long = steps * BUDGET_FACTOR
+        for a, na, b, nb in (("Diffusion PTP", long, "Diffusion PTP", steps),
+                             ("Diffusion no-PTP", long, "Diffusion no-PTP", steps),
+                             ("Diffusion PTP", long, "Diffusion no-PTP", long),
+                             ("Diffusion PTP", long, "Diffusion no-history", long)):
+            md.append(f"- {a} at {na} against {b} at {nb}: {paired_line([(got[a, na], got[b, nb])])}")
+        md.append("")
 
     # ---- times and commands
     md.append("\n## Wall time of each experiment\n\nSummed from `experiments.json` (each job's own wall time; "

@@ -1436,13 +1436,26 @@ def test_experiments_plan_pairs_every_policy_and_shares_jobs():
     plan = experiments.build_plan(cfg, experiments.EXPERIMENTS, experiments.TASKS)
     assert len({e["key"] for e in plan.evals}) == sum(1 for j in plan.jobs.values() if j.argv[0] == "infer.py")
     users = {e["exp"] for e in plan.evals if e["head_key"] == "runs/lh_aloha head h16_ptp_s0"}
-    assert users == set(experiments.EXPERIMENTS)                          # all 7 use it; it is trained once
+    assert users == set(experiments.EXPERIMENTS)                          # all 8 use it; it is trained once
     for e in plan.evals:                                                 # every eval: the same held-out seeds
         argv = plan.jobs[e["key"]].argv
         assert argv[argv.index("--episodes") + 1] == "50" and "--seed" not in argv
         assert e["head_key"] in plan.jobs[e["key"]].deps
     with pytest.raises(cli.UserError, match="--only"):
         experiments.parse_list("main,nope", experiments.EXPERIMENTS, "--only")
+    # budget: the three diffusion rows again at x2 steps, beside the main heads' own (shared) evals
+    budget = [e for e in plan.evals if e["exp"] == "budget"]
+    assert {e["task"] for e in budget} == set(experiments.BUDGET_TASKS)
+    main_keys = {e["key"] for e in plan.evals if e["exp"] == "main"}
+    for task in experiments.BUDGET_TASKS:
+        names = [e["name"] for e in budget if e["task"] == task]
+        assert names == ["h16_ptp_s0", "h16_ptp_s0_12000steps", "h16_noptp_s0", "h16_noptp_s0_12000steps",
+                         "h2_ptp_s0", "h2_ptp_s0_12000steps"]
+        for e in budget:
+            argv = plan.jobs[e["head_key"]].argv
+            long = e["name"].endswith("_12000steps")
+            assert ("--steps" in argv and argv[argv.index("--steps") + 1] == "12000") == long
+            assert (e["key"] in main_keys) != long                       # the 6000-step evals are main's own
 
 
 def test_paired_sign_test_counts_only_the_discordant_episodes():
