@@ -274,9 +274,10 @@ def build_plan(cfg: Config, experiments, tasks) -> Plan:
             elif exp == "budget":  # each diffusion row at the main budget (shared with main) and at x2
                 steps = cfg.head_steps * BUDGET_FACTOR
                 for _, kw in MAIN[:3]:
-                    p.eval(task, exp, p.head(task, exp, **kw))
-                    name = head_args(task, steps=cfg.head_steps, **kw)[1] + f"_{steps}steps"
-                    p.eval(task, exp, p.head(task, exp, steps=steps, name=name, **kw))
+                    for seed in range(cfg.seeds):  # --seeds as in main; a row's seeds run one after another
+                        p.eval(task, exp, p.head(task, exp, seed=seed, **kw))
+                        name = head_args(task, steps=cfg.head_steps, seed=seed, **kw)[1] + f"_{steps}steps"
+                        p.eval(task, exp, p.head(task, exp, steps=steps, name=name, seed=seed, **kw))
     return p
 
 

@@ -337,29 +337,33 @@ def write(cfg, plan, ledger_path) -> str:
     md.append("\n![diagnostic](fig_diagnostic.png)\n")
 
     # ---- 8. training budget
-    steps = plan.cfg.head_steps
-    md.append(f"\n## 8. Training budget (ours): the diffusion rows at {steps} and at {steps * BUDGET_FACTOR} head "
-              f"steps\n\nEvery diffusion row of the main table trained again, training seed 0, with "
-              f"{BUDGET_FACTOR}x the optimiser steps (the cosine schedule stretched to the new length); the "
-              f"baselines get the same budget as PTP. Does the short budget hold the PTP head below 0.90? Minutes are "
-              f"each run's own wall clock: a run that shared the cores with another job shows more.\n")
+    steps, long = plan.cfg.head_steps, plan.cfg.head_steps * BUDGET_FACTOR
+    md.append(f"\n## 8. Training budget (ours): the diffusion rows at {steps} and at {long} head steps\n\n"
+              f"Every diffusion row of the main table trained again with {BUDGET_FACTOR}x the optimiser steps (the "
+              f"cosine schedule stretched to the new length); the baselines get the same budget as PTP. Does the "
+              f"short budget hold the PTP head below 0.90? Minutes are each run's own wall clock, the mean over "
+              f"its seeds: a run that shared the cores with another job shows more.\n")
     for task in BUDGET_TASKS:
         rows, got = [], {}
         for label, kw in MAIN[:3]:
-            short = plan_name(plan, task, "main", kw, 0)
-            for n, name in ((steps, short), (steps * BUDGET_FACTOR, f"{short}_{steps * BUDGET_FACTOR}steps")):
-                e, res = R.find(task=task, exp="budget", name=name), R.get(task=task, exp="budget", name=name)
-                sec = R.head_seconds(e["head_key"]) if e else None
-                got[label, n] = res
-                rows.append([label, n, "—" if sec is None else f"{sec / 60:.1f}", cell(res)])
+            for n in (steps, long):
+                evals, secs = [], []
+                for s in range(plan.cfg.seeds):
+                    name = plan_name(plan, task, "main", kw, s) + ("" if n == steps else f"_{long}steps")
+                    e, res = R.find(task=task, exp="budget", name=name), R.get(task=task, exp="budget", name=name)
+                    sec = R.head_seconds(e["head_key"]) if e else None
+                    evals.append(res)
+                    secs += [sec] if sec is not None and res else []
+                got[label, n] = evals
+                rows.append([label, n, f"{np.mean(secs) / 60:.1f}" if secs else "—", seeds_cell(evals)])
         md.append(f"**{TASK_TITLE[task]}**\n")
         md.append(table(["method", "head steps", "training minutes", "success"], rows) + "\n")
-        long = steps * BUDGET_FACTOR
         for a, na, b, nb in (("Diffusion PTP", long, "Diffusion PTP", steps),
                              ("Diffusion no-PTP", long, "Diffusion no-PTP", steps),
                              ("Diffusion PTP", long, "Diffusion no-PTP", long),
                              ("Diffusion PTP", long, "Diffusion no-history", long)):
-            md.append(f"- {a} at {na} against {b} at {nb}: {paired_line([(got[a, na], got[b, nb])])}")
+            md.append(f"- {a} at {na} against {b} at {nb}, seed by seed: "
+                      f"{paired_line(zip(got[a, na], got[b, nb]))}")
         md.append("")
 
     # ---- times and commands

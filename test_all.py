@@ -1451,11 +1451,14 @@ def test_experiments_plan_pairs_every_policy_and_shares_jobs():
         names = [e["name"] for e in budget if e["task"] == task]
         assert names == ["h16_ptp_s0", "h16_ptp_s0_12000steps", "h16_noptp_s0", "h16_noptp_s0_12000steps",
                          "h2_ptp_s0", "h2_ptp_s0_12000steps"]
-        for e in budget:
-            argv = plan.jobs[e["head_key"]].argv
-            long = e["name"].endswith("_12000steps")
-            assert ("--steps" in argv and argv[argv.index("--steps") + 1] == "12000") == long
-            assert (e["key"] in main_keys) != long                       # the 6000-step evals are main's own
+    for e in budget:
+        argv = plan.jobs[e["head_key"]].argv
+        long = e["name"].endswith("_12000steps")
+        assert ("--steps" in argv and argv[argv.index("--steps") + 1] == "12000") == long
+        assert (e["key"] in main_keys) != long                           # the 6000-step evals are main's own
+    plan2 = experiments.build_plan(experiments.Config(seeds=2), ["budget"], ["lh_aloha"])  # a row's seeds in turn
+    assert [e["name"] for e in plan2.evals][:4] == ["h16_ptp_s0", "h16_ptp_s0_12000steps", "h16_ptp_s1",
+                                                    "h16_ptp_s1_12000steps"]
 
 
 def test_paired_sign_test_counts_only_the_discordant_episodes():
