@@ -118,8 +118,9 @@ def paired_line(pairs):
     w, l = map(sum, zip(*(discordant(a, b) for a, b in pairs)))
     gain = 100 * np.mean([a["success_rate"] - b["success_rate"] for a, b in pairs])
     evals = "1 paired eval" if len(pairs) == 1 else f"{len(pairs)} paired evals"
-    return f"{evals}, mean gain {gain:+.1f} pts, discordant episodes {w}:{l}, sign test p = " \
-           f"{sign_test(w, l):.3f}"
+    p = sign_test(w, l)
+    return f"{evals}, mean gain {gain:+.1f} pts, discordant episodes {w}:{l}, sign test " \
+           + (f"p = {p:.3f}" if p >= 0.001 else "p < 0.001")
 
 
 def gif_links(res, rel):

@@ -1469,6 +1469,10 @@ def test_paired_sign_test_counts_only_the_discordant_episodes():
     assert math.isclose(report.sign_test(10, 2), 2 * (1 + 12 + 66) / 2 ** 12)   # P(<= 2 of 12 fair coin flips), x2
     assert report.sign_test(10, 2) == report.sign_test(2, 10) and report.sign_test(5, 5) == 1.0
     assert report.sign_test(0, 0) == 1.0 and report.sign_test(10, 0) == 2 / 2 ** 10
+    assert report.paired_line([(b, b)]).endswith("0:0, sign test p = 1.000")
+    many = {"episodes": [{"seed": i, "success": True} for i in range(20)], "success_rate": 1.0}
+    assert report.paired_line([(many, {**many, "episodes": [{**e, "success": False} for e in many["episodes"]],
+                                       "success_rate": 0.0})]).endswith("20:0, sign test p < 0.001")
     line = report.paired_line([(a, b), (a, None)])                                # a missing eval is skipped
     assert line.startswith("1 paired eval, mean gain +40.0 pts, discordant episodes 10:2, sign test p = 0.039")
     with pytest.raises(ValueError, match="different initial states"):
