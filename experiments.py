@@ -125,6 +125,11 @@ def head_args(task, history, steps, seed=0, past_tokens=-1, regression=False, no
     return argv, name or head.variant_name(resolved), resolved
 
 
+def budget_name(task, kw, seed, head_steps):
+    """The budget experiment's name for a main-table row (kw) trained BUDGET_FACTOR x longer: h16_ptp_s0_12000steps."""
+    return head_args(task, steps=head_steps, seed=seed, **kw)[1] + f"_{head_steps * BUDGET_FACTOR}steps"
+
+
 class Plan:
     """The ordered jobs of the chosen experiments; shared jobs (the PTP h16 head) appear once."""
 
@@ -276,7 +281,7 @@ def build_plan(cfg: Config, experiments, tasks) -> Plan:
                 for _, kw in MAIN[:3]:
                     for seed in range(cfg.seeds):  # --seeds as in main; a row's seeds run one after another
                         p.eval(task, exp, p.head(task, exp, seed=seed, **kw))
-                        name = head_args(task, steps=cfg.head_steps, seed=seed, **kw)[1] + f"_{steps}steps"
+                        name = budget_name(task, kw, seed, cfg.head_steps)
                         p.eval(task, exp, p.head(task, exp, steps=steps, name=name, seed=seed, **kw))
     return p
 

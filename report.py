@@ -163,7 +163,7 @@ def experiment_time(plan, ledger, exp, task):
 
 def write(cfg, plan, ledger_path) -> str:
     from experiments import (MAIN, SAMPLES, CACHED_STEPS, UNCACHED_STEPS, UNDER_TRAINED_STEPS, TASKS, EXPERIMENTS,
-                             BUDGET_FACTOR, BUDGET_TASKS)
+                             BUDGET_FACTOR, BUDGET_TASKS, budget_name)
     R, out_dir, ledger = Results(plan), cfg.runs, read_json(ledger_path) or {"jobs": {}, "sessions": []}
     fig = lambda name: os.path.join(out_dir, f"fig_{name}.png")
     md = [f"# Results\n\nWritten by `python experiments.py` on {time.strftime('%Y-%m-%d %H:%M')} "
@@ -350,7 +350,7 @@ def write(cfg, plan, ledger_path) -> str:
             for n in (steps, long):
                 evals, secs = [], []
                 for s in range(plan.cfg.seeds):
-                    name = plan_name(plan, task, "main", kw, s) + ("" if n == steps else f"_{long}steps")
+                    name = plan_name(plan, task, "main", kw, s) if n == steps else budget_name(task, kw, s, steps)
                     e, res = R.find(task=task, exp="budget", name=name), R.get(task=task, exp="budget", name=name)
                     sec = R.head_seconds(e["head_key"]) if e else None
                     evals.append(res)
