@@ -39,7 +39,7 @@ import os
 import subprocess
 import sys
 import time
-from dataclasses import asdict, dataclass, field, replace
+from dataclasses import asdict, dataclass, field, fields, replace
 
 import numpy as np
 import torch
@@ -104,6 +104,16 @@ def _load(path):
         return None
 
 
+BOOKKEEPING = {"task", "runs", "device", "log_every", "name", "save_every", "resume"}  # change nothing trained
+
+
+def same_config(got: dict, want) -> bool:
+    """A checkpoint's recorded config against the wanted one (a dataclass), on every field that changes what
+    is trained: a new default --lr or --batch-size retrains, a new --log-every does not. A field the
+    checkpoint lacks (it predates the flag) counts as that flag's default."""
+    return all(got.get(f.name, f.default) == getattr(want, f.name) for f in fields(want) if f.name not in BOOKKEEPING)
+
+
 def head_file(runs, task, name):
     return os.path.join(runs, task, f"head_{name}.pt")
 
@@ -146,8 +156,9 @@ class Plan:
 
         def check():
             ck, demos = _load(path), data.demos_path(runs, task)
+            want = encoder.Config(task=task, no_ptp=no_ptp, steps=self.cfg.encoder_steps)
             return bool(ck) and os.path.exists(demos) and ck.get("demos_hash") == cli.file_hash(demos) \
-                and ck["config"].get("no_ptp", False) == no_ptp and ck["config"]["steps"] == self.cfg.encoder_steps
+                and same_config(ck["config"], want)
         argv = ["encoder.py", "--task", task] + (["--no-ptp"] if no_ptp else [])
         argv += ["--steps", str(self.cfg.encoder_steps)] if self.cfg.encoder_steps != encoder.Config.steps else []
         argv += ["--runs", runs]
@@ -171,10 +182,7 @@ class Plan:
             ck, enc = _load(path), os.path.join(runs, task, "encoder.pt")
             if not ck or not os.path.exists(enc) or ck.get("encoder_hash") != cli.file_hash(enc):
                 return False
-            got = ck["config"]
-            return all(got.get(k, getattr(head.Config, k)) == getattr(want, k) for k in  # older heads lack new flags
-                       ("history", "seed", "past_tokens", "regression", "steps", "no_cache", "subsample", "future",
-                        "past_actions"))
+            return same_config(ck["config"], want)
         return self.add(Job(f"{runs}/{task} head {name}", argv + ["--runs", runs], exp, deps, check, path)), name
 
     def eval(self, task, exp, head_key_name, samples=1, select="ptp", chunk=8, corrupt="none", runs=None):
@@ -299,15 +307,14 @@ def run_jobs(cfg: Config, plan: Plan, ledger_path: str) -> list:
     env = {**os.environ, "OMP_NUM_THREADS": str(threads), "LP_NUM_THREADS": str(threads),
            "MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl")}
     running, failed, done_keys, n_done, t_start = {}, [], set(plan.jobs) - set(pending), 0, time.time()
-    waiting = {k: len(dependents(plan, k)) for k in pending}  # an encoder unblocks a task's every job: start it first
+    waiting = {k: len(dependents(plan, k)) for k in pending}
     os.makedirs(os.path.join(cfg.runs, "logs"), exist_ok=True)
     while pending or running:
         for k in [k for k in pending if any(d in failed for d in plan.jobs[k].deps)]:
             pending.remove(k)
             failed.append(k)
             print(f"skip {k}: an input failed")
-        ready = [k for k in pending if all(d in done_keys for d in plan.jobs[k].deps)]
-        ready.sort(key=lambda k: -waiting[k])  # stable: the job most others wait for first, then plan order
+        ready = start_order(plan, [k for k in pending if all(d in done_keys for d in plan.jobs[k].deps)], waiting)
         while ready and len(running) < cfg.jobs:
             k = ready.pop(0)
             pending.remove(k)
@@ -351,6 +358,14 @@ def record(ledger_path, section, entries):
     else:
         ledger["sessions"] += entries
     cli.atomic_write_bytes(ledger_path, json.dumps(ledger, indent=1).encode())
+
+
+def start_order(plan, ready, waiting):
+    """Which ready job to start first. Jobs that train nothing (a cache, an evaluation: seconds) go before
+    any training job, so a number appears as soon as its head is trained and a killed run keeps it; the
+    training jobs then go by how many jobs wait for them (an encoder unblocks its task's every job), then
+    in plan order. Without the first rule `--seeds 3` would train every head before the first evaluation."""
+    return sorted(ready, key=lambda k: (bool(plan.jobs[k].artefact), -waiting[k]))  # stable: plan order on ties
 
 
 def dependents(plan, key):

@@ -8,7 +8,7 @@ import math
 import os
 import subprocess
 import sys
-from dataclasses import replace
+from dataclasses import asdict, replace
 
 import numpy as np
 import pytest
@@ -1459,6 +1459,40 @@ def test_experiments_plan_pairs_every_policy_and_shares_jobs():
     plan2 = experiments.build_plan(experiments.Config(seeds=2), ["budget"], ["lh_aloha"])  # a row's seeds in turn
     assert [e["name"] for e in plan2.evals][:4] == ["h16_ptp_s0", "h16_ptp_s0_12000steps", "h16_ptp_s1",
                                                     "h16_ptp_s1_12000steps"]
+
+
+def test_experiments_skip_only_what_was_trained_with_the_same_settings():
+    """A job counts as done only when its checkpoint was trained with every setting the plan wants: a head
+    of another --lr (say the default changed) is retrained; one that only logged differently is not."""
+    _, _, want = experiments.head_args("lh_aloha", 16, 6000)
+    got = {**asdict(want), "device": "cuda", "log_every": 10, "name": "h16_ptp_s0"}
+    assert experiments.same_config(got, want)
+    assert not experiments.same_config({**got, "lr": 3e-3}, want)
+    assert not experiments.same_config({**got, "steps": 4000}, want)
+    older = {k: v for k, v in got.items() if k != "past_actions"}      # a checkpoint from before that flag
+    assert experiments.same_config(older, want)
+    assert not experiments.same_config(older, replace(want, past_actions=True))
+    enc = experiments.encoder.Config()
+    assert not experiments.same_config({**asdict(enc), "batch_size": 64}, enc)
+
+
+def test_experiments_evaluate_each_head_before_training_the_next():
+    """The start order of run_jobs, replayed with one job at a time and every job finishing at once: the
+    encoder and cache first, then each head followed at once by its evaluation (not all heads first)."""
+    plan = experiments.build_plan(experiments.Config(seeds=2), ["main"], ["lh_aloha"])
+    waiting = {k: len(experiments.dependents(plan, k)) for k in plan.jobs}
+    done, order = set(), []
+    while len(done) < len(plan.jobs):
+        ready = [k for k in plan.jobs if k not in done and all(d in done for d in plan.jobs[k].deps)]
+        k = experiments.start_order(plan, ready, waiting)[0]
+        done.add(k)
+        order.append(k)
+    assert order[:2] == ["runs/lh_aloha encoder", "runs/lh_aloha cache"]
+    heads = [i for i, k in enumerate(order) if " head " in k]
+    assert len(heads) == 12
+    for i in heads:                                                      # head, its eval, head, its eval ...
+        assert " eval " in order[i + 1] and order[i + 1] in experiments.dependents(plan, order[i])
+    assert order[2] == "runs/lh_aloha head h16_ptp_s0"                  # plan order among the heads
 
 
 def test_paired_sign_test_counts_only_the_discordant_episodes():
