@@ -17,8 +17,8 @@ rewrites the report.
     caching         success vs training minutes, cached vs uncached (--no-cache)      Fig. 8
     ablations       encoder- vs decoder-PTP (A.1), chunk 1 vs 8 (A.2), past actions   App. A
                     as inputs with and without PTP (A.3)
-    budget          the diffusion rows of the main table at twice the head steps,       (ours)
-                    on the two history tasks: is 6000 steps what holds PTP below 0.90?
+    budget          the diffusion rows of the main table at twice the head steps, and   (ours)
+                    at 3x the lr with 2/3 of the steps, on the two history tasks
 
     python experiments.py --only main                   # the main table, one training seed, 3 tasks
     python experiments.py --only main --task lh_square  # one task
@@ -35,6 +35,7 @@ Jobs run --jobs at a time, each with cores/jobs threads: two 1-thread jobs side 
 from __future__ import annotations
 
 import json
+import math
 import os
 import subprocess
 import sys
@@ -60,7 +61,8 @@ CACHED_STEPS = (1000, 2000, 4000)    # caching curve: shorter cached runs (+ the
 UNCACHED_STEPS = (150, 300)          # ... against uncached runs of comparable wall-clock time
 REPORT_SEEDS = 3                     # the main table shows every training seed 0..2 that exists (paper: 3)
 ABLATION_RUNS = "ablation_encoder_noptp"  # runs/<this>/<task>/: an encoder trained WITHOUT PTP, and its heads
-BUDGET_FACTOR = 2                    # budget: head steps x this, for every diffusion row alike (fair baselines)
+BUDGETS = ((1, 2), (3, 2 / 3))     # budget: (lr, steps) as multiples of head.py's, each diffusion row alike:
+                                     # 2x the steps; 3x the lr with 2/3 of the steps (1e-3 x 6000 -> 3e-3 x 4000)
 BUDGET_TASKS = ("lh_aloha", "lh_square")  # where the 0.90 bar applies
 
 
@@ -111,7 +113,10 @@ def same_config(got: dict, want) -> bool:
     """A checkpoint's recorded config against the wanted one (a dataclass), on every field that changes what
     is trained: a new default --lr or --batch-size retrains, a new --log-every does not. A field the
     checkpoint lacks (it predates the flag) counts as that flag's default."""
-    return all(got.get(f.name, f.default) == getattr(want, f.name) for f in fields(want) if f.name not in BOOKKEEPING)
+    def same(a, b):  # --lr 0.003 on the command line against 3 x 1e-3 in the plan
+        return math.isclose(a, b, rel_tol=1e-9) if isinstance(a, float) and isinstance(b, float) else a == b
+    return all(same(got.get(f.name, f.default), getattr(want, f.name)) for f in fields(want)
+               if f.name not in BOOKKEEPING)
 
 
 def head_file(runs, task, name):
@@ -119,25 +124,35 @@ def head_file(runs, task, name):
 
 
 def head_args(task, history, steps, seed=0, past_tokens=-1, regression=False, no_cache=False, past_actions=False,
-              name=""):
+              name="", lr=head.Config.lr):
     argv = ["head.py", "--task", task, "--history", str(history)]
     argv += ["--past-tokens", str(past_tokens)] if past_tokens >= 0 else []
     argv += ["--regression"] if regression else []
     argv += ["--seed", str(seed)] if seed else []
     argv += ["--steps", str(steps)] if steps != head.Config.steps else []
+    argv += ["--lr", f"{lr:g}"] if lr != head.Config.lr else []
     argv += ["--no-cache"] if no_cache else []
     argv += ["--past-actions"] if past_actions else []
     argv += ["--name", name] if name else []
     cfg = head.Config(task=task, history=history, seed=seed, past_tokens=past_tokens, regression=regression,
-                      steps=steps, no_cache=no_cache, past_actions=past_actions)
+                      steps=steps, no_cache=no_cache, past_actions=past_actions, lr=lr)
     c = history - 1 if past_tokens < 0 else past_tokens
     resolved = replace(cfg, past_tokens=c, future=data.FUTURE_TOKENS[history])
     return argv, name or head.variant_name(resolved), resolved
 
 
-def budget_name(task, kw, seed, head_steps):
-    """The budget experiment's name for a main-table row (kw) trained BUDGET_FACTOR x longer: h16_ptp_s0_12000steps."""
-    return head_args(task, steps=head_steps, seed=seed, **kw)[1] + f"_{head_steps * BUDGET_FACTOR}steps"
+def budget_recipes(head_steps):
+    """[(lr, steps)]: the main table's recipe first, then each of BUDGETS."""
+    return [(head.Config.lr, head_steps)] + [(head.Config.lr * a, round(head_steps * b)) for a, b in BUDGETS]
+
+
+def budget_name(task, kw, seed, lr, steps, head_steps):
+    """A main-table row (kw) at another budget: h16_ptp_s0_12000steps, h16_ptp_s0_lr3e-3_4000steps; at the main
+    recipe, the main table's own name (h16_ptp_s0)."""
+    name = head_args(task, steps=head_steps, seed=seed, **kw)[1]
+    if (lr, steps) == (head.Config.lr, head_steps):
+        return name
+    return name + ("" if lr == head.Config.lr else "_lr" + f"{lr:.0e}".replace("e-0", "e-")) + f"_{steps}steps"
 
 
 class Plan:
@@ -284,13 +299,12 @@ def build_plan(cfg: Config, experiments, tasks) -> Plan:
                 p.eval(task, exp, p.head(task, exp, 2), chunk=1)                   # A.2: short context, closed loop
                 for c in (-1, 0):                                                  # A.3: + past actions
                     p.eval(task, exp, p.head(task, exp, 16, past_tokens=c, past_actions=True))
-            elif exp == "budget":  # each diffusion row at the main budget (shared with main) and at x2
-                steps = cfg.head_steps * BUDGET_FACTOR
+            elif exp == "budget":  # each diffusion row at the main recipe (shared with main) and at each of BUDGETS
                 for _, kw in MAIN[:3]:
                     for seed in range(cfg.seeds):  # --seeds as in main; a row's seeds run one after another
-                        p.eval(task, exp, p.head(task, exp, seed=seed, **kw))
-                        name = budget_name(task, kw, seed, cfg.head_steps)
-                        p.eval(task, exp, p.head(task, exp, steps=steps, name=name, seed=seed, **kw))
+                        for i, (lr, steps) in enumerate(budget_recipes(cfg.head_steps)):
+                            name = budget_name(task, kw, seed, lr, steps, cfg.head_steps) if i else ""  # 0: main's
+                            p.eval(task, exp, p.head(task, exp, steps=steps, lr=lr, seed=seed, name=name, **kw))
     return p
 
 

@@ -163,7 +163,7 @@ def experiment_time(plan, ledger, exp, task):
 
 def write(cfg, plan, ledger_path) -> str:
     from experiments import (MAIN, SAMPLES, CACHED_STEPS, UNCACHED_STEPS, UNDER_TRAINED_STEPS, TASKS, EXPERIMENTS,
-                             BUDGET_FACTOR, BUDGET_TASKS, budget_name)
+                             BUDGET_TASKS, budget_name, budget_recipes)
     R, out_dir, ledger = Results(plan), cfg.runs, read_json(ledger_path) or {"jobs": {}, "sessions": []}
     fig = lambda name: os.path.join(out_dir, f"fig_{name}.png")
     md = [f"# Results\n\nWritten by `python experiments.py` on {time.strftime('%Y-%m-%d %H:%M')} "
@@ -338,33 +338,36 @@ def write(cfg, plan, ledger_path) -> str:
     md.append("\n![diagnostic](fig_diagnostic.png)\n")
 
     # ---- 8. training budget
-    steps, long = plan.cfg.head_steps, plan.cfg.head_steps * BUDGET_FACTOR
-    md.append(f"\n## 8. Training budget (ours): the diffusion rows at {steps} and at {long} head steps\n\n"
-              f"Every diffusion row of the main table trained again with {BUDGET_FACTOR}x the optimiser steps (the "
-              f"cosine schedule stretched to the new length); the baselines get the same budget as PTP. Does the "
-              f"short budget hold the PTP head below 0.90? Minutes are each run's own wall clock, the mean over "
-              f"its seeds: a run that shared the cores with another job shows more.\n")
+    recipes = budget_recipes(plan.cfg.head_steps)  # [(lr, steps)]: the main table's first
+    main_r, others = recipes[0], recipes[1:]
+    show = lambda r: f"lr {r[0]:g} x {r[1]} steps"
+    md.append(f"\n## 8. Training budget (ours): the diffusion rows at {', '.join(map(show, recipes))}\n\n"
+              f"Every diffusion row of the main table ({show(main_r)}) trained again with other budgets, the "
+              f"cosine schedule stretched or shrunk to the new length; the baselines get the same budget as PTP. "
+              f"Does the short budget hold the PTP head below 0.90, and does a higher lr buy the longer run's "
+              f"result in fewer steps? Minutes are each run's own wall clock, the mean over its seeds: a run that "
+              f"shared the cores with another job, or ran on a slow day, shows more.\n")
     for task in BUDGET_TASKS:
         rows, got = [], {}
         for label, kw in MAIN[:3]:
-            for n in (steps, long):
+            for r in recipes:
                 evals, secs = [], []
                 for s in range(plan.cfg.seeds):
-                    name = plan_name(plan, task, "main", kw, s) if n == steps else budget_name(task, kw, s, steps)
+                    name = budget_name(task, kw, s, *r, plan.cfg.head_steps)
                     e, res = R.find(task=task, exp="budget", name=name), R.get(task=task, exp="budget", name=name)
                     sec = R.head_seconds(e["head_key"]) if e else None
                     evals.append(res)
                     secs += [sec] if sec is not None and res else []
-                got[label, n] = evals
-                rows.append([label, n, f"{np.mean(secs) / 60:.1f}" if secs else "—", seeds_cell(evals)])
+                got[label, r] = evals
+                rows.append([label, f"{r[0]:g}", r[1], f"{np.mean(secs) / 60:.1f}" if secs else "—", seeds_cell(evals)])
         md.append(f"**{TASK_TITLE[task]}**\n")
-        md.append(table(["method", "head steps", "training minutes", "success"], rows) + "\n")
-        for a, na, b, nb in (("Diffusion PTP", long, "Diffusion PTP", steps),
-                             ("Diffusion no-PTP", long, "Diffusion no-PTP", steps),
-                             ("Diffusion PTP", long, "Diffusion no-PTP", long),
-                             ("Diffusion PTP", long, "Diffusion no-history", long)):
-            md.append(f"- {a} at {na} against {b} at {nb}, seed by seed: "
-                      f"{paired_line(zip(got[a, na], got[b, nb]))}")
+        md.append(table(["method", "lr", "head steps", "training minutes", "success"], rows) + "\n")
+        pairs = [(row, r, row, main_r) for r in others for row in ("Diffusion PTP", "Diffusion no-PTP")]
+        pairs += [("Diffusion PTP", r, b, r) for r in others for b in ("Diffusion no-PTP", "Diffusion no-history")]
+        pairs += [("Diffusion PTP", r, "Diffusion PTP", q) for i, r in enumerate(others) for q in others[i + 1:]]
+        for a, ra, b, rb in pairs:
+            md.append(f"- {a} at {show(ra)} against {b} at {show(rb)}, seed by seed: "
+                      f"{paired_line(zip(got[a, ra], got[b, rb]))}")
         md.append("")
 
     # ---- times and commands

@@ -1449,16 +1449,18 @@ def test_experiments_plan_pairs_every_policy_and_shares_jobs():
     main_keys = {e["key"] for e in plan.evals if e["exp"] == "main"}
     for task in experiments.BUDGET_TASKS:
         names = [e["name"] for e in budget if e["task"] == task]
-        assert names == ["h16_ptp_s0", "h16_ptp_s0_12000steps", "h16_noptp_s0", "h16_noptp_s0_12000steps",
-                         "h2_ptp_s0", "h2_ptp_s0_12000steps"]
+        assert names == [f"{row}{suffix}" for row in ("h16_ptp_s0", "h16_noptp_s0", "h2_ptp_s0")
+                         for suffix in ("", "_12000steps", "_lr3e-3_4000steps")]
     for e in budget:
         argv = plan.jobs[e["head_key"]].argv
-        long = e["name"].endswith("_12000steps")
-        assert ("--steps" in argv and argv[argv.index("--steps") + 1] == "12000") == long
-        assert (e["key"] in main_keys) != long                           # the 6000-step evals are main's own
+        flag = lambda f: argv[argv.index(f) + 1] if f in argv else None
+        long, fast = e["name"].endswith("_12000steps"), e["name"].endswith("_lr3e-3_4000steps")
+        assert (flag("--steps"), flag("--lr")) == ("12000", None) if long else ("4000", "0.003") if fast \
+            else (None, None)
+        assert (e["key"] in main_keys) == (not long and not fast)         # the main recipe's evals are main's own
     plan2 = experiments.build_plan(experiments.Config(seeds=2), ["budget"], ["lh_aloha"])  # a row's seeds in turn
-    assert [e["name"] for e in plan2.evals][:4] == ["h16_ptp_s0", "h16_ptp_s0_12000steps", "h16_ptp_s1",
-                                                    "h16_ptp_s1_12000steps"]
+    assert [e["name"] for e in plan2.evals][:6] == ["h16_ptp_s0", "h16_ptp_s0_12000steps", "h16_ptp_s0_lr3e-3_4000steps",
+                                                    "h16_ptp_s1", "h16_ptp_s1_12000steps", "h16_ptp_s1_lr3e-3_4000steps"]
 
 
 def test_experiments_skip_only_what_was_trained_with_the_same_settings():
