@@ -61,7 +61,7 @@ CACHED_STEPS = (1000, 2000, 4000)    # caching curve: shorter cached runs (+ the
 UNCACHED_STEPS = (150, 300)          # ... against uncached runs of comparable wall-clock time
 REPORT_SEEDS = 3                     # the main table shows every training seed 0..2 that exists (paper: 3)
 ABLATION_RUNS = "ablation_encoder_noptp"  # runs/<this>/<task>/: an encoder trained WITHOUT PTP, and its heads
-BUDGETS = ((1, 2), (3, 2 / 3))     # budget: (lr, steps) as multiples of head.py's, each diffusion row alike:
+BUDGETS = ((1, 2), (3, 2 / 3))       # budget: (lr, steps) as multiples of head.py's, each diffusion row alike:
                                      # 2x the steps; 3x the lr with 2/3 of the steps (1e-3 x 6000 -> 3e-3 x 4000)
 BUDGET_TASKS = ("lh_aloha", "lh_square")  # where the 0.90 bar applies
 
