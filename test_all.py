@@ -1455,8 +1455,8 @@ def test_experiments_plan_pairs_every_policy_and_shares_jobs():
         argv = plan.jobs[e["head_key"]].argv
         flag = lambda f: argv[argv.index(f) + 1] if f in argv else None
         long, fast = e["name"].endswith("_12000steps"), e["name"].endswith("_lr3e-3_4000steps")
-        assert (flag("--steps"), flag("--lr")) == ("12000", None) if long else ("4000", "0.003") if fast \
-            else (None, None)
+        expected = ("12000", None) if long else ("4000", "0.003") if fast else (None, None)
+        assert (flag("--steps"), flag("--lr")) == expected, (e["name"], argv)
         assert (e["key"] in main_keys) == (not long and not fast)         # the main recipe's evals are main's own
     plan2 = experiments.build_plan(experiments.Config(seeds=2), ["budget"], ["lh_aloha"])  # a row's seeds in turn
     assert [e["name"] for e in plan2.evals][:6] == ["h16_ptp_s0", "h16_ptp_s0_12000steps", "h16_ptp_s0_lr3e-3_4000steps",
