@@ -17,8 +17,8 @@ rewrites the report.
     caching         success vs training minutes, cached vs uncached (--no-cache)      Fig. 8
     ablations       encoder- vs decoder-PTP (A.1), chunk 1 vs 8 (A.2), past actions   App. A
                     as inputs with and without PTP (A.3)
-    budget          the diffusion rows of the main table at twice the head steps, and   (ours)
-                    at 3x the lr with 2/3 of the steps, on the two history tasks
+    budget          the diffusion rows of the main table at lr 1e-3 x 6000 steps (the    (ours)
+                    old default) and x 12000 steps, on the two history tasks
 
     python experiments.py --only main                   # the main table, one training seed, 3 tasks
     python experiments.py --only main --task lh_square  # one task
@@ -57,12 +57,12 @@ EXPERIMENTS = ("main", "history", "diagnostic", "verify", "predictability", "cac
 TASKS = ("lh_aloha", "lh_square", "square")
 SAMPLES = (1, 3, 5, 10)              # verification budgets
 UNDER_TRAINED_STEPS = 1000           # the "under-trained checkpoint" of the verification experiment
-CACHED_STEPS = (1000, 2000, 4000)    # caching curve: shorter cached runs (+ the main 6000-step head) ...
+CACHED_STEPS = (1000, 2000, 3000)    # caching curve: shorter cached runs (+ the main 4000-step head) ...
 UNCACHED_STEPS = (150, 300)          # ... against uncached runs of comparable wall-clock time
 REPORT_SEEDS = 3                     # the main table shows every training seed 0..2 that exists (paper: 3)
 ABLATION_RUNS = "ablation_encoder_noptp"  # runs/<this>/<task>/: an encoder trained WITHOUT PTP, and its heads
-BUDGETS = ((1, 2), (3, 2 / 3))       # budget: (lr, steps) as multiples of head.py's, each diffusion row alike:
-                                     # 2x the steps; 3x the lr with 2/3 of the steps (1e-3 x 6000 -> 3e-3 x 4000)
+BUDGETS = ((1e-3, 6000), (1e-3, 12000))  # budget: other (lr, steps) recipes for each diffusion row: head.py's
+                                     # default until session 7, and the same lr at twice the steps
 BUDGET_TASKS = ("lh_aloha", "lh_square")  # where the 0.90 bar applies
 
 
@@ -142,12 +142,12 @@ def head_args(task, history, steps, seed=0, past_tokens=-1, regression=False, no
 
 
 def budget_recipes(head_steps):
-    """[(lr, steps)]: the main table's recipe first, then each of BUDGETS."""
-    return [(head.Config.lr, head_steps)] + [(head.Config.lr * a, round(head_steps * b)) for a, b in BUDGETS]
+    """[(lr, steps)]: the main table's recipe first (head.py's lr, --head-steps), then each of BUDGETS."""
+    return [(head.Config.lr, head_steps)] + [r for r in BUDGETS if r != (head.Config.lr, head_steps)]
 
 
 def budget_name(task, kw, seed, lr, steps, head_steps):
-    """A main-table row (kw) at another budget: h16_ptp_s0_12000steps, h16_ptp_s0_lr3e-3_4000steps; at the main
+    """A main-table row (kw) at another budget: h16_ptp_s0_lr1e-3_12000steps, h16_ptp_s0_5000steps; at the main
     recipe, the main table's own name (h16_ptp_s0)."""
     name = head_args(task, steps=head_steps, seed=seed, **kw)[1]
     if (lr, steps) == (head.Config.lr, head_steps):

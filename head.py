@@ -11,7 +11,7 @@ Reads   runs/<task>/demos.npz, runs/<task>/cache.npz (one embedding per frame, c
 Writes  runs/<task>/head_<name>.pt     name = h16_ptp_s0, h16_noptp_s0, h2_ptp_s0, h16_reg_ptp_s0, ...
         runs/<task>/head_<name>.resume.pt while training (every --save-every steps and on Ctrl-C; removed at the end)
 
-    python head.py --history 16                    # full PTP: 7.3 min on 2 idle cores (6000 steps, batch 128),
+    python head.py --history 16                    # full PTP: ~5 min on 2 idle cores (4000 steps, batch 128),
                                                    # after 2.6 s building cache.npz when it is missing
     python head.py --history 16 --past-tokens 0    # no-PTP baseline
     python head.py --history 2                     # no-history baseline
@@ -44,7 +44,8 @@ Notable choices
   deterministically, so the B candidates differ only through their start noise.
 - A token the loss ignores (no-PTP past tokens, padding before the episode start) gets NO input, in training
   and sampling alike, and comes back as NaN: see the PITFALL in head_loss.
-- lr 1e-3, not DP's 1e-4: at this CPU scale the learning rate decided whether the head learned in minutes.
+- lr 3e-3 for 4000 steps, not DP's 1e-4: at this CPU scale the learning rate decided whether the head learned in
+  minutes. 3e-3 x 4000 matched or beat 1e-3 x 6000 on both history tasks (README, "A higher learning rate").
 - Embeddings are used at the encoder's scale; actions and proprio are min-max scaled to [-1, 1] with
   dataset stats stored in the checkpoint (NEVER recompute them at inference).
 """
@@ -88,14 +89,14 @@ class Config:
     layers: int = field(default=3, metadata={"help": "transformer decoder blocks"})
     heads: int = field(default=4, metadata={"help": "attention heads"})
     # ---- optimisation. The whole loop (batches, EMA) runs ~8.3 steps/s at To=16 on 1 thread, ~12 on 2 threads:
-    # 6000 steps ~ 8 minutes on 2 idle cores (To=2: about twice as fast).
-    steps: int = field(default=6000, metadata={"help": "optimiser steps"})
+    # 4000 steps ~ 5.5 minutes on 2 idle cores (To=2: about twice as fast). On a busy shared box, 2-2.5x that.
+    steps: int = field(default=4000, metadata={"help": "optimiser steps"})
     batch_size: int = field(default=128, metadata={"help": "samples per step"})
-    lr: float = field(default=1e-3, metadata={"help": "peak AdamW learning rate"})
+    lr: float = field(default=3e-3, metadata={"help": "peak AdamW learning rate"})
     weight_decay: float = field(default=1e-6, metadata={"help": "AdamW weight decay"})
     warmup: int = field(default=200, metadata={"help": "linear warm-up steps before the cosine decay"})
     ema_power: float = field(default=0.75, metadata={"help": "EMA decay = 1 - (1+step)^-power (DP's EMAModel)"})
-    grad_clip: float = field(default=1.0, metadata={"help": "gradient-norm clip (guards lr 1e-3 against spikes)"})
+    grad_clip: float = field(default=1.0, metadata={"help": "gradient-norm clip (guards the high lr against spikes)"})
     # ---- misc
     seed: int = field(default=0, metadata={"help": "seed for init, batches and diffusion noise"})
     device: str = field(default="cpu", metadata={"help": "cpu or cuda (falls back to cpu when absent)"})

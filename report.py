@@ -15,6 +15,7 @@ import numpy as np
 import torch
 
 import cli
+import head
 import infer
 import plots
 
@@ -246,7 +247,7 @@ def write(cfg, plan, ledger_path) -> str:
     # ---- 4. verification
     md.append(f"\n## 4. Verification budget (paper Fig. 7): B candidates, PTP pick vs random pick\n\nTwo settings "
               f"where a pick can matter: the h16 PTP head run closed loop (chunk 1), and an under-trained head "
-              f"({UNDER_TRAINED_STEPS} steps instead of 6000) at chunk 8. B = 1 is plain sampling.\n")
+              f"({UNDER_TRAINED_STEPS} steps instead of {head.Config.steps}) at chunk 8. B = 1 is plain sampling.\n")
     settings, verify_pairs = (("closed loop", "h16_ptp_s0", 1),
                               ("under-trained", f"h16_ptp_s0_{UNDER_TRAINED_STEPS}steps", 8)), []
     for task in TASKS:
@@ -279,7 +280,7 @@ def write(cfg, plan, ledger_path) -> str:
     for task in TASKS:
         rows, done = [], {"cached": [], "uncached (--no-cache)": []}  # recipe -> [(steps, steps/s, success)]
         for steps, name, recipe in ([(s, f"h16_ptp_s0_{s}steps", "cached") for s in CACHED_STEPS] +
-                                    [(6000, "h16_ptp_s0", "cached")] +
+                                    [(head.Config.steps, "h16_ptp_s0", "cached")] +
                                     [(s, f"h16_ptp_s0_nocache_{s}steps", "uncached (--no-cache)") for s in UNCACHED_STEPS]):
             e = R.find(task=task, exp="caching", name=name)
             res = R.get(task=task, exp="caching", name=name)
@@ -344,8 +345,9 @@ def write(cfg, plan, ledger_path) -> str:
     md.append(f"\n## 8. Training budget (ours): the diffusion rows at {', '.join(map(show, recipes))}\n\n"
               f"Every diffusion row of the main table ({show(main_r)}) trained again with other budgets, the "
               f"cosine schedule stretched or shrunk to the new length; the baselines get the same budget as PTP. "
-              f"Does the short budget hold the PTP head below 0.90, and does a higher lr buy the longer run's "
-              f"result in fewer steps? Minutes are each run's own wall clock, the mean over its seeds: a run that "
+              f"The main recipe's higher lr was chosen in session 7 to reach in fewer steps what lr 1e-3 needed "
+              f"twice the steps for; do the others get there, and does a baseline overtake PTP with more "
+              f"training? Minutes are each run's own wall clock, the mean over its seeds: a run that "
               f"shared the cores with another job, or ran on a slow day, shows more.\n")
     for task in BUDGET_TASKS:
         rows, got = [], {}

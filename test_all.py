@@ -1431,7 +1431,7 @@ def test_corrupt_history_shuffle_and_truncate():
     assert seen[0].tolist() == [6, 6, 6, 6, 9] and v[0].tolist() == [False, False, False, True]
 
 
-def test_experiments_plan_pairs_every_policy_and_shares_jobs():
+def test_experiments_plan_pairs_every_policy_and_shares_jobs(monkeypatch):
     cfg = experiments.Config()
     plan = experiments.build_plan(cfg, experiments.EXPERIMENTS, experiments.TASKS)
     assert len({e["key"] for e in plan.evals}) == sum(1 for j in plan.jobs.values() if j.argv[0] == "infer.py")
@@ -1443,24 +1443,28 @@ def test_experiments_plan_pairs_every_policy_and_shares_jobs():
         assert e["head_key"] in plan.jobs[e["key"]].deps
     with pytest.raises(cli.UserError, match="--only"):
         experiments.parse_list("main,nope", experiments.EXPERIMENTS, "--only")
-    # budget: the three diffusion rows again at x2 steps, beside the main heads' own (shared) evals
+    # budget: the three diffusion rows again at each of BUDGETS, beside the main heads' own (shared) evals
     budget = [e for e in plan.evals if e["exp"] == "budget"]
     assert {e["task"] for e in budget} == set(experiments.BUDGET_TASKS)
     main_keys = {e["key"] for e in plan.evals if e["exp"] == "main"}
     for task in experiments.BUDGET_TASKS:
         names = [e["name"] for e in budget if e["task"] == task]
         assert names == [f"{row}{suffix}" for row in ("h16_ptp_s0", "h16_noptp_s0", "h2_ptp_s0")
-                         for suffix in ("", "_12000steps", "_lr3e-3_4000steps")]
+                         for suffix in ("", "_lr1e-3_6000steps", "_lr1e-3_12000steps")]
+    want = {"": (None, None), "_lr1e-3_6000steps": ("6000", "0.001"), "_lr1e-3_12000steps": ("12000", "0.001")}
     for e in budget:
         argv = plan.jobs[e["head_key"]].argv
         flag = lambda f: argv[argv.index(f) + 1] if f in argv else None
-        long, fast = e["name"].endswith("_12000steps"), e["name"].endswith("_lr3e-3_4000steps")
-        expected = ("12000", None) if long else ("4000", "0.003") if fast else (None, None)
-        assert (flag("--steps"), flag("--lr")) == expected, (e["name"], argv)
-        assert (e["key"] in main_keys) == (not long and not fast)         # the main recipe's evals are main's own
+        suffix = next(x for x in want if x and e["name"].endswith(x)) if "steps" in e["name"] else ""
+        assert (flag("--steps"), flag("--lr")) == want[suffix], (e["name"], argv)
+        assert (e["key"] in main_keys) == (suffix == "")                  # the main recipe's evals are main's own
     plan2 = experiments.build_plan(experiments.Config(seeds=2), ["budget"], ["lh_aloha"])  # a row's seeds in turn
-    assert [e["name"] for e in plan2.evals][:6] == ["h16_ptp_s0", "h16_ptp_s0_12000steps", "h16_ptp_s0_lr3e-3_4000steps",
-                                                    "h16_ptp_s1", "h16_ptp_s1_12000steps", "h16_ptp_s1_lr3e-3_4000steps"]
+    assert [e["name"] for e in plan2.evals][:6] == ["h16_ptp_s0", "h16_ptp_s0_lr1e-3_6000steps",
+                                                    "h16_ptp_s0_lr1e-3_12000steps", "h16_ptp_s1",
+                                                    "h16_ptp_s1_lr1e-3_6000steps", "h16_ptp_s1_lr1e-3_12000steps"]
+    assert experiments.budget_recipes(4000) == [(head.Config.lr, 4000), (1e-3, 6000), (1e-3, 12000)]
+    monkeypatch.setattr(head.Config, "lr", 1e-3)   # when the main recipe is one of BUDGETS, it runs once
+    assert experiments.budget_recipes(6000) == [(1e-3, 6000), (1e-3, 12000)]
 
 
 def test_experiments_skip_only_what_was_trained_with_the_same_settings():
@@ -1469,7 +1473,7 @@ def test_experiments_skip_only_what_was_trained_with_the_same_settings():
     _, _, want = experiments.head_args("lh_aloha", 16, 6000)
     got = {**asdict(want), "device": "cuda", "log_every": 10, "name": "h16_ptp_s0"}
     assert experiments.same_config(got, want)
-    assert not experiments.same_config({**got, "lr": 3e-3}, want)
+    assert not experiments.same_config({**got, "lr": want.lr * 1.5}, want)
     assert not experiments.same_config({**got, "steps": 4000}, want)
     older = {k: v for k, v in got.items() if k != "past_actions"}      # a checkpoint from before that flag
     assert experiments.same_config(older, want)
