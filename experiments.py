@@ -113,7 +113,7 @@ def same_config(got: dict, want) -> bool:
     """A checkpoint's recorded config against the wanted one (a dataclass), on every field that changes what
     is trained: a new default --lr or --batch-size retrains, a new --log-every does not. A field the
     checkpoint lacks (it predates the flag) counts as that flag's default."""
-    def same(a, b):  # --lr 0.003 on the command line against 3 x 1e-3 in the plan
+    def same(a, b):  # floats by isclose: an lr from arithmetic (3 * 1e-3) is not == 0.003 from the command line
         return math.isclose(a, b, rel_tol=1e-9) if isinstance(a, float) and isinstance(b, float) else a == b
     return all(same(got.get(f.name, f.default), getattr(want, f.name)) for f in fields(want)
                if f.name not in BOOKKEEPING)

@@ -44,8 +44,7 @@ Notable choices
   deterministically, so the B candidates differ only through their start noise.
 - A token the loss ignores (no-PTP past tokens, padding before the episode start) gets NO input, in training
   and sampling alike, and comes back as NaN: see the PITFALL in head_loss.
-- lr 3e-3 for 4000 steps, not DP's 1e-4: at this CPU scale the learning rate decided whether the head learned in
-  minutes. 3e-3 x 4000 matched or beat 1e-3 x 6000 on both history tasks (README, "A higher learning rate").
+- lr 3e-3 for 4000 steps, not DP's 1e-4: at this CPU scale the learning rate decided whether the head learned fast.
 - Embeddings are used at the encoder's scale; actions and proprio are min-max scaled to [-1, 1] with
   dataset stats stored in the checkpoint (NEVER recompute them at inference).
 """

@@ -174,7 +174,8 @@ def write(cfg, plan, ledger_path) -> str:
           f"1,000,000 + i, the SAME seeds for every policy of a task (paired); CI = 95% Wilson interval.\n"]
 
     # ---- 1. main table
-    md.append("## 1. Main table (paper Table 1): history 16, chunk 8, one sample per query\n")
+    md.append(f"## 1. Main table (paper Table 1): history 16, chunk 8, one sample per query, heads trained "
+              f"{plan.cfg.head_steps} steps at lr {head.Config.lr:g}\n")
     main_res = {(label, task): [R.get(task=task, exp="main", name=plan_name(plan, task, "main", kw, s), samples=1,
                                       chunk=8) for s in range(plan.cfg.seeds)]  # one eval (or None) per head seed
                 for label, kw in MAIN for task in TASKS}
