@@ -248,7 +248,7 @@ def write(cfg, plan, ledger_path) -> str:
     # ---- 4. verification
     md.append(f"\n## 4. Verification budget (paper Fig. 7): B candidates, PTP pick vs random pick\n\nTwo settings "
               f"where a pick can matter: the h16 PTP head run closed loop (chunk 1), and an under-trained head "
-              f"({UNDER_TRAINED_STEPS} steps instead of {head.Config.steps}) at chunk 8. B = 1 is plain sampling.\n")
+              f"({UNDER_TRAINED_STEPS} steps instead of {plan.cfg.head_steps}) at chunk 8. B = 1 is plain sampling.\n")
     settings, verify_pairs = (("closed loop", "h16_ptp_s0", 1),
                               ("under-trained", f"h16_ptp_s0_{UNDER_TRAINED_STEPS}steps", 8)), []
     for task in TASKS:
@@ -281,7 +281,7 @@ def write(cfg, plan, ledger_path) -> str:
     for task in TASKS:
         rows, done = [], {"cached": [], "uncached (--no-cache)": []}  # recipe -> [(steps, steps/s, success)]
         for steps, name, recipe in ([(s, f"h16_ptp_s0_{s}steps", "cached") for s in CACHED_STEPS] +
-                                    [(head.Config.steps, "h16_ptp_s0", "cached")] +
+                                    [(plan.cfg.head_steps, "h16_ptp_s0", "cached")] +
                                     [(s, f"h16_ptp_s0_nocache_{s}steps", "uncached (--no-cache)") for s in UNCACHED_STEPS]):
             e = R.find(task=task, exp="caching", name=name)
             res = R.get(task=task, exp="caching", name=name)

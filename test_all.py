@@ -1455,7 +1455,7 @@ def test_experiments_plan_pairs_every_policy_and_shares_jobs(monkeypatch):
     for e in budget:
         argv = plan.jobs[e["head_key"]].argv
         flag = lambda f: argv[argv.index(f) + 1] if f in argv else None
-        suffix = next(x for x in want if x and e["name"].endswith(x)) if "steps" in e["name"] else ""
+        suffix = next((x for x in want if x and e["name"].endswith(x)), "")
         assert (flag("--steps"), flag("--lr")) == want[suffix], (e["name"], argv)
         assert (e["key"] in main_keys) == (suffix == "")                  # the main recipe's evals are main's own
     plan2 = experiments.build_plan(experiments.Config(seeds=2), ["budget"], ["lh_aloha"])  # a row's seeds in turn
