@@ -11,7 +11,7 @@ Reads   runs/<task>/demos.npz, runs/<task>/cache.npz (one embedding per frame, c
 Writes  runs/<task>/head_<name>.pt     name = h16_ptp_s0, h16_noptp_s0, h2_ptp_s0, h16_reg_ptp_s0, ...
         runs/<task>/head_<name>.resume.pt while training (every --save-every steps and on Ctrl-C; removed at the end)
 
-    python head.py --history 16                    # full PTP: ~5 min on 2 idle cores (4000 steps, batch 128),
+    python head.py --history 16                    # full PTP: ~5 min expected on 2 idle cores (4000 steps),
                                                    # after 2.6 s building cache.npz when it is missing
     python head.py --history 16 --past-tokens 0    # no-PTP baseline
     python head.py --history 2                     # no-history baseline
@@ -88,7 +88,7 @@ class Config:
     layers: int = field(default=3, metadata={"help": "transformer decoder blocks"})
     heads: int = field(default=4, metadata={"help": "attention heads"})
     # ---- optimisation. The whole loop (batches, EMA) runs ~8.3 steps/s at To=16 on 1 thread, ~12 on 2 threads:
-    # 4000 steps ~ 5.5 minutes on 2 idle cores (To=2: about twice as fast). On a busy shared box, 2-2.5x that.
+    # 4000 steps ~ 5-5.5 min on 2 idle cores (scaled from 6000-step runs; 12.7 measured on a slow day). To=2: ~2x faster.
     steps: int = field(default=4000, metadata={"help": "optimiser steps"})
     batch_size: int = field(default=128, metadata={"help": "samples per step"})
     lr: float = field(default=3e-3, metadata={"help": "peak AdamW learning rate"})
