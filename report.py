@@ -322,20 +322,28 @@ def write(cfg, plan, ledger_path) -> str:
     md.append("\n## 7. Does the policy use its history? (ours)\n\nThe h16 heads evaluated with their past frames "
               "shuffled, or truncated to the last one (`infer.py --corrupt-history`), beside the no-history "
               "head. A policy that relies on its memory should fall towards the no-history level.\n")
-    rows, groups = [], {}
+    rows, groups, paired = [], {}, []
     modes = (("none", "intact"), ("shuffle", "shuffled"), ("truncate", "truncated"))
     for task in TASKS:
-        row, groups[TASK_TITLE[task]] = [TASK_TITLE[task]], {}
+        row, groups[TASK_TITLE[task]], got = [TASK_TITLE[task]], {}, {}
         for name, label in (("h16_ptp_s0", "PTP h16"), ("h16_noptp_s0", "no-PTP h16")):
             for mode, how in modes:
-                v = R.get(task=task, exp="diagnostic", name=name, corrupt=mode, samples=1, chunk=8)
+                got[label, how] = v = R.get(task=task, exp="diagnostic", name=name, corrupt=mode, samples=1, chunk=8)
                 row.append(cell(v))
                 groups[TASK_TITLE[task]][f"{label} {how}"] = v["success_rate"] if v else None
-        v = R.get(task=task, exp="diagnostic", name="h2_ptp_s0", samples=1, chunk=8)
+        got["no-history", ""] = v = R.get(task=task, exp="diagnostic", name="h2_ptp_s0", samples=1, chunk=8)
         rows.append(row + [cell(v)])
         groups[TASK_TITLE[task]]["no-history h2"] = v["success_rate"] if v else None
+        # which head loses more to a shuffle, and does a shuffled head still beat no history? (paired by seed)
+        for a, b in ((("PTP h16", "shuffled"), ("no-PTP h16", "shuffled")), (("PTP h16", "intact"), ("PTP h16", "shuffled")),
+                     (("no-PTP h16", "intact"), ("no-PTP h16", "shuffled")),
+                     (("PTP h16", "shuffled"), ("no-history", "")), (("no-PTP h16", "shuffled"), ("no-history", ""))):
+            paired.append(f"- {TASK_TITLE[task]}, {' '.join(a)} against {' '.join(b).strip()}: "
+                          f"{paired_line([(got[a], got[b])])}")
     md.append(table(["task"] + [f"{label} {how}" for label in ("PTP h16", "no-PTP h16") for _, how in modes]
                     + ["no-history (h2)"], rows))
+    md.append("\nPaired by held-out seed (the episodes only one of the two solves decide a sign test):\n")
+    md += paired
     plots.bars(fig("diagnostic"), "History diagnostic (B=1, chunk 8)", groups)
     md.append("\n![diagnostic](fig_diagnostic.png)\n")
 
