@@ -5,7 +5,7 @@ head.py, infer.py, predictability.py): the report can show the exact command beh
 you can rerun any of them by hand. A job is skipped when its artefact already exists and is linked to
 its inputs by hash (a head trained on the current encoder with the same flags; an evaluation of the
 current head file with the same flags), so a killed run resumes where it stopped and a rerun only
-rewrites the report.
+rewrites the report. A training job killed mid-run continues from its resumable state (`--resume`).
 
     experiment      what it trains / evaluates (per task)                           paper
     main            diffusion & regression x {PTP, no-PTP, no-history}, B=1, chunk 8  Table 1
@@ -309,6 +309,15 @@ def build_plan(cfg: Config, experiments, tasks) -> Plan:
 
 
 # ------------------------------------------------------------------------------------------- RUNNING
+def job_argv(job: Job) -> list:
+    """The stage command to run. A training job killed mid-run (Ctrl-C, SIGTERM) left its resumable state
+    beside its artefact: continue from it (bit-identical to an uninterrupted run) instead of failing on it.
+    A state made with other flags still fails, with train.load_resume's message saying what to delete."""
+    if job.artefact and os.path.exists(job.artefact[:-len(".pt")] + ".resume.pt"):
+        return job.argv + ["--resume"]
+    return job.argv
+
+
 def run_jobs(cfg: Config, plan: Plan, ledger_path: str) -> list:
     """Run the pending jobs, cfg.jobs at a time, in plan order as their dependencies finish. -> failed keys."""
     pending = [k for k, j in plan.jobs.items() if not j.check()]
@@ -335,9 +344,11 @@ def run_jobs(cfg: Config, plan: Plan, ledger_path: str) -> list:
             job = plan.jobs[k]
             log = os.path.join(cfg.runs, "logs", k.replace("/", "_").replace(" ", "_") + ".log")
             fh = open(log, "w")
-            proc = subprocess.Popen([sys.executable, *job.argv], stdout=fh, stderr=subprocess.STDOUT, env=env)
+            argv = job_argv(job)
+            proc = subprocess.Popen([sys.executable, *argv], stdout=fh, stderr=subprocess.STDOUT, env=env)
             running[k] = (proc, time.time(), fh, log)
-            print(f"[{time.strftime('%H:%M:%S')}] start  {job.command}  (log {log})", flush=True)
+            how = "resume" if argv != job.argv else "start "
+            print(f"[{time.strftime('%H:%M:%S')}] {how} {job.command}  (log {log})", flush=True)
         time.sleep(0.5)
         for k, (proc, t0, fh, log) in list(running.items()):
             if proc.poll() is None:

@@ -1519,6 +1519,19 @@ def test_paired_sign_test_counts_only_the_discordant_episodes():
         report.discordant(a, {"episodes": a["episodes"][:-1]})
 
 
+def test_experiments_resumes_a_training_job_killed_mid_run(tmp_path):
+    """Killing experiments.py mid-head leaves head_<name>.resume.pt; the rerun must continue it with --resume
+    (head.py refuses to start over it), while the command the report shows stays the plain one."""
+    plan = experiments.build_plan(experiments.Config(runs=str(tmp_path)), ["main"], ["lh_aloha"])
+    job = plan.jobs[f"{tmp_path}/lh_aloha head h16_ptp_s0"]
+    assert job.artefact.endswith("head_h16_ptp_s0.pt") and experiments.job_argv(job) == job.argv
+    os.makedirs(os.path.dirname(job.artefact), exist_ok=True)
+    open(job.artefact[:-len(".pt")] + ".resume.pt", "wb").close()
+    assert experiments.job_argv(job) == job.argv + ["--resume"] and "--resume" not in job.command
+    evaluation = next(j for j in plan.jobs.values() if j.argv[0] == "infer.py")
+    assert experiments.job_argv(evaluation) == evaluation.argv                # only training jobs resume
+
+
 def test_experiments_tiny_main_table_and_report(tmp_path):
     """The main table at a tiny budget through experiments.py: trains, evaluates, skips what is done, and
     writes the report's table with our numbers beside the paper's."""
