@@ -276,8 +276,9 @@ def write(cfg, plan, ledger_path) -> str:
     md.append("\n## 5. Caching (paper Fig. 8): success vs training wall-clock, cached vs uncached\n\n"
               "Minutes are each run's own wall clock. A cached h16 head alone on 2 idle cores ran ~11-14 steps/s "
               "on a fast day (sessions 1-6) and ~5.3 on a slow one (sessions 7-9); a far lower steps/s means the "
-              "run shared the cores with other jobs, so its minutes overstate the recipe's cost. The figure therefore puts each run at its steps divided by the FASTEST steps/s "
-              "its recipe reached on this task: the minutes the run needs uncontended.\n")
+              "run shared the cores with other jobs, so its minutes overstate the recipe's cost. The figure "
+              "therefore puts each run at its steps divided by the FASTEST steps/s its recipe reached on this "
+              "task: the minutes the run needs uncontended.\n")
     for task in TASKS:
         rows, done = [], {"cached": [], "uncached (--no-cache)": []}  # recipe -> [(steps, steps/s, success)]
         for steps, name, recipe in ([(s, f"h16_ptp_s0_{s}steps", "cached") for s in CACHED_STEPS] +
