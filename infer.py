@@ -65,7 +65,7 @@ class Config:
     method: str = field(default="ddim", metadata={"help": "sampler", "choices": ["ddim", "ddpm"]})
     denoise_steps: int = field(default=10, metadata={"help": "DDIM steps (DDPM always uses 100)"})
     corrupt_history: str = field(default="none", metadata={
-        "help": "diagnostic: shuffle the past frames, or truncate them to the last one (as at an episode start)",
+        "help": "diagnostic: shuffle the past frames, or truncate them to the last two (the older slots as at an episode start)",
         "choices": ["none", "shuffle", "truncate"]})
     seed: int = field(default=0, metadata={"help": "seed of the diffusion noise and random picks"})
     gifs: int = field(default=4, metadata={"help": "write GIFs of the first N episodes"})

@@ -321,7 +321,7 @@ def write(cfg, plan, ledger_path) -> str:
 
     # ---- 7. diagnostic
     md.append("\n## 7. Does the policy use its history? (ours)\n\nThe h16 heads evaluated with their past frames "
-              "shuffled, or truncated to the last one (`infer.py --corrupt-history`), beside the no-history "
+              "shuffled, or truncated to the last two (`infer.py --corrupt-history`), beside the no-history "
               "head. A policy that relies on its memory should fall towards the no-history level.\n")
     rows, groups, paired = [], {}, []
     modes = (("none", "intact"), ("shuffle", "shuffled"), ("truncate", "truncated"))
