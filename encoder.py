@@ -207,7 +207,7 @@ def main(cfg: Config):
     print(f"encoder {cfg.task}: {len(images)} frames, {len(demos['episode_ends'])} episodes | "
           f"{n_params / 1e3:.0f}k encoder params | short-context policy To={To} s={cfg.subsample} H={To + F} {'no-PTP' if cfg.no_ptp else 'PTP'}")
     path = os.path.join(data.task_dir(cfg.runs, cfg.task), "encoder.pt")
-    resume_path = path[:-len(".pt")] + ".resume.pt"
+    resume_path = train.resume_path_of(path)
     # the crop generator is part of the training state: a resumed run must draw the same crops
     ema, curve, seconds = train.fit(hcfg, policy, diffusion.DiffusionSchedule(), head.head_loss, obs_fn, actions,
                                     win, resume_path, run_config={**asdict(cfg), "demos_hash": demos["hash"]},

@@ -52,6 +52,7 @@ import head
 import infer
 import predictability
 import report
+import train
 
 EXPERIMENTS = ("main", "history", "diagnostic", "verify", "predictability", "caching", "ablations", "budget")
 TASKS = ("lh_aloha", "lh_square", "square")
@@ -313,7 +314,7 @@ def job_argv(job: Job) -> list:
     """The stage command to run. A training job killed mid-run (Ctrl-C, SIGTERM) left its resumable state
     beside its artefact: continue from it (bit-identical to an uninterrupted run) instead of failing on it.
     A state made with other flags still fails, with train.load_resume's message saying what to delete."""
-    if job.artefact and os.path.exists(job.artefact[:-len(".pt")] + ".resume.pt"):
+    if job.artefact and os.path.exists(train.resume_path_of(job.artefact)):
         return job.argv + ["--resume"]
     return job.argv
 

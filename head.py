@@ -338,7 +338,7 @@ def main(cfg):
           f"{win['act_pad_after'].float().mean():.1%} hold-last-action (kept), "
           f"{win['act_pad_before'].float().mean():.1%} before the start (masked)")
     path = os.path.join(task_dir, f"head_{name}.pt")
-    resume_path = path[:-len(".pt")] + ".resume.pt"
+    resume_path = train.resume_path_of(path)
     hashes = {"cache_hash": cache_hash, "encoder_hash": src_hash, "demos_hash": demos["hash"]}
     ema, curve, seconds = train.fit(cfg, model, sched, head_loss, obs_fn, actions, win, resume_path,
                                     {**asdict(cfg), **hashes})

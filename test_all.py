@@ -1526,7 +1526,7 @@ def test_experiments_resumes_a_training_job_killed_mid_run(tmp_path):
     job = plan.jobs[f"{tmp_path}/lh_aloha head h16_ptp_s0"]
     assert job.artefact.endswith("head_h16_ptp_s0.pt") and experiments.job_argv(job) == job.argv
     os.makedirs(os.path.dirname(job.artefact), exist_ok=True)
-    open(job.artefact[:-len(".pt")] + ".resume.pt", "wb").close()
+    open(train.resume_path_of(job.artefact), "wb").close()
     assert experiments.job_argv(job) == job.argv + ["--resume"] and "--resume" not in job.command
     evaluation = next(j for j in plan.jobs.values() if j.argv[0] == "infer.py")
     assert experiments.job_argv(evaluation) == evaluation.argv                # only training jobs resume

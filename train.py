@@ -30,6 +30,11 @@ from tqdm import tqdm
 import cli
 
 
+def resume_path_of(model_path):
+    """runs/<task>/head_<name>.pt -> runs/<task>/head_<name>.resume.pt: where fit keeps an interrupted run."""
+    return model_path[:-len(".pt")] + ".resume.pt"
+
+
 def fit(cfg, model, sched, loss_fn, obs_fn, actions, win, resume_path=None, run_config=None, generators=None):
     """AdamW + warm-up/cosine lr + EMA, with the training fields of cfg (a head.Config: steps, batch_size, lr, ...).
     loss_fn(model, sched, obs, act, pad_before, generator) -> scalar loss (head.head_loss); obs_fn(obs_idx (B,To))
