@@ -37,6 +37,7 @@ from __future__ import annotations
 import json
 import math
 import os
+import signal
 import subprocess
 import sys
 import time
@@ -319,8 +320,83 @@ def job_argv(job: Job) -> list:
     return job.argv
 
 
+LOCK = "experiments.lock"  # runs/<this>: the pid of the experiments.py running jobs there
+
+
+def _is_experiments(pid: int) -> bool:
+    """Is `pid` a live experiments.py? (A dead pid, or one reused by another program, holds no lock.)"""
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        pass  # alive, another user's
+    try:
+        return b"experiments.py" in open(f"/proc/{pid}/cmdline", "rb").read()
+    except OSError:
+        return True  # no /proc: trust the pid
+
+
+class run_lock:
+    """One experiments.py runs jobs in a runs/ folder at a time. Two would both find the same heads missing and
+    train each twice, overwriting one another's resumable state (it happened, in session 9). The lock file is
+    made with O_EXCL (atomic); one left by a killed run whose pid is gone is taken over. --report and
+    --dry-run write no artefact but the report, so they need no lock."""
+
+    def __init__(self, runs):
+        self.path = os.path.join(runs, LOCK)
+
+    def __enter__(self):
+        for _ in range(2):
+            try:
+                fd = os.open(self.path, os.O_CREAT | os.O_EXCL | os.O_WRONLY)
+            except FileExistsError:
+                try:
+                    pid = int(open(self.path).read().strip() or 0)
+                except (OSError, ValueError):
+                    pid = 0
+                if pid and _is_experiments(pid):
+                    raise cli.UserError(f"another experiments.py (pid {pid}) is running jobs in "
+                                        f"{os.path.dirname(self.path)}; wait for it, or stop it with `kill {pid}` "
+                                        f"(its training jobs save their progress and resume on the next run)")
+                os.remove(self.path)  # stale: its owner is gone
+                continue
+            with os.fdopen(fd, "w") as f:
+                f.write(f"{os.getpid()}\n")
+            return self
+        raise cli.UserError(f"could not take the lock {self.path}; delete it if no experiments.py is running")
+
+    def __exit__(self, *exc):
+        try:
+            os.remove(self.path)
+        except FileNotFoundError:
+            pass
+
+
+def stop_jobs(running):
+    """Pass a Ctrl-C / SIGTERM on to the running jobs and wait for them: a training job finishes its step and
+    saves its resumable state (train.deferred_interrupt). Without this, killing experiments.py left its jobs
+    training on as orphans, beside whatever ran next."""
+    for proc, *_ in running.values():
+        if proc.poll() is None:
+            proc.send_signal(signal.SIGTERM)
+    for k, (proc, t0, fh, log) in running.items():
+        try:
+            proc.wait(timeout=120)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait()
+        fh.close()
+        print(f"[{time.strftime('%H:%M:%S')}] stopped {k} (exit {proc.returncode}; log {log})", flush=True)
+
+
+def _raise_interrupt(signum, frame):
+    raise KeyboardInterrupt
+
+
 def run_jobs(cfg: Config, plan: Plan, ledger_path: str) -> list:
-    """Run the pending jobs, cfg.jobs at a time, in plan order as their dependencies finish. -> failed keys."""
+    """Run the pending jobs, cfg.jobs at a time, in plan order as their dependencies finish. -> failed keys.
+    Ctrl-C or SIGTERM stops the running jobs too (each saves its progress) before experiments.py exits."""
     pending = [k for k, j in plan.jobs.items() if not j.check()]
     print(f"{len(plan.jobs)} jobs planned, {len(plan.jobs) - len(pending)} already done, {len(pending)} to run")
     if cfg.dry_run:
@@ -330,9 +406,29 @@ def run_jobs(cfg: Config, plan: Plan, ledger_path: str) -> list:
     threads = cfg.threads or max(1, (os.cpu_count() or 2) // cfg.jobs)
     env = {**os.environ, "OMP_NUM_THREADS": str(threads), "LP_NUM_THREADS": str(threads),
            "MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl")}
-    running, failed, done_keys, n_done, t_start = {}, [], set(plan.jobs) - set(pending), 0, time.time()
+    running, failed, done_keys, t_start = {}, [], set(plan.jobs) - set(pending), time.time()
     waiting = {k: len(dependents(plan, k)) for k in pending}
     os.makedirs(os.path.join(cfg.runs, "logs"), exist_ok=True)
+    old_term = signal.signal(signal.SIGTERM, _raise_interrupt)  # SIGTERM as Ctrl-C: both reach stop_jobs
+    try:
+        n_done = _run_loop(cfg, plan, ledger_path, pending, running, failed, done_keys, waiting, env, threads,
+                           t_start)
+    except KeyboardInterrupt:
+        stop_jobs(running)
+        raise
+    finally:
+        signal.signal(signal.SIGTERM, old_term)
+    record(ledger_path, "sessions", [{"finished": time.strftime("%Y-%m-%d %H:%M:%S"),
+                                      "wall_seconds": round(time.time() - t_start, 1),
+                                      "experiments": sorted({plan.jobs[k].experiment for k in plan.jobs}),
+                                      "jobs_run": n_done, "failed": failed, "parallel_jobs": cfg.jobs,
+                                      "argv": sys.argv[1:]}])
+    return failed
+
+
+def _run_loop(cfg, plan, ledger_path, pending, running, failed, done_keys, waiting, env, threads, t_start):
+    """run_jobs' scheduler: start ready jobs while fewer than cfg.jobs run, collect those that finish."""
+    n_done = 0
     while pending or running:
         for k in [k for k in pending if any(d in failed for d in plan.jobs[k].deps)]:
             pending.remove(k)
@@ -346,7 +442,10 @@ def run_jobs(cfg: Config, plan: Plan, ledger_path: str) -> list:
             log = os.path.join(cfg.runs, "logs", k.replace("/", "_").replace(" ", "_") + ".log")
             fh = open(log, "w")
             argv = job_argv(job)
-            proc = subprocess.Popen([sys.executable, *argv], stdout=fh, stderr=subprocess.STDOUT, env=env)
+            # a session of its own: a terminal's Ctrl-C reaches experiments.py alone, which passes ONE SIGTERM on
+            # (stop_jobs); a second signal would make a training job quit without saving its last steps
+            proc = subprocess.Popen([sys.executable, *argv], stdout=fh, stderr=subprocess.STDOUT, env=env,
+                                    start_new_session=True)
             running[k] = (proc, time.time(), fh, log)
             how = "resume" if argv != job.argv else "start "
             print(f"[{time.strftime('%H:%M:%S')}] {how} {job.command}  (log {log})", flush=True)
@@ -368,12 +467,7 @@ def run_jobs(cfg: Config, plan: Plan, ledger_path: str) -> list:
             print(f"[{time.strftime('%H:%M:%S')}] {'done' if ok else 'FAILED'} {job.command} in {seconds:.0f} s "
                   f"({n_done} finished, {left} left, {(time.time() - t_start) / 60:.1f} min so far)"
                   + ("" if ok else f": see {log}"), flush=True)
-    record(ledger_path, "sessions", [{"finished": time.strftime("%Y-%m-%d %H:%M:%S"),
-                                      "wall_seconds": round(time.time() - t_start, 1),
-                                      "experiments": sorted({plan.jobs[k].experiment for k in plan.jobs}),
-                                      "jobs_run": n_done, "failed": failed, "parallel_jobs": cfg.jobs,
-                                      "argv": sys.argv[1:]}])
-    return failed
+    return n_done
 
 
 def record(ledger_path, section, entries):
@@ -427,10 +521,12 @@ def main(cfg: Config):
     cli.check_writable(cfg.runs)
     ledger_path = os.path.join(cfg.runs, "experiments.json")
     failed = []
-    if not cfg.report:
-        failed = run_jobs(cfg, build_plan(cfg, experiments, tasks), ledger_path)
     if cfg.dry_run:
+        run_jobs(cfg, build_plan(cfg, experiments, tasks), ledger_path)
         return
+    if not cfg.report:
+        with run_lock(cfg.runs):
+            failed = run_jobs(cfg, build_plan(cfg, experiments, tasks), ledger_path)
     # the report shows every experiment and at least the paper's 3 seeds: what is missing says so
     full = build_plan(replace(cfg, seeds=max(cfg.seeds, REPORT_SEEDS), family=""), EXPERIMENTS, TASKS)
     path = report.write(cfg, full, ledger_path)

@@ -6,8 +6,10 @@ indices, bit-identical reruns, a loss bound, a tiny end-to-end run through the r
 import json
 import math
 import os
+import signal
 import subprocess
 import sys
+import time
 from dataclasses import asdict, replace
 
 import numpy as np
@@ -1530,6 +1532,50 @@ def test_experiments_resumes_a_training_job_killed_mid_run(tmp_path):
     assert experiments.job_argv(job) == job.argv + ["--resume"] and "--resume" not in job.command
     evaluation = next(j for j in plan.jobs.values() if j.argv[0] == "infer.py")
     assert experiments.job_argv(evaluation) == evaluation.argv                # only training jobs resume
+
+
+def test_experiments_lock_refuses_a_second_run_and_takes_over_a_stale_one(tmp_path):
+    """Two experiments.py in one runs/ would train the same heads twice over each other's resumable state:
+    the second is refused in one line while the first lives; a lock left by a dead run is taken over."""
+    lock = os.path.join(tmp_path, experiments.LOCK)
+    other = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(600)", "experiments.py"])  # killed below
+    try:
+        open(lock, "w").write(f"{other.pid}\n")
+        r = run_script(os.path.join(HERE, "experiments.py"), "--only", "main", "--task", "lh_aloha", "--runs",
+                       str(tmp_path), "--encoder-steps", "1", "--head-steps", "1", "--episodes", "1")  # cheap if wrong
+        assert r.returncode == 2 and f"another experiments.py (pid {other.pid}) is running" in r.stderr
+        assert "Traceback" not in r.stderr and open(lock).read().strip() == str(other.pid)   # not stolen
+    finally:
+        other.kill()
+        other.wait()
+    with experiments.run_lock(str(tmp_path)):                       # the pid is dead now: a stale lock
+        assert open(lock).read().strip() == str(os.getpid())
+    assert not os.path.exists(lock)                                 # released on exit
+    open(lock, "w").write(f"{os.getpid()}\n")                      # alive, but pytest, not experiments.py
+    with experiments.run_lock(str(tmp_path)):
+        pass
+
+
+def test_experiments_sigterm_stops_its_jobs_and_they_resume(tmp_path):
+    """SIGTERM to experiments.py reaches its running training job, which saves its resumable state before
+    experiments.py exits (no orphan trains on), and the lock is released."""
+    runs = str(tmp_path)
+    assert run_script(os.path.join(HERE, "data.py"), "--task", "lh_aloha", "--episodes", "3", "--runs", runs,
+                      "--gif-size", "32").returncode == 0
+    log = os.path.join(runs, "logs", f"{runs}/lh_aloha encoder".replace("/", "_").replace(" ", "_") + ".log")
+    proc = subprocess.Popen([sys.executable, os.path.join(HERE, "experiments.py"), "--only", "main", "--task",
+                             "lh_aloha", "--encoder-steps", "100000", "--jobs", "1", "--runs", runs], cwd=HERE,
+                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+                            env={**os.environ, "OMP_NUM_THREADS": "1"})
+    deadline = time.time() + 120
+    while time.time() < deadline and not (os.path.exists(log) and "/100000 [" in open(log).read()):
+        time.sleep(0.5)                                             # until the encoder is training
+    assert os.path.exists(os.path.join(runs, experiments.LOCK))
+    proc.send_signal(signal.SIGTERM)
+    out, _ = proc.communicate(timeout=180)
+    assert proc.returncode == 130 and "stopped" in out and "Traceback" not in out, out[-2000:]
+    assert os.path.exists(train.resume_path_of(os.path.join(runs, "lh_aloha", "encoder.pt")))   # saved before the exit
+    assert not os.path.exists(os.path.join(runs, experiments.LOCK))
 
 
 def test_experiments_tiny_main_table_and_report(tmp_path):
