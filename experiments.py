@@ -409,10 +409,47 @@ def run_jobs(cfg: Config, plan: Plan, ledger_path: str) -> list:
     running, failed, done_keys, t_start = {}, [], set(plan.jobs) - set(pending), time.time()
     waiting = {k: len(dependents(plan, k)) for k in pending}
     os.makedirs(os.path.join(cfg.runs, "logs"), exist_ok=True)
+    n_done = 0
     old_term = signal.signal(signal.SIGTERM, _raise_interrupt)  # SIGTERM as Ctrl-C: both reach stop_jobs
     try:
-        n_done = _run_loop(cfg, plan, ledger_path, pending, running, failed, done_keys, waiting, env, threads,
-                           t_start)
+        while pending or running:
+            for k in [k for k in pending if any(d in failed for d in plan.jobs[k].deps)]:
+                pending.remove(k)
+                failed.append(k)
+                print(f"skip {k}: an input failed")
+            ready = start_order(plan, [k for k in pending if all(d in done_keys for d in plan.jobs[k].deps)], waiting)
+            while ready and len(running) < cfg.jobs:
+                k = ready.pop(0)
+                pending.remove(k)
+                job = plan.jobs[k]
+                log = os.path.join(cfg.runs, "logs", k.replace("/", "_").replace(" ", "_") + ".log")
+                fh = open(log, "w")
+                argv = job_argv(job)
+                # a session of its own: a terminal's Ctrl-C reaches experiments.py alone, which passes ONE SIGTERM on
+                # (stop_jobs); a second signal would make a training job quit without saving its last steps
+                proc = subprocess.Popen([sys.executable, *argv], stdout=fh, stderr=subprocess.STDOUT, env=env,
+                                        start_new_session=True)
+                running[k] = (proc, time.time(), fh, log)
+                how = "resume" if argv != job.argv else "start "
+                print(f"[{time.strftime('%H:%M:%S')}] {how} {job.command}  (log {log})", flush=True)
+            time.sleep(0.5)
+            for k, (proc, t0, fh, log) in list(running.items()):
+                if proc.poll() is None:
+                    continue
+                fh.close()
+                del running[k]
+                seconds, job = time.time() - t0, plan.jobs[k]
+                ok = proc.returncode == 0 and job.check()
+                (done_keys.add if ok else failed.append)(k)
+                n_done += 1
+                record(ledger_path, "jobs", {k: {"command": job.command, "experiment": job.experiment,
+                                                 "seconds": round(seconds, 1), "returncode": proc.returncode,
+                                                 "threads": threads, "parallel_jobs": cfg.jobs,
+                                                 "finished": time.strftime("%Y-%m-%d %H:%M:%S")}})
+                left = len(pending) + len(running)
+                print(f"[{time.strftime('%H:%M:%S')}] {'done' if ok else 'FAILED'} {job.command} in {seconds:.0f} s "
+                      f"({n_done} finished, {left} left, {(time.time() - t_start) / 60:.1f} min so far)"
+                      + ("" if ok else f": see {log}"), flush=True)
     except KeyboardInterrupt:
         stop_jobs(running)
         raise
@@ -424,50 +461,6 @@ def run_jobs(cfg: Config, plan: Plan, ledger_path: str) -> list:
                                       "jobs_run": n_done, "failed": failed, "parallel_jobs": cfg.jobs,
                                       "argv": sys.argv[1:]}])
     return failed
-
-
-def _run_loop(cfg, plan, ledger_path, pending, running, failed, done_keys, waiting, env, threads, t_start):
-    """run_jobs' scheduler: start ready jobs while fewer than cfg.jobs run, collect those that finish."""
-    n_done = 0
-    while pending or running:
-        for k in [k for k in pending if any(d in failed for d in plan.jobs[k].deps)]:
-            pending.remove(k)
-            failed.append(k)
-            print(f"skip {k}: an input failed")
-        ready = start_order(plan, [k for k in pending if all(d in done_keys for d in plan.jobs[k].deps)], waiting)
-        while ready and len(running) < cfg.jobs:
-            k = ready.pop(0)
-            pending.remove(k)
-            job = plan.jobs[k]
-            log = os.path.join(cfg.runs, "logs", k.replace("/", "_").replace(" ", "_") + ".log")
-            fh = open(log, "w")
-            argv = job_argv(job)
-            # a session of its own: a terminal's Ctrl-C reaches experiments.py alone, which passes ONE SIGTERM on
-            # (stop_jobs); a second signal would make a training job quit without saving its last steps
-            proc = subprocess.Popen([sys.executable, *argv], stdout=fh, stderr=subprocess.STDOUT, env=env,
-                                    start_new_session=True)
-            running[k] = (proc, time.time(), fh, log)
-            how = "resume" if argv != job.argv else "start "
-            print(f"[{time.strftime('%H:%M:%S')}] {how} {job.command}  (log {log})", flush=True)
-        time.sleep(0.5)
-        for k, (proc, t0, fh, log) in list(running.items()):
-            if proc.poll() is None:
-                continue
-            fh.close()
-            del running[k]
-            seconds, job = time.time() - t0, plan.jobs[k]
-            ok = proc.returncode == 0 and job.check()
-            (done_keys.add if ok else failed.append)(k)
-            n_done += 1
-            record(ledger_path, "jobs", {k: {"command": job.command, "experiment": job.experiment,
-                                             "seconds": round(seconds, 1), "returncode": proc.returncode,
-                                             "threads": threads, "parallel_jobs": cfg.jobs,
-                                             "finished": time.strftime("%Y-%m-%d %H:%M:%S")}})
-            left = len(pending) + len(running)
-            print(f"[{time.strftime('%H:%M:%S')}] {'done' if ok else 'FAILED'} {job.command} in {seconds:.0f} s "
-                  f"({n_done} finished, {left} left, {(time.time() - t_start) / 60:.1f} min so far)"
-                  + ("" if ok else f": see {log}"), flush=True)
-    return n_done
 
 
 def record(ledger_path, section, entries):
