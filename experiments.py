@@ -394,6 +394,11 @@ def _raise_interrupt(signum, frame):
     raise KeyboardInterrupt
 
 
+def log_path(runs, key):
+    """runs/logs/<job key, with / and spaces as _>.log: where a job's own output goes."""
+    return os.path.join(runs, "logs", key.replace("/", "_").replace(" ", "_") + ".log")
+
+
 def run_jobs(cfg: Config, plan: Plan, ledger_path: str) -> list:
     """Run the pending jobs, cfg.jobs at a time, in plan order as their dependencies finish. -> failed keys.
     Ctrl-C or SIGTERM stops the running jobs too (each saves its progress) before experiments.py exits."""
@@ -422,7 +427,7 @@ def run_jobs(cfg: Config, plan: Plan, ledger_path: str) -> list:
                 k = ready.pop(0)
                 pending.remove(k)
                 job = plan.jobs[k]
-                log = os.path.join(cfg.runs, "logs", k.replace("/", "_").replace(" ", "_") + ".log")
+                log = log_path(cfg.runs, k)
                 fh = open(log, "w")
                 argv = job_argv(job)
                 # a session of its own: a terminal's Ctrl-C reaches experiments.py alone, which passes ONE SIGTERM on

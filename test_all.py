@@ -1556,13 +1556,13 @@ def test_experiments_lock_refuses_a_second_run_and_takes_over_a_stale_one(tmp_pa
         pass
 
 
-def test_experiments_sigterm_stops_its_jobs_and_they_resume(tmp_path):
+def test_experiments_sigterm_stops_its_jobs_which_save_their_state(tmp_path):
     """SIGTERM to experiments.py reaches its running training job, which saves its resumable state before
     experiments.py exits (no orphan trains on), and the lock is released."""
     runs = str(tmp_path)
     assert run_script(os.path.join(HERE, "data.py"), "--task", "lh_aloha", "--episodes", "3", "--runs", runs,
                       "--gif-size", "32").returncode == 0
-    log = os.path.join(runs, "logs", f"{runs}/lh_aloha encoder".replace("/", "_").replace(" ", "_") + ".log")
+    log = experiments.log_path(runs, f"{runs}/lh_aloha encoder")
     proc = subprocess.Popen([sys.executable, os.path.join(HERE, "experiments.py"), "--only", "main", "--task",
                              "lh_aloha", "--encoder-steps", "100000", "--jobs", "1", "--runs", runs], cwd=HERE,
                             stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
