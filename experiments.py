@@ -402,7 +402,7 @@ def log_path(runs, key):
 def run_jobs(cfg: Config, plan: Plan, ledger_path: str) -> list:
     """Run the pending jobs, cfg.jobs at a time, in plan order as their dependencies finish. -> failed keys.
     Ctrl-C or SIGTERM stops the running jobs too (each saves its progress) before experiments.py exits."""
-    pending = [k for k, j in plan.jobs.items() if not j.check()]
+    pending = pending_jobs(plan)
     print(f"{len(plan.jobs)} jobs planned, {len(plan.jobs) - len(pending)} already done, {len(pending)} to run")
     if cfg.dry_run:
         for k in pending:
@@ -484,6 +484,15 @@ def start_order(plan, ready, waiting):
     training jobs then go by how many jobs wait for them (an encoder unblocks its task's every job), then
     in plan order. Without the first rule `--seeds 3` would train every head before the first evaluation."""
     return sorted(ready, key=lambda k: (bool(plan.jobs[k].artefact), -waiting[k]))  # stable: plan order on ties
+
+
+def pending_jobs(plan):
+    """The jobs to run, in plan order: those whose check fails AND everything downstream of them. PITFALL: a
+    job's check compares its artefact with the inputs on disk NOW, so an evaluation of the old head passes
+    while that head is about to be retrained (say at another --head-steps); it must run again afterwards."""
+    stale = {k for k, j in plan.jobs.items() if not j.check()}
+    stale |= {d for k in list(stale) for d in dependents(plan, k)}
+    return [k for k in plan.jobs if k in stale]
 
 
 def dependents(plan, key):

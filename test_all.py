@@ -1503,6 +1503,23 @@ def test_experiments_evaluate_each_head_before_training_the_next():
     assert order[2] == "runs/lh_aloha head h16_ptp_s0"                  # plan order among the heads
 
 
+def test_experiments_redo_whatever_depends_on_a_job_being_redone():
+    """An evaluation (or cache) whose artefact matches the files on disk must still run when its head (or
+    encoder) is about to be retrained: its check passes now, against the old head. Session 11 found a
+    --head-steps run listing 21 of 42 jobs as done in a runs/ trained at other settings."""
+    plan = experiments.Plan(experiments.Config())
+    job = lambda key, deps, ok: plan.add(experiments.Job(key, [key], "main", deps, lambda: ok))
+    enc = job("enc", [], False)                    # retrained (say at another --encoder-steps)
+    cache = job("cache", [enc], True)              # matches the OLD encoder
+    h1 = job("head 1", [cache], True)
+    job("eval 1", [h1], True)
+    other = job("other enc", [], True)             # untouched, and so is what hangs off it
+    h2 = job("head 2", [other], False)
+    job("eval 2", [h2], True)
+    job("eval 3", [job("head 3", [other], True)], True)
+    assert experiments.pending_jobs(plan) == ["enc", "cache", "head 1", "eval 1", "head 2", "eval 2"]
+
+
 def test_paired_sign_test_counts_only_the_discordant_episodes():
     ep = lambda won: {"episodes": [{"seed": 1_000_000 + i, "success": won(i)} for i in range(20)],
                       "success_rate": sum(map(won, range(20))) / 20}
