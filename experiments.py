@@ -337,6 +337,14 @@ def _is_experiments(pid: int) -> bool:
         return True  # no /proc: trust the pid
 
 
+def _age(path):
+    """Seconds since path was last written (0 when it vanished meanwhile)."""
+    try:
+        return time.time() - os.path.getmtime(path)
+    except FileNotFoundError:
+        return 0.0
+
+
 class run_lock:
     """One experiments.py runs jobs in a runs/ folder at a time. Two would both find the same heads missing and
     train each twice, overwriting one another's resumable state (it happened, in session 9). The lock file is
@@ -359,7 +367,13 @@ class run_lock:
                     raise cli.UserError(f"another experiments.py (pid {pid}) is running jobs in "
                                         f"{os.path.dirname(self.path)}; wait for it, or stop it with `kill {pid}` "
                                         f"(its training jobs save their progress and resume on the next run)")
-                os.remove(self.path)  # stale: its owner is gone
+                if not pid and _age(self.path) < 10:  # no pid yet: its owner made it an instant ago, and writes now
+                    raise cli.UserError(f"another experiments.py is starting in {os.path.dirname(self.path)} "
+                                        f"({self.path} was just made); wait for it")
+                try:
+                    os.remove(self.path)  # stale: its owner is gone
+                except FileNotFoundError:
+                    pass  # another run removed the same stale lock first; O_EXCL decides which of us gets it
                 continue
             with os.fdopen(fd, "w") as f:
                 f.write(f"{os.getpid()}\n")

@@ -1571,6 +1571,12 @@ def test_experiments_lock_refuses_a_second_run_and_takes_over_a_stale_one(tmp_pa
     open(lock, "w").write(f"{os.getpid()}\n")                      # alive, but pytest, not experiments.py
     with experiments.run_lock(str(tmp_path)):
         pass
+    open(lock, "w").close()                       # no pid yet: a run between O_EXCL and its write, not stale
+    with pytest.raises(cli.UserError, match="is starting"):
+        experiments.run_lock(str(tmp_path)).__enter__()
+    os.utime(lock, (time.time() - 60, time.time() - 60))           # empty for a minute: its maker died there
+    with experiments.run_lock(str(tmp_path)):
+        assert open(lock).read().strip() == str(os.getpid())
 
 
 def test_experiments_sigterm_stops_its_jobs_which_save_their_state(tmp_path):
