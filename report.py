@@ -144,12 +144,14 @@ def table(header, rows):
 
 
 def experiment_time(plan, ledger, exp, task):
-    """Minutes of this experiment's own jobs on this task: the ledger's wall time of each job, else (a model
-    trained by hand or before the ledger) the training time its checkpoint records. -> (seconds, untimed)."""
-    total, untimed = 0.0, 0
+    """Minutes of this experiment's own jobs on this task that are done (a job not run yet, or whose artefact
+    is stale, counts nowhere): the ledger's wall time of each job, else (a model trained by hand or before the
+    ledger) the training time its checkpoint records. -> (seconds, done, untimed)."""
+    total, done, untimed = 0.0, 0, 0
     for k, job in plan.jobs.items():
-        if job.experiment != exp or f"/{task} " not in k:
+        if job.experiment != exp or f"/{task} " not in k or not job.check():
             continue
+        done += 1
         if k in ledger.get("jobs", {}):
             total += ledger["jobs"][k]["seconds"]
             continue
@@ -159,7 +161,7 @@ def experiment_time(plan, ledger, exp, task):
             total += ck["train_seconds"]
         else:
             untimed += 1
-    return total, untimed
+    return total, done, untimed
 
 
 def write(cfg, plan, ledger_path) -> str:
@@ -391,8 +393,8 @@ def write(cfg, plan, ledger_path) -> str:
     for exp in EXPERIMENTS:
         row = [exp]
         for task in TASKS:
-            sec, missing = experiment_time(plan, ledger, exp, task)
-            row.append(f"{sec / 60:.1f} min" + (f" (+{missing} jobs not timed)" if missing else ""))
+            sec, done, untimed = experiment_time(plan, ledger, exp, task)
+            row.append("—" if not done else f"{sec / 60:.1f} min" + (f" (+{untimed} jobs not timed)" if untimed else ""))
         rows.append(row)
     md.append(table(["experiment"] + [TASK_TITLE[t] for t in TASKS], rows))
     if ledger["sessions"]:

@@ -1622,6 +1622,9 @@ def test_experiments_tiny_main_table_and_report(tmp_path):
     assert "| 0.98 ± 0.01 |" in rows[0] and rows[0].count("/2, CI") == 1      # ours (lh_aloha) beside the paper
     assert rows[0].count("—") == 2                                            # lh_square, square: not run
     assert os.path.exists(os.path.join(runs, "fig_main.png"))
+    timed = next(l for l in md.splitlines() if l.startswith("| main | "))      # wall time: only what ran counts
+    assert timed.endswith(" min | — | — |") and "not timed" not in timed, timed
+    assert next(l for l in md.splitlines() if l.startswith("| history | ")) == "| history | — | — | — |"
     ledger = json.load(open(os.path.join(runs, "experiments.json")))
     assert len(ledger["jobs"]) == 14 and all(j["returncode"] == 0 for j in ledger["jobs"].values())
     r = run_script(*args)                                                       # everything current: nothing reruns
