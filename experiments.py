@@ -416,8 +416,11 @@ def log_path(runs, key):
 def run_jobs(cfg: Config, plan: Plan, ledger_path: str) -> list:
     """Run the pending jobs, cfg.jobs at a time, in plan order as their dependencies finish. -> failed keys.
     Ctrl-C or SIGTERM stops the running jobs too (each saves its progress) before experiments.py exits."""
-    pending = pending_jobs(plan)
+    pending = [k for k, j in plan.jobs.items() if not j.check()]
     print(f"{len(plan.jobs)} jobs planned, {len(plan.jobs) - len(pending)} already done, {len(pending)} to run")
+    downstream = {d for k in pending for d in dependents(plan, k)} - set(pending)
+    if downstream:
+        print(f"  {len(downstream)} of the done jobs take an input that is redone: each is checked again after it")
     if cfg.dry_run:
         for k in pending:
             print(f"  [{plan.jobs[k].experiment}] {plan.jobs[k].command}")
@@ -426,7 +429,7 @@ def run_jobs(cfg: Config, plan: Plan, ledger_path: str) -> list:
     env = {**os.environ, "OMP_NUM_THREADS": str(threads), "LP_NUM_THREADS": str(threads),
            "MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl")}
     running, failed, done_keys, t_start = {}, [], set(plan.jobs) - set(pending), time.time()
-    waiting = {k: len(dependents(plan, k)) for k in pending}
+    waiting = {k: len(dependents(plan, k)) for k in plan.jobs}
     os.makedirs(os.path.join(cfg.runs, "logs"), exist_ok=True)
     n_done = 0
     old_term = signal.signal(signal.SIGTERM, _raise_interrupt)  # SIGTERM as Ctrl-C: both reach stop_jobs
@@ -460,6 +463,9 @@ def run_jobs(cfg: Config, plan: Plan, ledger_path: str) -> list:
                 seconds, job = time.time() - t0, plan.jobs[k]
                 ok = proc.returncode == 0 and job.check()
                 (done_keys.add if ok else failed.append)(k)
+                if ok:  # its new artefact may make a job that counted as done stale: it goes back in the queue
+                    redo = redo_after(plan, k, done_keys)
+                    pending = [j for j in plan.jobs if j in set(pending) | set(redo)]  # plan order
                 n_done += 1
                 record(ledger_path, "jobs", {k: {"command": job.command, "experiment": job.experiment,
                                                  "seconds": round(seconds, 1), "returncode": proc.returncode,
@@ -500,13 +506,15 @@ def start_order(plan, ready, waiting):
     return sorted(ready, key=lambda k: (bool(plan.jobs[k].artefact), -waiting[k]))  # stable: plan order on ties
 
 
-def pending_jobs(plan):
-    """The jobs to run, in plan order: those whose check fails AND everything downstream of them. PITFALL: a
-    job's check compares its artefact with the inputs on disk NOW, so an evaluation of the old head passes
-    while that head is about to be retrained (say at another --head-steps); it must run again afterwards."""
-    stale = {k for k, j in plan.jobs.items() if not j.check()}
-    stale |= {d for k in list(stale) for d in dependents(plan, k)}
-    return [k for k in plan.jobs if k in stale]
+def redo_after(plan, key, done_keys):
+    """After `key` made a new artefact: the jobs that take it as an input and counted as done, but whose check
+    now fails, leave done_keys. -> their keys. PITFALL: a check compares a job's artefact with its inputs as they
+    are on disk, so when a run starts, an evaluation of a head that is about to be retrained (at another
+    --head-steps, say) passes against the OLD head. Checked again once the head is new, it fails and reruns.
+    A rebuilt cache, deterministic, leaves the heads on it done."""
+    redo = [d for d in plan.jobs if key in plan.jobs[d].deps and d in done_keys and not plan.jobs[d].check()]
+    done_keys.difference_update(redo)
+    return redo
 
 
 def dependents(plan, key):

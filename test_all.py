@@ -1503,21 +1503,21 @@ def test_experiments_evaluate_each_head_before_training_the_next():
     assert order[2] == "runs/lh_aloha head h16_ptp_s0"                  # plan order among the heads
 
 
-def test_experiments_redo_whatever_depends_on_a_job_being_redone():
-    """An evaluation (or cache) whose artefact matches the files on disk must still run when its head (or
-    encoder) is about to be retrained: its check passes now, against the old head. Session 11 found a
-    --head-steps run listing 21 of 42 jobs as done in a runs/ trained at other settings."""
+def test_experiments_redo_a_done_job_whose_input_was_just_redone():
+    """An evaluation whose file matches the head on disk counts as done when the run starts, while that head
+    is about to be retrained (say at another --head-steps). Once the new head exists, the evaluation must
+    run again; a job whose check still passes on the new input (heads on a rebuilt, identical cache) not."""
     plan = experiments.Plan(experiments.Config())
-    job = lambda key, deps, ok: plan.add(experiments.Job(key, [key], "main", deps, lambda: ok))
-    enc = job("enc", [], False)                    # retrained (say at another --encoder-steps)
-    cache = job("cache", [enc], True)              # matches the OLD encoder
-    h1 = job("head 1", [cache], True)
-    job("eval 1", [h1], True)
-    other = job("other enc", [], True)             # untouched, and so is what hangs off it
-    h2 = job("head 2", [other], False)
-    job("eval 2", [h2], True)
-    job("eval 3", [job("head 3", [other], True)], True)
-    assert experiments.pending_jobs(plan) == ["enc", "cache", "head 1", "eval 1", "head 2", "eval 2"]
+    head_version = {"on disk": 0}
+    job = lambda key, deps, check: plan.add(experiments.Job(key, [key], "main", deps, check))
+    h = job("head", [], lambda: head_version["on disk"] == 1)
+    job("eval", [h], lambda: head_version["on disk"] == 0)              # made from the old head
+    job("gif", [h], lambda: True)                                       # still matches the new head
+    job("eval of eval", ["eval"], lambda: True)
+    done = {"eval", "gif", "eval of eval"}
+    head_version["on disk"] = 1                                         # the head was retrained
+    assert experiments.redo_after(plan, h, done) == ["eval"]
+    assert done == {"gif", "eval of eval"}                              # rechecked when "eval" is redone
 
 
 def test_paired_sign_test_counts_only_the_discordant_episodes():
@@ -1637,6 +1637,15 @@ def test_experiments_tiny_main_table_and_report(tmp_path):
     ptp, reg = (next(l for l in rows if l.startswith(f"| {m} |")) for m in ("Diffusion PTP", "Regression PTP"))
     assert f"{np.mean(rates['Diffusion PTP']):.2f} ± {np.std(rates['Diffusion PTP']):.2f} (2 seeds: " in ptp
     assert "seeds" not in reg and f"{rates['Regression PTP'][0]:.2f} (" in reg  # one seed: no ± and no count
+    # other --head-steps: the diffusion heads retrain, and their evaluations (current against the OLD heads
+    # when the run starts) rerun once the new heads exist
+    r = run_script(*[("4" if a == "3" and args[i - 1] == "--head-steps" else a) for i, a in enumerate(args)],
+                   "--family", "diffusion")
+    assert r.returncode == 0 and "3 to run" in r.stdout and "3 of the done jobs take an input" in r.stdout, r.stdout
+    for name in ("h16_ptp_s0", "h16_noptp_s0", "h2_ptp_s0"):
+        assert torch.load(os.path.join(d, f"head_{name}.pt"), weights_only=False)["config"]["steps"] == 4
+        res = json.load(open(os.path.join(d, f"eval_{name}_1_n2.json")))
+        assert res["head_hash"] == cli.file_hash(os.path.join(d, f"head_{name}.pt")), name
 
 
 def test_past_action_tokens_carry_the_executed_actions(tmp_path, monkeypatch):
