@@ -418,7 +418,8 @@ def run_jobs(cfg: Config, plan: Plan, ledger_path: str) -> list:
     Ctrl-C or SIGTERM stops the running jobs too (each saves its progress) before experiments.py exits."""
     pending = [k for k, j in plan.jobs.items() if not j.check()]
     print(f"{len(plan.jobs)} jobs planned, {len(plan.jobs) - len(pending)} already done, {len(pending)} to run")
-    downstream = {d for k in pending for d in dependents(plan, k)} - set(pending)
+    below = {k: dependents(plan, k) for k in plan.jobs}  # every job downstream of k
+    downstream = set().union(*(below[k] for k in pending)) - set(pending)
     if downstream:
         print(f"  {len(downstream)} of the done jobs take an input that is redone: each is checked again after it")
     if cfg.dry_run:
@@ -429,7 +430,7 @@ def run_jobs(cfg: Config, plan: Plan, ledger_path: str) -> list:
     env = {**os.environ, "OMP_NUM_THREADS": str(threads), "LP_NUM_THREADS": str(threads),
            "MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl")}
     running, failed, done_keys, t_start = {}, [], set(plan.jobs) - set(pending), time.time()
-    waiting = {k: len(dependents(plan, k)) for k in plan.jobs}
+    waiting = {k: len(below[k]) for k in plan.jobs}
     os.makedirs(os.path.join(cfg.runs, "logs"), exist_ok=True)
     n_done = 0
     old_term = signal.signal(signal.SIGTERM, _raise_interrupt)  # SIGTERM as Ctrl-C: both reach stop_jobs
@@ -463,9 +464,10 @@ def run_jobs(cfg: Config, plan: Plan, ledger_path: str) -> list:
                 seconds, job = time.time() - t0, plan.jobs[k]
                 ok = proc.returncode == 0 and job.check()
                 (done_keys.add if ok else failed.append)(k)
-                if ok:  # its new artefact may make a job that counted as done stale: it goes back in the queue
-                    redo = redo_after(plan, k, done_keys)
-                    pending = [j for j in plan.jobs if j in set(pending) | set(redo)]  # plan order
+                redo = redo_after(plan, k, done_keys) if ok else []  # its new artefact may make a done job stale
+                if redo:
+                    queued = set(pending) | set(redo)
+                    pending = [j for j in plan.jobs if j in queued]  # back in the queue, in plan order
                 n_done += 1
                 record(ledger_path, "jobs", {k: {"command": job.command, "experiment": job.experiment,
                                                  "seconds": round(seconds, 1), "returncode": proc.returncode,

@@ -143,13 +143,13 @@ def table(header, rows):
     return "\n".join(lines + ["| " + " | ".join(str(c) for c in r) + " |" for r in rows])
 
 
-def experiment_time(plan, ledger, exp, task):
+def experiment_time(R, ledger, exp, task):
     """Minutes of this experiment's own jobs on this task that are done (a job not run yet, or whose artefact
     is stale, counts nowhere): the ledger's wall time of each job, else (a model trained by hand or before the
     ledger) the training time its checkpoint records. -> (seconds, done, untimed)."""
     total, done, untimed = 0.0, 0, 0
-    for k, job in plan.jobs.items():
-        if job.experiment != exp or f"/{task} " not in k or not job.check():
+    for k, job in R.plan.jobs.items():
+        if job.experiment != exp or f"/{task} " not in k or not R.current(k):  # the check the tables made, cached
             continue
         done += 1
         if k in ledger.get("jobs", {}):
@@ -393,7 +393,7 @@ def write(cfg, plan, ledger_path) -> str:
     for exp in EXPERIMENTS:
         row = [exp]
         for task in TASKS:
-            sec, done, untimed = experiment_time(plan, ledger, exp, task)
+            sec, done, untimed = experiment_time(R, ledger, exp, task)
             row.append("—" if not done else f"{sec / 60:.1f} min" + (f" (+{untimed} jobs not timed)" if untimed else ""))
         rows.append(row)
     md.append(table(["experiment"] + [TASK_TITLE[t] for t in TASKS], rows))
