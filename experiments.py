@@ -81,6 +81,7 @@ class Config:
     threads: int = field(default=0, metadata={"help": "torch threads per job (0: cores/jobs; 1 beside another run)"})
     runs: str = field(default="runs", metadata={"help": "root folder of all artefacts"})
     head_steps: int = field(default=head.Config.steps, metadata={"help": "optimiser steps of every full-length head (head.py's default)"})
+    head_batch: int = field(default=head.Config.batch_size, metadata={"help": "samples per step of every head (head.py's default)"})
     encoder_steps: int = field(default=encoder.Config.steps, metadata={"help": "optimiser steps of every encoder (encoder.py's default)"})
     report: bool = field(default=False, metadata={"help": "only write the report from what exists"})
     dry_run: bool = field(default=False, metadata={"help": "print the jobs still to run, run nothing"})
@@ -126,18 +127,19 @@ def head_file(runs, task, name):
 
 
 def head_args(task, history, steps, seed=0, past_tokens=-1, regression=False, no_cache=False, past_actions=False,
-              name="", lr=head.Config.lr):
+              name="", lr=head.Config.lr, batch=head.Config.batch_size):
     argv = ["head.py", "--task", task, "--history", str(history)]
     argv += ["--past-tokens", str(past_tokens)] if past_tokens >= 0 else []
     argv += ["--regression"] if regression else []
     argv += ["--seed", str(seed)] if seed else []
     argv += ["--steps", str(steps)] if steps != head.Config.steps else []
     argv += ["--lr", f"{lr:g}"] if lr != head.Config.lr else []
+    argv += ["--batch-size", str(batch)] if batch != head.Config.batch_size else []
     argv += ["--no-cache"] if no_cache else []
     argv += ["--past-actions"] if past_actions else []
     argv += ["--name", name] if name else []
     cfg = head.Config(task=task, history=history, seed=seed, past_tokens=past_tokens, regression=regression,
-                      steps=steps, no_cache=no_cache, past_actions=past_actions, lr=lr)
+                      steps=steps, no_cache=no_cache, past_actions=past_actions, lr=lr, batch_size=batch)
     c = history - 1 if past_tokens < 0 else past_tokens
     resolved = replace(cfg, past_tokens=c, future=data.FUTURE_TOKENS[history])
     return argv, name or head.variant_name(resolved), resolved
@@ -191,6 +193,7 @@ class Plan:
 
     def head(self, task, exp, history, runs=None, **kw):
         runs = runs or self.cfg.runs
+        kw.setdefault("batch", self.cfg.head_batch)
         argv, name, want = head_args(task, history, kw.pop("steps", self.cfg.head_steps), **kw)
         path = head_file(runs, task, name)
         deps = [self.encoder(task, exp, runs) if want.no_cache else self.cache(task, exp, runs)]
@@ -548,6 +551,7 @@ def main(cfg: Config):
     cli.check_range("--jobs", cfg.jobs, 1, 16)
     cli.check_range("--threads", cfg.threads, 0, 64)
     cli.check_range("--head-steps", cfg.head_steps, 1)
+    cli.check_range("--head-batch", cfg.head_batch, 1)
     cli.check_range("--encoder-steps", cfg.encoder_steps, 1)
     cli.check_writable(cfg.runs)
     ledger_path = os.path.join(cfg.runs, "experiments.json")

@@ -87,10 +87,11 @@ class Config:
     width: int = field(default=64, metadata={"help": "D: transformer width"})
     layers: int = field(default=3, metadata={"help": "transformer decoder blocks"})
     heads: int = field(default=4, metadata={"help": "attention heads"})
-    # ---- optimisation. The whole loop (batches, EMA) runs ~8.3 steps/s at To=16 on 1 thread, ~12 on 2 threads:
-    # 4000 steps ~ 5-5.5 min on 2 idle cores (scaled from 6000-step runs; 12.7 measured on a slow day). To=2: ~2x faster.
+    # ---- optimisation. Step only, To=16, 1 idle thread (session 12): batch 128 124 ms, 96 94 ms, 64 74 ms. The whole
+    # loop at batch 96 beside another 1-thread job: 4000 steps in 6.3 min (10.6 steps/s). To=2: ~2x faster.
+    # Batch 96 against 128 on lh_square, 2 head seeds x 200 episodes each: 364/400 against 352/400 (64: 351/400).
     steps: int = field(default=4000, metadata={"help": "optimiser steps"})
-    batch_size: int = field(default=128, metadata={"help": "samples per step"})
+    batch_size: int = field(default=96, metadata={"help": "samples per step (128 until session 12: 96 is ~25% faster, as good)"})
     lr: float = field(default=3e-3, metadata={"help": "peak AdamW learning rate"})
     weight_decay: float = field(default=1e-6, metadata={"help": "AdamW weight decay"})
     warmup: int = field(default=200, metadata={"help": "linear warm-up steps before the cosine decay"})

@@ -56,9 +56,10 @@ class Results:
         return None
 
     def get(self, **want):
-        """-> the eval JSON (with "_stem", "_command") or None when missing or stale."""
+        """-> the eval JSON (with "_stem", "_command") or None when missing or stale. Its head must be current too:
+        an eval of a head trained at another --head-steps or --head-batch than the plan's does not count."""
         e = self.find(**want)
-        if e is None or not self.current(e["key"]):
+        if e is None or not self.current(e["key"]) or not self.current(e["head_key"]):
             return None
         res = read_json(e["stem"] + ".json")
         return res and {**res, "_stem": e["stem"], "_command": self.plan.jobs[e["key"]].command}
@@ -177,7 +178,7 @@ def write(cfg, plan, ledger_path) -> str:
 
     # ---- 1. main table
     md.append(f"## 1. Main table (paper Table 1): history 16, chunk 8, one sample per query, heads trained "
-              f"{plan.cfg.head_steps} steps at lr {head.Config.lr:g}\n")
+              f"{plan.cfg.head_steps} steps at lr {head.Config.lr:g}, batch {plan.cfg.head_batch}\n")
     main_res = {(label, task): [R.get(task=task, exp="main", name=plan_name(plan, task, "main", kw, s), samples=1,
                                       chunk=8) for s in range(plan.cfg.seeds)]  # one eval (or None) per head seed
                 for label, kw in MAIN for task in TASKS}

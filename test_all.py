@@ -1646,6 +1646,15 @@ def test_experiments_tiny_main_table_and_report(tmp_path):
         assert torch.load(os.path.join(d, f"head_{name}.pt"), weights_only=False)["config"]["steps"] == 4
         res = json.load(open(os.path.join(d, f"eval_{name}_1_n2.json")))
         assert res["head_hash"] == cli.file_hash(os.path.join(d, f"head_{name}.pt")), name
+    # the report at --head-steps 4 counts no evaluation of a head trained at another budget: the regression
+    # heads (3 steps) show "—", though their evaluations still match the head files they were run on
+    rows = [l for l in open(os.path.join(runs, "results.md")).read().splitlines() if l.startswith("| ")]
+    ptp, reg = (next(l for l in rows if l.startswith(f"| {m} |")) for m in ("Diffusion PTP", "Regression PTP"))
+    assert "/2, CI" in ptp and "/2, CI" not in reg and reg.count("—") == 3, (ptp, reg)
+    # --head-batch reaches every head's command and check: all six heads are due again
+    r = run_script(*args, "--head-batch", "5", "--dry-run")
+    assert r.returncode == 0 and "6 to run" in r.stdout, r.stdout[-2000:]
+    assert r.stdout.count("--batch-size 5") == 6, r.stdout[-2000:]
 
 
 def test_past_action_tokens_carry_the_executed_actions(tmp_path, monkeypatch):
