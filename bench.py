@@ -10,7 +10,7 @@ every number is a median over repeats, the compared variants ALTERNATE within on
 never all of A then all of B), and each comparison is quoted as a ratio measured in that same run.
 The table's last column says whether a target is met (PASS / MISS), whatever the answer.
 
-1. Caching. Head-training throughput (samples/s, batch 128, the default head) on cached embeddings vs
+1. Caching. Head-training throughput (samples/s, the default head and batch) on cached embeddings vs
    the frozen encoder in the loop on raw frames (centre crop, eval mode), at history To = 2, 4, 8, 16.
    Each variant runs head.main itself - exactly `python head.py --history To [--no-cache] --steps K` - in
    a FRESH process, on synthetic demos (random 64-px frames, a random default-size encoder.pt and the
@@ -65,7 +65,7 @@ busy 2-core machine: shares are indicative, absolute times are not)
   (104.5 / 105.9 / 262.8 ms, session 4).
 6. Levers (only with --levers compile,bf16): train.fit's cached To = 16 step, as it is vs with
    torch.compile(model) vs under bf16 autocast, the variants alternating round by round in this process
-   (synthetic cache, default head, batch 128); each variant's first call (compilation) is timed apart.
+   (synthetic cache, default head and batch); each variant's first call (compilation) is timed apart.
 """
 from __future__ import annotations
 
@@ -472,7 +472,7 @@ def stages(cfg: Config) -> dict:
 # 6. levers (--levers): the cached training step with one more speed-up switched on
 
 def levers(cfg: Config) -> dict:
-    """train.fit's cached To = 16 step (batch 128, default head, synthetic cache) as it is vs with each lever,
+    """train.fit's cached To = 16 step (default head and batch, synthetic cache) as it is vs with each lever,
     the variants alternating round by round in this one process. Each variant has its own model, so a
     compiled one stays compiled; its first call (the compilation) is timed apart and never counted."""
     To, hc = HISTORIES[-1], head.Config()
