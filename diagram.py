@@ -20,12 +20,12 @@ from PIL import Image, ImageDraw, ImageFont
 
 import cli
 
-# (script, role, two lines on what it does, its measured time on 2 idle cores: README's Quickstart table, session 10)
+# (script, role, two lines on what it does, its measured time on 2 idle cores: README's Quickstart table, session 12)
 STAGES = [
-    ("data.py", "demos", ("noisy scripted expert,", "100 successful episodes"), "13.2 s"),
-    ("encoder.py", "stage 1", ("compact ResNet trained", "inside a 2-frame policy"), "6.6 min"),
-    ("cache.py", "stage 2", ("frozen encoder embeds", "every demo frame once"), "3.5 s"),
-    ("head.py", "stage 3", ("16-frame PTP head", "trained on the cache"), "5.7 min"),
+    ("data.py", "demos", ("noisy scripted expert,", "100 successful episodes"), "25.2 s"),
+    ("encoder.py", "stage 1", ("compact ResNet trained", "inside a 2-frame policy"), "9.6 min"),
+    ("cache.py", "stage 2", ("frozen encoder embeds", "every demo frame once"), "5.0 s"),
+    ("head.py", "stage 3", ("16-frame PTP head", "trained on the cache"), "6.5 min"),
     ("infer.py", "test time", ("B candidates per query,", "PTP self-verification"), "~30 s"),
 ]
 # What stage i writes under runs/<task>/: (file names, <...> standing for a part that varies; the box's text)
