@@ -91,7 +91,7 @@ class Config:
     # loop at batch 96: 4000 steps in 6.3-9.0 min on 1 thread beside another job, 6.5 alone on 2. To=2: ~2x faster.
     # Batch 96 against 128 on lh_square, 2 head seeds x 200 episodes each: 364/400 against 352/400 (64: 351/400).
     steps: int = field(default=4000, metadata={"help": "optimiser steps"})
-    batch_size: int = field(default=96, metadata={"help": "samples per step (128 until session 12; 96 is 25% cheaper)"})
+    batch_size: int = field(default=96, metadata={"help": "samples per step (128 until session 12; 96 costs a quarter less)"})
     lr: float = field(default=3e-3, metadata={"help": "peak AdamW learning rate"})
     weight_decay: float = field(default=1e-6, metadata={"help": "AdamW weight decay"})
     warmup: int = field(default=200, metadata={"help": "linear warm-up steps before the cosine decay"})
