@@ -45,7 +45,7 @@ class DiffusionSchedule:
         if t == 0:
             return mean
         var = max((1 - a_prev) / (1 - a) * beta, 1e-20)  # beta-tilde_t ("fixed_small")
-        return mean + var ** 0.5 * torch.randn(x.shape, generator=generator, device=generator.device)
+        return mean + var ** 0.5 * randn(x.shape, generator)
 
     def ddim_step(self, x, eps, t, t_prev):
         """DDIM eq. 12 with sigma = 0: x_prev = sqrt(abar_prev) x0_hat + sqrt(1 - abar_prev) eps."""
@@ -53,9 +53,10 @@ class DiffusionSchedule:
         return a_prev ** 0.5 * self.predict_x0(x, eps, t) + (1 - a_prev) ** 0.5 * eps
 
     def sample(self, denoise_fn, shape, generator, method="ddim", steps=10, noise=None):
-        """Reverse process from x_T ~ N(0, I). denoise_fn(x (B,...), t (B,)) -> eps. The generator lives on
-        the model's device and draws every random number (the start noise unless `noise` is given)."""
-        x = noise if noise is not None else torch.randn(shape, generator=generator, device=generator.device)
+        """Reverse process from x_T ~ N(0, I). denoise_fn(x (B,...), t (B,)) -> eps. The generator (or the list
+        of generators, see randn) lives on the model's device and draws every random number (the start noise
+        unless `noise` is given)."""
+        x = noise if noise is not None else randn(shape, generator)
         t_of = lambda t: torch.full((shape[0],), t, dtype=torch.long, device=x.device)  # (B,)
         if method == "ddpm":  # all T steps, stochastic
             for t in range(self.T - 1, -1, -1):
@@ -67,3 +68,14 @@ class DiffusionSchedule:
         for t, t_prev in zip(ts, ts[1:] + [-1]):
             x = self.ddim_step(x, denoise_fn(x, t_of(t)), t, t_prev)
         return x
+
+
+def randn(shape, generator):
+    """N(0, I) noise of `shape` from one torch.Generator, or from a list of k generators where generator j
+    draws rows j*m .. (j+1)*m-1 (m = shape[0] // k). infer.py gives each episode its own generator, so an
+    episode's noise does not depend on which other episodes share the batch (nor on how many there are)."""
+    if isinstance(generator, torch.Generator):
+        return torch.randn(shape, generator=generator, device=generator.device)
+    m = shape[0] // len(generator)
+    assert m * len(generator) == shape[0], f"{shape[0]} rows do not split over {len(generator)} generators"
+    return torch.cat([torch.randn((m, *shape[1:]), generator=g, device=g.device) for g in generator])

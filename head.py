@@ -218,7 +218,8 @@ def sample_actions(model, sched, obs, n_samples, generator, method="ddim", steps
                    past_valid=None):
     """obs (N, To, E+P) -> candidates (N, B, H, A), all N*B in ONE batched denoising loop. past_valid
     (N, To-1) bool, False before the episode start (None: all valid). Tokens without a loss in training
-    (no-PTP past tokens, padded ones) get no input, as in training, and come back as NaN."""
+    (no-PTP past tokens, padded ones) get no input, as in training, and come back as NaN. generator: one
+    torch.Generator, or a list of N (query n's B candidates then draw from generator n only)."""
     N, B, H, A, To = obs.shape[0], n_samples, model.cfg.horizon, model.cfg.action_dim, model.cfg.n_obs
     keep = model.supervised.expand(N, H).clone()  # (N, H): the tokens head_loss gives an input and a loss
     if past_valid is not None:

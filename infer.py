@@ -26,7 +26,8 @@ One query at time t (To = 4, s = 3 drawn), then `chunk` actions are executed ope
     executed                         a      a   ... a          chunk = 8; next query at t+8
 
 All N evaluation episodes run in lockstep, so one policy call serves every live episode; each
-control step encodes only the newest frame of each episode (a history buffer holds the rest).
+control step encodes only the newest frame of each episode (a history buffer holds the rest). Each
+episode draws its noise from its own generators, so its rollout is the same whatever N is.
 """
 from __future__ import annotations
 
@@ -133,10 +134,11 @@ def load_policy(cfg: Config, device):
     return path, model, sched, ckpt, enc
 
 
-def corrupt(ct, valid, mode, s, gen):
+def corrupt(ct, valid, mode, s, gens):
     """The history diagnostic: which frame the head is shown in each of its To slots.
     ct (To,) true frame times, valid (n, To-1) -> seen (n, To) frame times, valid (n, To-1).
-    "shuffle": the existing past frames in a random order (per episode; the current frame stays last).
+    "shuffle": the existing past frames in a random order (per episode, from its generator in gens; the
+    current frame stays last).
     "truncate": only the current frame and the one s steps back; the older slots look as they do at an
     episode start (the oldest kept frame, marked invalid), i.e. what a no-history policy sees.
     The verifier still compares with the actions executed at the TRUE times: only the inputs change."""
@@ -145,7 +147,7 @@ def corrupt(ct, valid, mode, s, gen):
     if mode == "shuffle":
         for j in range(n):
             past = valid[j].nonzero()[:, 0]                       # slots holding a real past frame
-            perm = past[torch.randperm(len(past), generator=gen, device=gen.device)]
+            perm = past[torch.randperm(len(past), generator=gens[j], device=gens[j].device)]
             seen[j, past] = ct[perm]
     elif mode == "truncate":  # slots older than t-s: the oldest kept frame, and marked as before the start
         old = ct[:-1] < ct[-1] - s                                      # (To-1,)
@@ -169,10 +171,18 @@ def evaluate(cfg: Config, quiet: bool = False) -> dict:
     if not 1 <= cfg.chunk <= F + 1:
         raise cli.UserError(f"--chunk must be between 1 and {F + 1} (the current + {F} future tokens), got {cfg.chunk}")
     cli.check_writable(os.path.join(cfg.runs, cfg.task))  # now, not after the rollouts
-    gen = torch.Generator(device).manual_seed(cfg.seed)
     N = cfg.episodes
     pool = [envs.make(cfg.task, image_size=enc.cfg.image_size) for _ in range(N)]
     seeds = [data.EVAL_SEED_BASE + i for i in range(N)]
+    # Every random number of episode i comes from ITS OWN two generators, seeded by (--seed, the episode's
+    # seed): the diffusion noise from noise_gen[i], random picks and shuffles from pick_gen[i]. So an
+    # episode's rollout does not depend on the other episodes in the batch: a 200-episode evaluation starts
+    # with the same 50 episodes as a 50-episode one, and --select ptp/random draw the same candidates.
+    # PITFALL: with ONE generator for the whole batch, the noise an episode gets depends on how many
+    # episodes are still running, i.e. on N and on every other episode's outcome.
+    episode_gen = lambda sd, k: torch.Generator(device).manual_seed(
+        int(np.random.SeedSequence([cfg.seed, sd, k]).generate_state(1)[0]))  # k: 0 noise, 1 picks
+    noise_gen, pick_gen = [episode_gen(sd, 0) for sd in seeds], [episode_gen(sd, 1) for sd in seeds]
     obs = [env.reset(seed=sd)[0] for env, sd in zip(pool, seeds)]
     T = pool[0].max_steps
     E, P, A = enc.cfg.emb_dim, len(obs[0]["proprio"]), model.cfg.action_dim
@@ -199,17 +209,19 @@ def evaluate(cfg: Config, quiet: bool = False) -> dict:
             times = t + offsets                                                              # (To,)
             ct = times.clamp(min=0)                                     # before the start: the first frame
             valid = (times[:-1] >= 0).expand(len(idx), -1)             # (n, To-1) past tokens that exist
-            seen, valid = corrupt(ct, valid, cfg.corrupt_history, s, gen)  # (n, To) the frames the head is shown
+            seen, valid = corrupt(ct, valid, cfg.corrupt_history, s, [pick_gen[i] for i in idx])  # (n, To)
             tokens = torch.cat([emb[ti[:, None], seen], prop[ti[:, None], seen]], dim=-1)   # (n, To, E+P)
             if hc.get("past_actions"):                                  # paper A.3: + the executed actions
                 tokens = head.with_past_actions(tokens, done_act[ti[:, None], seen[:, :-1]], valid)
             q0 = time.perf_counter()
-            cand = head.sample_actions(model, sched, tokens, cfg.samples, gen, cfg.method,
+            gens = [noise_gen[i] for i in idx]                                 # one per live episode
+            cand = head.sample_actions(model, sched, tokens, cfg.samples, gens, cfg.method,
                                        cfg.denoise_steps, past_valid=valid)                 # (n, B, H, A)
             if cfg.select == "ptp":
                 pick = head.verify_select(cand, done_act[ti][:, ct[:-1]], valid)             # (n,)
             else:
-                pick = torch.randint(0, cfg.samples, (len(idx),), generator=gen, device=device)
+                pick = torch.cat([torch.randint(0, cfg.samples, (1,), generator=pick_gen[i], device=device)
+                                  for i in idx])
             query_s += time.perf_counter() - q0
             n_queries += 1
             episode_queries += len(idx)

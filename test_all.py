@@ -498,6 +498,22 @@ def test_batched_sampling_equals_one_candidate_at_a_time():
     assert torch.allclose(batched, ref.view(N, B, 8, 2), atol=1e-5)
 
 
+@pytest.mark.parametrize("method", ["ddim", "ddpm"])
+def test_per_query_generators_make_a_query_independent_of_the_batch(method):
+    """With a list of N generators, query n's B candidates come from generator n alone (start noise and
+    DDPM's per-step noise): the same as sampling that query by itself from a fresh copy of its generator."""
+    model, sched = small_model(), diffusion.DiffusionSchedule()
+    N, B = 3, 2
+    obs = torch.randn(N, 4, 6, generator=torch.Generator().manual_seed(1))
+    gens = lambda: [torch.Generator().manual_seed(100 + n) for n in range(N)]
+    batched = head.sample_actions(model, sched, obs, B, gens(), method, steps=5)  # (N, B, H, A)
+    for n in range(N):
+        one = head.sample_actions(model, sched, obs[n:n + 1], B, [gens()[n]], method, steps=5)
+        assert torch.allclose(batched[n], one[0], atol=1e-5)
+    shared = head.sample_actions(model, sched, obs, B, torch.Generator().manual_seed(100), method, steps=5)
+    assert not torch.allclose(batched[1:], shared[1:], atol=1e-3)  # one shared generator: other noise
+
+
 def test_sampling_masks_padded_past_tokens():
     model, sched, g = small_model(), diffusion.DiffusionSchedule(), torch.Generator().manual_seed(8)
     obs, noise = torch.randn(2, 4, 6, generator=g), torch.randn(2, 8, 2, generator=g)
@@ -723,6 +739,21 @@ def test_eval_is_deterministic(tiny_runs):
     assert a["episodes"] == b["episodes"]
     ra = np.load(infer.output_stem(cfg, "h4_ptp_s0") + ".npz")["action"]
     assert ra.shape[1] == 8
+
+
+def test_eval_episode_does_not_depend_on_the_other_episodes(tiny_runs):
+    """Each episode draws from its own generators: episode 0 of a 3-episode evaluation is episode 0 of a
+    1-episode one (up to float rounding of the larger batch); with one shared generator it would not be."""
+    head = os.path.join(tiny_runs, "lh_aloha", "head_h4_ptp_s0.pt")
+    runs = {}
+    for n in (1, 3):
+        cfg = infer.Config(task="lh_aloha", runs=tiny_runs, head=head, episodes=n, samples=3, select="random",
+                           gifs=0, seed=2)
+        ev = infer.evaluate(cfg, quiet=True)
+        roll = np.load(infer.output_stem(cfg, "h4_ptp_s0") + ".npz")
+        runs[n] = ev["episodes"][0], roll["action"][:roll["episode_ends"][0]]
+    assert runs[1][0] == runs[3][0]
+    assert np.abs(runs[1][1] - runs[3][1]).max() < 1e-3  # one shared generator: ~1 here
 
 
 def test_encoder_crop_random_in_train_centre_in_eval():
@@ -1424,12 +1455,12 @@ def test_predictability_of_ar1_is_its_noise_variance():
 def test_corrupt_history_shuffle_and_truncate():
     ct = torch.tensor([0, 0, 3, 6, 9])                                   # To=5, s=3, t=9: one slot before the start
     valid = torch.tensor([[False, True, True, True]])
-    seen, v = infer.corrupt(ct, valid, "none", 3, torch.Generator().manual_seed(0))
+    seen, v = infer.corrupt(ct, valid, "none", 3, [torch.Generator().manual_seed(0)])
     assert torch.equal(seen[0], ct) and torch.equal(v, valid)
-    seen, v = infer.corrupt(ct, valid, "shuffle", 3, torch.Generator().manual_seed(0))
+    seen, v = infer.corrupt(ct, valid, "shuffle", 3, [torch.Generator().manual_seed(0)])
     assert seen[0, -1] == 9 and seen[0, 0] == 0 and sorted(seen[0, 1:4].tolist()) == [0, 3, 6]
     assert torch.equal(v, valid)
-    seen, v = infer.corrupt(ct, valid, "truncate", 3, torch.Generator().manual_seed(0))
+    seen, v = infer.corrupt(ct, valid, "truncate", 3, [torch.Generator().manual_seed(0)])
     assert seen[0].tolist() == [6, 6, 6, 6, 9] and v[0].tolist() == [False, False, False, True]
 
 
