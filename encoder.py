@@ -9,8 +9,8 @@ Reads   runs/<task>/demos.npz (made on the way by data.py's defaults when missin
 Writes  runs/<task>/encoder.pt = {config, model_config, encoder (EMA weights), stats, demos_hash, curve}
         runs/<task>/encoder.resume.pt while training (every --save-every steps and on Ctrl-C; removed at the end)
 
-    python encoder.py --task lh_aloha          # 6.0 min on 2 idle cores (5000 steps, batch 32), after 12.1 s
-                                               # collecting the 100 demos when they are missing
+    python encoder.py --task lh_aloha          # 6.6-9.6 min on 2 cores (5000 steps, batch 32; sessions 10, 12),
+                                               # after 13-25 s collecting the 100 demos when they are missing
     python encoder.py --task lh_aloha --resume # continue an interrupted run, bit-identically
 
 Shapes: B batch, To = 2 observation steps, S image side, C crop side, E embedding dim.

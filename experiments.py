@@ -97,6 +97,7 @@ class Job:
     deps: list = field(default_factory=list)
     check: object = None     # () -> True when the job's artefact exists and matches its inputs
     artefact: str = ""       # the model file a training job writes (its checkpoint records the training time)
+    cost: float = 0.0        # rough relative run time of a head (steps x batch x action tokens): see start_order
 
     @property
     def command(self):
@@ -204,7 +205,8 @@ class Plan:
             if not ck or not os.path.exists(enc) or ck.get("encoder_hash") != cli.file_hash(enc):
                 return False
             return same_config(ck["config"], want)
-        return self.add(Job(f"{runs}/{task} head {name}", argv + ["--runs", runs], exp, deps, check, path)), name
+        cost = want.steps * want.batch_size * (want.history + want.future)
+        return self.add(Job(f"{runs}/{task} head {name}", argv + ["--runs", runs], exp, deps, check, path, cost)), name
 
     def eval(self, task, exp, head_key_name, samples=1, select="ptp", chunk=8, corrupt="none", runs=None):
         runs = runs or self.cfg.runs
@@ -508,8 +510,10 @@ def start_order(plan, ready, waiting):
     """Which ready job to start first. Jobs that train nothing (a cache, an evaluation: seconds) go before
     any training job, so a number appears as soon as its head is trained and a killed run keeps it; the
     training jobs then go by how many jobs wait for them (an encoder unblocks its task's every job), then
-    in plan order. Without the first rule `--seeds 3` would train every head before the first evaluation."""
-    return sorted(ready, key=lambda k: (bool(plan.jobs[k].artefact), -waiting[k]))  # stable: plan order on ties
+    the costliest first (an h16 head before an h2 one: a run that saves its short jobs for last ends with
+    them side by side, not with one long job and an idle core), then in plan order. Without the first
+    rule `--seeds 3` would train every head before the first evaluation."""
+    return sorted(ready, key=lambda k: (bool(plan.jobs[k].artefact), -waiting[k], -plan.jobs[k].cost))  # stable
 
 
 def redo_after(plan, key, done_keys):

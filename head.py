@@ -11,8 +11,8 @@ Reads   runs/<task>/demos.npz, runs/<task>/cache.npz (one embedding per frame, c
 Writes  runs/<task>/head_<name>.pt     name = h16_ptp_s0, h16_noptp_s0, h2_ptp_s0, h16_reg_ptp_s0, ...
         runs/<task>/head_<name>.resume.pt while training (every --save-every steps and on Ctrl-C; removed at the end)
 
-    python head.py --history 16                    # full PTP: ~5 min expected on 2 idle cores (4000 steps),
-                                                   # after 2.6 s building cache.npz when it is missing
+    python head.py --history 16                    # full PTP: 6.5 min on 2 cores (4000 steps at batch 96,
+                                                   # session 12), after 5 s building cache.npz when it is missing
     python head.py --history 16 --past-tokens 0    # no-PTP baseline
     python head.py --history 2                     # no-history baseline
     python head.py --history 16 --regression       # regression PTP baseline

@@ -14,7 +14,7 @@ Writes  runs/<task>/eval_<name>_<B>.json  (config, the head's and encoder's hash
     python infer.py --samples 1 --head runs/lh_aloha/head_h2_ptp_s0.pt     # or: --history 2
     python infer.py --samples 1 --corrupt-history shuffle                  # the history diagnostic
 
-50 episodes take ~20 s at B = 5 and chunk 8 on 2 idle cores. Closed loop (--chunk 1) queries 8x as
+50 episodes take ~30 s at B = 5 and chunk 8 on 2 idle cores. Closed loop (--chunk 1) queries 8x as
 often: 1.5-2 min at B = 3 and 6.5 min at B = 10 on one thread beside other jobs (not timed idle).
 
 One query at time t (To = 4, s = 3 drawn), then `chunk` actions are executed open loop:

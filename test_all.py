@@ -1531,7 +1531,9 @@ def test_experiments_evaluate_each_head_before_training_the_next():
     assert len(heads) == 12
     for i in heads:                                                      # head, its eval, head, its eval ...
         assert " eval " in order[i + 1] and order[i + 1] in experiments.dependents(plan, order[i])
-    assert order[2] == "runs/lh_aloha head h16_ptp_s0"                  # plan order among the heads
+    assert order[2] == "runs/lh_aloha head h16_ptp_s0"                  # plan order among equal heads
+    names = [order[i].split(" head ")[1] for i in heads]                 # the 8 h16 heads, then the 4 h2 ones
+    assert all(n.startswith("h16_") for n in names[:8]) and all(n.startswith("h2_") for n in names[8:])
 
 
 def test_experiments_redo_a_done_job_whose_input_was_just_redone():
