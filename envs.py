@@ -46,6 +46,9 @@ class LhAloha(Env):
     START_JITTER = 0.02
     MEET = np.array([0.0, 0.0, 0.12])   # the meeting point (cube centre while held there)
     TOL = 0.03                          # success: cube within 3 cm of its start, on the table, released
+    CENTRE_R = 0.05                     # the cube "visited the centre" within 5 cm of MEET (in x, y)
+    OUTCOMES = ("success", "never at the centre", "cube still up", "put down on the WRONG side",
+                "put back, not let go", "put down off its start", "put down mid-way")  # see outcome
 
     def xml(self):
         body = (hand_xml("a", (-0.22, 0, 0.15), "0.25 0.45 0.85 1")
@@ -71,8 +74,25 @@ class LhAloha(Env):
 
     def _track(self):
         c = self.body_pos("cube")
-        if np.linalg.norm(c[:2] - self.MEET[:2]) < 0.05:
+        if np.linalg.norm(c[:2] - self.MEET[:2]) < self.CENTRE_R:
             self.visited_centre = True
+
+    def outcome(self) -> str:
+        """How the episode ended, read once at its end (infer.py records it; the report counts them).
+        The memory failure is the cube put down on the other side (beyond the centre's 5 cm)."""
+        c = self.body_pos("cube")
+        if self.success:
+            return "success"
+        if not self.visited_centre:
+            return "never at the centre"
+        if c[2] > CUBE_HALF + 0.005:
+            return "cube still up"                    # held, or resting on a finger
+        y = c[1] * self.side                          # > 0: on the cube's own side
+        if y < -self.CENTRE_R:
+            return "put down on the WRONG side"
+        if np.linalg.norm(c[:2] - self.cube_start[:2]) < self.TOL:
+            return "put back, not let go"
+        return "put down off its start" if y > self.CENTRE_R else "put down mid-way"
 
     def _check_success(self):
         c = self.body_pos("cube")
@@ -163,6 +183,8 @@ class Square(Env):
     HOME = np.array([0.05, 0.0, 0.18])
     TOL = 0.03                                    # robosuite: within 3 cm of the peg axis in x, y ...
     LOW = NUT_THICK + 0.03                        # ... and low: centre below 4 cm (resting: 1 cm)
+    OUTCOMES = ("success", "at the WRONG peg", "on the goal peg, not let go", "jammed high on the goal peg",
+                "nut still up", "dropped on the table", "never lifted")  # see outcome
     JITTER = np.array([0.0006, 0.0006, 0.0004])   # smooth route noise, small: the hole leaves
                                                   # 6.75 mm around the peg, the handle is 2 cm tall
 
@@ -184,6 +206,7 @@ class Square(Env):
         self.nut_yaw = rng.uniform(-self.YAW, self.YAW)
         self.set_object_pose("nut", self.nut_start, yaw=self.nut_yaw)
         self.goal = 0                                 # index of the peg the nut must go onto
+        self.lifted = False                           # has the nut left the table yet (outcome)
 
     def on_peg(self, i) -> bool:
         """robosuite's rule: nut centre within TOL of peg i's axis in x and y, and low on the peg."""
@@ -194,6 +217,25 @@ class Square(Env):
         c = self.body_pos("nut")
         released = self.opening(0) > NUT_WALL + 0.006 and self.tcp(0)[2] > c[2] + 0.03
         return self.on_peg(self.goal) and released
+
+    def _track(self):
+        self.lifted = self.lifted or self.body_pos("nut")[2] > NUT_THICK + 0.02
+
+    def outcome(self) -> str:
+        """How the episode ended, read once at its end (infer.py records it; the report counts them).
+        lh_square's memory failure is the nut at the WRONG peg; "jammed" is a nut caught high on the
+        goal peg (the hole leaves 6.75 mm per side), a manipulation failure."""
+        c = self.body_pos("nut")
+        if self.success:
+            return "success"
+        for i, peg in enumerate(self.PEGS):
+            if np.all(np.abs(c[:2] - peg) < self.TOL):
+                if i != self.goal:
+                    return "at the WRONG peg"
+                return "on the goal peg, not let go" if c[2] < self.LOW else "jammed high on the goal peg"
+        if c[2] > NUT_THICK + 0.01:
+            return "nut still up"                     # held, or caught on a peg's edge
+        return "dropped on the table" if self.lifted else "never lifted"
 
     # -- the expert
     def _pick(self, p, rng) -> float:

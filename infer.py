@@ -5,7 +5,8 @@ also reconstructs the past actions (PTP), and the candidate whose reconstruction
 actions the robot really executed is the one run (paper eq. 3). `--select random` is the control.
 
 Reads   runs/<task>/head_<name>.pt, runs/<task>/encoder.pt (the head records which one it used)
-Writes  runs/<task>/eval_<name>_<B>.json  (config, the head's and encoder's hashes; per episode: seed, success, steps;
+Writes  runs/<task>/eval_<name>_<B>.json  (config, the hashes of head and encoder; per episode: seed, success, steps,
+                                          outcome (envs: how it ended, e.g. "at the WRONG peg");
                                           flags off their defaults add to the name: _random, _chunk1, _n200, ...)
         runs/<task>/eval_<name>_<B>.npz   (executed actions of every episode, for the diagnostics)
         runs/<task>/eval_<name>_<B>_ep<i>_<success|fail>.gif  (the first --gifs episodes)
@@ -235,11 +236,12 @@ def evaluate(cfg: Config, quiet: bool = False) -> dict:
                 frames[i].append(pool[i].render(cfg.gif_size))
             if terminated or truncated:
                 live[i] = False
-                result[i] = {"seed": seeds[i], "success": bool(info["success"]), "steps": t + 1}
+                result[i] = {"seed": seeds[i], "success": bool(info["success"]), "steps": t + 1,
+                             "outcome": pool[i].outcome()}
         k = sum(r["success"] for r in result if r)
         bar.set_postfix(success=f"{k}/{sum(r is not None for r in result)}", live=int(live.sum()))
     for i in np.flatnonzero(live):                                      # the time limit ends the rest
-        result[i] = {"seed": seeds[i], "success": bool(pool[i].success), "steps": T}
+        result[i] = {"seed": seeds[i], "success": bool(pool[i].success), "steps": T, "outcome": pool[i].outcome()}
     for env in pool:
         env.close()
 

@@ -5,6 +5,7 @@ or stale is shown as "—" with the command that makes it, so the report never m
 """
 from __future__ import annotations
 
+import collections
 import json
 import math
 import os
@@ -125,6 +126,17 @@ def paired_line(pairs):
            + (f"p = {p:.3f}" if p >= 0.001 else "p < 0.001")
 
 
+def outcome_table(counts):
+    """{policy: [eval JSON or None, ...]} -> how their episodes ended, every eval pooled: one column per
+    outcome (envs.py's Env.outcome, recorded by infer.py), success first, then the commonest."""
+    counts = {k: collections.Counter(e.get("outcome", "not recorded") for r in rs if r for e in r["episodes"])
+              for k, rs in counts.items()}
+    total = sum(counts.values(), collections.Counter())
+    kinds = sorted(total, key=lambda k: (k != "success", -total[k], k))
+    rows = [[label, sum(c.values())] + [c[k] or "" for k in kinds] for label, c in counts.items() if c]
+    return table(["policy", "episodes"] + kinds, rows) if rows else "—"
+
+
 def gif_links(res, rel):
     """The first success and failure GIF an evaluation wrote, as markdown links relative to results.md."""
     if res is None:
@@ -208,6 +220,12 @@ def write(cfg, plan, ledger_path) -> str:
     for label, _ in MAIN:
         rows.append([label] + [gif_links(main_res[label, t][0], out_dir) for t in TASKS])  # seed 0's GIFs
     md.append(table(["method"] + [TASK_TITLE[t] for t in TASKS], rows))
+    md.append("\nHow the episodes ended, every head seed pooled (`outcome` in envs.py, read at the end of each "
+              "episode). The memory failures are the cube put down on the WRONG side and the nut at the WRONG peg; "
+              "the others are manipulation failures.\n")
+    for task in TASKS:
+        md.append(f"**{TASK_TITLE[task]}**:\n\n" + outcome_table({label: main_res[label, task] for label, _ in MAIN})
+                  + "\n")
 
     # ---- 2. predictability
     md.append("\n## 2. Action predictability (paper Fig. 2 / 5): eps_expert / eps_policy\n\nA 2-layer MLP predicts "

@@ -126,6 +126,7 @@ class Env:
     def _reset_objects(self, rng): raise NotImplementedError
     def _check_success(self) -> bool: raise NotImplementedError
     def _track(self): pass                                   # per-step bookkeeping (e.g. "visited centre")
+    def outcome(self) -> str: return "success" if self.success else "failure"  # how it ended (report)
     def expert(self, rng) -> np.ndarray: raise NotImplementedError
 
     # -- gymnasium-like API

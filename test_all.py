@@ -12,6 +12,7 @@ import sys
 import time
 from dataclasses import asdict, replace
 
+import mujoco
 import numpy as np
 import pytest
 import torch
@@ -85,6 +86,35 @@ def test_doing_nothing_fails(env_of, task):
     _, reward, terminated, truncated, info = hold_home(env, env.max_steps)
     assert not info["success"] and reward == 0.0 and not terminated
     assert truncated and info["t"] == env.max_steps
+
+
+def test_outcome_names_how_an_episode_ended(env_of):
+    """Env.outcome on states built by hand: the memory failures (WRONG side, WRONG peg) and the others."""
+    at = lambda env, body, pos: (env.set_object_pose(body, pos), mujoco.mj_forward(env.model, env.data))
+    env = env_of("lh_aloha")
+    env.reset(seed=3)
+    hold_home(env, 2)
+    assert env.outcome() == "never at the centre"
+    env.visited_centre = True
+    side, (x, y, z) = env.side, env.cube_start
+    for pos, want in [((x, -y, z), "put down on the WRONG side"), ((x, y - side * 0.04, z), "put down off its start"),
+                      ((0.0, 0.0, z), "put down mid-way"), ((0.0, 0.0, 0.12), "cube still up")]:
+        at(env, "cube", pos)
+        assert env.outcome() == want and want in env.OUTCOMES, pos
+    env = env_of("lh_square")
+    env.reset(seed=0)
+    hold_home(env, 2)
+    assert env.outcome() == "never lifted"
+    goal, other = env.PEGS[env.goal], env.PEGS[1 - env.goal]
+    for pos, want in [((*other, envs.NUT_THICK), "at the WRONG peg"), ((*goal, 0.086), "jammed high on the goal peg"),
+                      ((*goal, envs.NUT_THICK), "on the goal peg, not let go"), ((0.0, 0.0, 0.1), "nut still up")]:
+        at(env, "nut", pos)
+        assert env.outcome() == want and want in env.OUTCOMES, pos
+    env.lifted = True
+    at(env, "nut", (-0.1, 0.0, envs.NUT_THICK))
+    assert env.outcome() == "dropped on the table"
+    env.reset(seed=0)
+    assert env.outcome() == "never lifted"                               # reset forgets the lift
 
 
 # ----------------------------------------------------------------------------------------------
@@ -1654,6 +1684,13 @@ def test_experiments_tiny_main_table_and_report(tmp_path):
     assert [l.split(" | ")[0] for l in rows[:6]] == ["| " + m for m, _ in experiments.MAIN]
     assert "| 0.98 ± 0.01 |" in rows[0] and rows[0].count("/2, CI") == 1      # ours (lh_aloha) beside the paper
     assert rows[0].count("—") == 2                                            # lh_square, square: not run
+    ends = md[md.index("How the episodes ended"):]                               # lh_aloha's outcome table
+    header = next(l for l in ends.splitlines() if l.startswith("| policy | episodes | "))
+    kinds = header.strip("| ").split(" | ")[2:]
+    assert kinds and set(kinds) <= set(envs.LhAloha.OUTCOMES), header
+    ptp_ends = next(l for l in ends.splitlines() if l.startswith("| Diffusion PTP | "))
+    assert ptp_ends.split(" | ")[1] == "2"                                       # its 2 episodes, each counted once
+    assert sum(int(x) for x in ptp_ends.strip("| ").split(" | ")[2:] if x) == 2
     assert os.path.exists(os.path.join(runs, "fig_main.png"))
     timed = next(l for l in md.splitlines() if l.startswith("| main | "))      # wall time: only what ran counts
     assert timed.endswith(" min | — | — |") and "not timed" not in timed, timed
