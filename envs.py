@@ -90,15 +90,18 @@ class LhAloha(Env):
         y = c[1] * self.side                          # > 0: on the cube's own side
         if y < -self.CENTRE_R:
             return "put down on the WRONG side"
-        if np.linalg.norm(c[:2] - self.cube_start[:2]) < self.TOL:
+        if self._placed():
             return "put back, not let go"
         return "put down off its start" if y > self.CENTRE_R else "put down mid-way"
 
-    def _check_success(self):
+    def _placed(self) -> bool:
+        """The cube back within TOL of its start in x and y, resting on the table."""
         c = self.body_pos("cube")
-        placed = np.linalg.norm(c[:2] - self.cube_start[:2]) < self.TOL and c[2] < CUBE_HALF + 0.005
-        released = self.opening(0) > CUBE_HALF + 0.006 and self.tcp(0)[2] > c[2] + 0.03
-        return bool(self.visited_centre and placed and released)
+        return bool(np.linalg.norm(c[:2] - self.cube_start[:2]) < self.TOL and c[2] < CUBE_HALF + 0.005)
+
+    def _check_success(self):
+        released = self.opening(0) > CUBE_HALF + 0.006 and self.tcp(0)[2] > self.body_pos("cube")[2] + 0.03
+        return bool(self.visited_centre and self._placed() and released)
 
     def expert(self, rng):
         home_a, home_b = self._home_poses()
@@ -208,10 +211,13 @@ class Square(Env):
         self.goal = 0                                 # index of the peg the nut must go onto
         self.lifted = False                           # has the nut left the table yet (outcome)
 
+    def over_peg(self, i) -> bool:
+        """The nut centre within TOL of peg i's axis in x and y, at any height."""
+        return bool(np.all(np.abs(self.body_pos("nut")[:2] - self.PEGS[i]) < self.TOL))
+
     def on_peg(self, i) -> bool:
-        """robosuite's rule: nut centre within TOL of peg i's axis in x and y, and low on the peg."""
-        c = self.body_pos("nut")
-        return bool(np.all(np.abs(c[:2] - self.PEGS[i]) < self.TOL) and c[2] < self.LOW)
+        """robosuite's rule: over peg i, and low on it."""
+        return self.over_peg(i) and bool(self.body_pos("nut")[2] < self.LOW)
 
     def _check_success(self):
         c = self.body_pos("nut")
@@ -225,15 +231,14 @@ class Square(Env):
         """How the episode ended, read once at its end (infer.py records it; the report counts them).
         lh_square's memory failure is the nut at the WRONG peg; "jammed" is a nut caught high on the
         goal peg (the hole leaves 6.75 mm per side), a manipulation failure."""
-        c = self.body_pos("nut")
         if self.success:
             return "success"
-        for i, peg in enumerate(self.PEGS):
-            if np.all(np.abs(c[:2] - peg) < self.TOL):
+        for i in range(len(self.PEGS)):
+            if self.over_peg(i):
                 if i != self.goal:
                     return "at the WRONG peg"
-                return "on the goal peg, not let go" if c[2] < self.LOW else "jammed high on the goal peg"
-        if c[2] > NUT_THICK + 0.01:
+                return "on the goal peg, not let go" if self.on_peg(i) else "jammed high on the goal peg"
+        if self.body_pos("nut")[2] > NUT_THICK + 0.01:
             return "nut still up"                     # held, or caught on a peg's edge
         return "dropped on the table" if self.lifted else "never lifted"
 

@@ -89,7 +89,8 @@ class Config:
     heads: int = field(default=4, metadata={"help": "attention heads"})
     # ---- optimisation. Step only, To=16, 1 idle thread (session 12): batch 128 124 ms, 96 94 ms, 64 74 ms. The whole
     # loop at batch 96: 4000 steps in 6.3-9.0 min on 1 thread beside another job, 6.5 alone on 2. To=2: ~2x faster.
-    # Batch 96 against 128 on lh_square, 2 head seeds x 200 episodes each: 364/400 against 352/400 (64: 351/400).
+    # Batch 96 against 128 on lh_square, 2 head seeds x 200 episodes each: 364/400 against 352/400 (64: 351/400),
+    # with session 12's one-generator evaluation noise (+-8 episodes per 200-episode eval; README "Main table").
     steps: int = field(default=4000, metadata={"help": "optimiser steps"})
     batch_size: int = field(default=96, metadata={"help": "samples per step (128 until session 12; 96 costs a quarter less)"})
     lr: float = field(default=3e-3, metadata={"help": "peak AdamW learning rate"})

@@ -126,11 +126,11 @@ def paired_line(pairs):
            + (f"p = {p:.3f}" if p >= 0.001 else "p < 0.001")
 
 
-def outcome_table(counts):
+def outcome_table(evals):
     """{policy: [eval JSON or None, ...]} -> how their episodes ended, every eval pooled: one column per
     outcome (envs.py's Env.outcome, recorded by infer.py), success first, then the commonest."""
     counts = {k: collections.Counter(e.get("outcome", "not recorded") for r in rs if r for e in r["episodes"])
-              for k, rs in counts.items()}
+              for k, rs in evals.items()}
     total = sum(counts.values(), collections.Counter())
     kinds = sorted(total, key=lambda k: (k != "success", -total[k], k))
     rows = [[label, sum(c.values())] + [c[k] or "" for k in kinds] for label, c in counts.items() if c]
