@@ -2,8 +2,10 @@
 
 Idea: the denoiser (head.py) never sees a clean action sequence. It is trained to predict the noise eps
 added to one, at a random noise level t of T = 100 (add_noise), and sampling runs the process backwards
-from pure noise (sample): DDPM's 100 stochastic steps, or DDIM's 10 deterministic ones (the default, 10x
-fewer network calls per policy query on a CPU, at the price of a coarser reverse process).
+from pure noise (sample): DDPM's 100 stochastic steps (infer.py's default, as in the paper's code), or DDIM's
+few deterministic ones (10x fewer network calls per policy query at 10 steps).
+PITFALL: on lh_square, DDIM mistimed the grasp (the gripper closed ~2 cm above the handle) and lost 7 points
+of success against DDPM with the same heads; more DDIM steps made it worse, not better (README, detail 7).
 
 Written by hand from the papers' equations (Ho et al. 2020 "DDPM", Song et al. 2021 "DDIM", Nichol &
 Dhariwal 2021 for the cosine schedule) rather than imported: about 50 lines, each step citing its equation.
@@ -18,7 +20,8 @@ class DiffusionSchedule:
     """DDPM (Ho et al. 2020) with cosine betas (Nichol & Dhariwal 2021), epsilon prediction, clip to [-1, 1].
 
     Same numbers as diffusers' DDPMScheduler(100, "squaredcos_cap_v2", variance "fixed_small",
-    clip_sample=True) and DDIMScheduler(eta=0, set_alpha_to_one=True); only DDIM's step spacing differs."""
+    clip_sample=True) and DDIMScheduler(eta=0, set_alpha_to_one=True) stepped with use_clipped_model_output=True;
+    only DDIM's step spacing differs."""
 
     def __init__(self, n_steps=100):
         self.T = n_steps
@@ -48,9 +51,16 @@ class DiffusionSchedule:
         return mean + var ** 0.5 * randn(x.shape, generator)
 
     def ddim_step(self, x, eps, t, t_prev):
-        """DDIM eq. 12 with sigma = 0: x_prev = sqrt(abar_prev) x0_hat + sqrt(1 - abar_prev) eps."""
-        a_prev = float(self.abar[t_prev]) if t_prev >= 0 else 1.0
-        return a_prev ** 0.5 * self.predict_x0(x, eps, t) + (1 - a_prev) ** 0.5 * eps
+        """DDIM eq. 12 with sigma = 0: x_prev = sqrt(abar_prev) x0_hat + sqrt(1 - abar_prev) eps_hat, where eps_hat
+        is the noise that the CLIPPED x0_hat implies (diffusers' use_clipped_model_output=True).
+        PITFALL: with the raw eps instead (diffusers' default), every step where the clip bites (the gripper
+        dimension sits at +-1) pushes x off the path of its own x0_hat. On lh_square's PTP head that cost more
+        the more steps DDIM took: 158, 156, 121 of 200 at 10, 30, 100 steps, against 161 and 162 at 10 and 100
+        steps with eps_hat (same head, same episodes and noise)."""
+        a, a_prev = float(self.abar[t]), float(self.abar[t_prev]) if t_prev >= 0 else 1.0
+        x0 = self.predict_x0(x, eps, t)
+        eps = (x - a ** 0.5 * x0) / (1 - a) ** 0.5  # eq. 4 solved for the noise, given the clipped x0
+        return a_prev ** 0.5 * x0 + (1 - a_prev) ** 0.5 * eps
 
     def sample(self, denoise_fn, shape, generator, method="ddim", steps=10, noise=None):
         """Reverse process from x_T ~ N(0, I). denoise_fn(x (B,...), t (B,)) -> eps. The generator (or the list

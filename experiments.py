@@ -223,8 +223,9 @@ class Plan:
             res = report.read_json(stem + ".json")
             if not res or not os.path.exists(icfg.head) or res.get("head_hash") != cli.file_hash(icfg.head):
                 return False
-            return all(res["config"].get(k, getattr(infer.Config, k)) == v for k, v in asdict(icfg).items()
-                       if k in ("samples", "select", "chunk", "episodes", "corrupt_history", "method", "denoise_steps"))
+            keys = ["samples", "select", "chunk", "episodes", "corrupt_history"]
+            keys += [] if "_reg_" in f"_{name}" else ["method", "denoise_steps"]  # a regression head has no sampler
+            return all(res["config"].get(k, getattr(infer.Config, k)) == v for k, v in asdict(icfg).items() if k in keys)
         key = self.add(Job(f"{runs}/{task} eval {os.path.basename(stem)}", argv, exp, [head_key], check))
         self.evals.append(dict(task=task, exp=exp, name=name, samples=samples, select=select, chunk=chunk,
                                corrupt=corrupt, runs=runs, stem=stem, key=key, head_key=head_key))

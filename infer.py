@@ -64,8 +64,11 @@ class Config:
                                                   "choices": ["ptp", "random"]})
     chunk: int = field(default=8, metadata={"help": "actions executed per query (1 = closed loop)"})
     episodes: int = field(default=50, metadata={"help": "held-out episodes (seeds EVAL_SEED_BASE + i)"})
-    method: str = field(default="ddim", metadata={"help": "sampler", "choices": ["ddim", "ddpm"]})
-    denoise_steps: int = field(default=10, metadata={"help": "DDIM steps (DDPM always uses 100)"})
+    method: str = field(default="ddpm", metadata={
+        "help": "sampler: ddpm (all 100 stochastic steps, as the paper's code) or ddim (--denoise-steps deterministic "
+                "steps: 10x cheaper at 10, but it mistimes grasps: README, implementation detail 7)",
+        "choices": ["ddpm", "ddim"]})
+    denoise_steps: int = field(default=10, metadata={"help": "DDIM steps (DDPM always uses all 100)"})
     corrupt_history: str = field(default="none", metadata={
         "help": "diagnostic: shuffle the past frames, or truncate them to the last two (the older slots as at an episode start)",
         "choices": ["none", "shuffle", "truncate"]})
@@ -85,10 +88,15 @@ def wilson(k: int, n: int, z: float = 1.96):
     return max(0.0, mid - half), min(1.0, mid + half)
 
 
+def sampler_name(cfg: Config) -> str:
+    """ddpm (always all T steps), or ddim<steps>."""
+    return "ddpm" if cfg.method == "ddpm" else f"ddim{cfg.denoise_steps}"
+
+
 def output_stem(cfg: Config, head_name: str) -> str:
     extra = "" if cfg.select == "ptp" else f"_{cfg.select}"
     extra += "" if cfg.chunk == 8 else f"_chunk{cfg.chunk}"
-    extra += "" if (cfg.method, cfg.denoise_steps) == ("ddim", 10) else f"_{cfg.method}{cfg.denoise_steps}"
+    extra += "" if sampler_name(cfg) == sampler_name(Config()) else f"_{sampler_name(cfg)}"
     extra += "" if cfg.corrupt_history == "none" else f"_{cfg.corrupt_history}"
     extra += "" if cfg.seed == 0 else f"_seed{cfg.seed}"
     extra += "" if cfg.episodes == Config.episodes else f"_n{cfg.episodes}"  # never overwrite the 50-episode eval

@@ -417,6 +417,26 @@ def test_ddpm_step_is_the_posterior():
     assert torch.allclose(sched.ddpm_step(sched.add_noise(x0, eps, torch.zeros(4, dtype=torch.long)), eps, 0, None), x0, atol=1e-5)
 
 
+@pytest.mark.parametrize("method", ["ddim", "ddpm"])
+def test_a_clipped_prediction_samples_like_the_clipped_one(method):
+    """Both samplers treat the clip of x0_hat as part of the model: a denoiser whose x0 prediction leaves
+    [-1, 1] must sample exactly like one that predicted the clipped value. (DDIM stepped with the raw eps broke
+    this, and drifted further the more steps it took.)"""
+    sched = diffusion.DiffusionSchedule()
+    def denoiser(clip):  # x0_hat = (1.5, x[..., 0] / 2): dim 0 always clipped, dim 1 follows dim 0's path
+        def eps(x, t):
+            a = sched.abar[t.cpu()].to(x).view(-1, 1, 1)
+            x0 = torch.stack([torch.full_like(x[..., 0], 1.5), 0.5 * x[..., 0]], -1)
+            x0 = x0.clamp(-1, 1) if clip else x0
+            return (x - a.sqrt() * x0) / (1 - a).sqrt()                   # the eps that makes x0_hat == x0
+        return eps
+    noise = torch.randn(64, 2, 2, generator=torch.Generator().manual_seed(0))
+    run = lambda clip: sched.sample(denoiser(clip), noise.shape, torch.Generator().manual_seed(1), method, 10,
+                                    noise.clone())
+    raw, clipped = run(False), run(True)
+    assert torch.allclose(raw, clipped, atol=1e-5), (raw - clipped).abs().max()
+
+
 @pytest.mark.parametrize("method,steps", [("ddim", 100), ("ddim", 10), ("ddim", 3), ("ddpm", 100)])
 def test_oracle_epsilon_recovers_x0(method, steps):
     sched = diffusion.DiffusionSchedule()
@@ -1205,11 +1225,14 @@ def test_eval_names_keep_results_apart():
     control never overwrites the default 50-episode eval that experiments.py and the report read."""
     base = infer.Config(task="lh_aloha")
     changes = [{}, {"episodes": 200}, {"select": "random"}, {"chunk": 1}, {"seed": 1}, {"corrupt_history": "shuffle"},
-               {"method": "ddpm"}, {"denoise_steps": 20}, {"samples": 1}]
+               {"method": "ddim"}, {"method": "ddim", "denoise_steps": 20}, {"samples": 1}]
     stems = [infer.output_stem(replace(base, **kw), "h16_ptp_s0") for kw in changes]
     assert len(set(stems)) == len(changes)
     assert stems[0] == os.path.join("runs", "lh_aloha", "eval_h16_ptp_s0_5")
     assert stems[1].endswith("eval_h16_ptp_s0_5_n200")
+    assert stems[6].endswith("eval_h16_ptp_s0_5_ddim10") and stems[7].endswith("eval_h16_ptp_s0_5_ddim20")
+    # DDPM runs all T steps whatever --denoise-steps says: the same result, so the same file
+    assert infer.output_stem(replace(base, denoise_steps=20), "h16_ptp_s0") == stems[0]
 
 
 def test_eval_records_what_it_evaluated(tiny_runs):
