@@ -26,7 +26,7 @@ STAGES = [
     ("encoder.py", "stage 1", ("compact ResNet trained", "inside a 2-frame policy"), "9.6 min"),
     ("cache.py", "stage 2", ("frozen encoder embeds", "every demo frame once"), "5.0 s"),
     ("head.py", "stage 3", ("16-frame PTP head", "trained on the cache"), "6.5 min"),
-    ("infer.py", "test time", ("B candidates per query,", "PTP self-verification"), "~30 s"),
+    ("infer.py", "test time", ("B candidates per query,", "PTP self-verification"), "67 s"),
 ]
 # What stage i writes under runs/<task>/: (file names, <...> standing for a part that varies; the box's text)
 ARTEFACTS = [

@@ -4,8 +4,9 @@ Idea: the denoiser (head.py) never sees a clean action sequence. It is trained t
 added to one, at a random noise level t of T = 100 (add_noise), and sampling runs the process backwards
 from pure noise (sample): DDPM's 100 stochastic steps (infer.py's default, as in the paper's code), or DDIM's
 few deterministic ones (10x fewer network calls per policy query at 10 steps).
-PITFALL: on lh_square, DDIM mistimed the grasp (the gripper closed ~2 cm above the handle) and lost 7 points
-of success against DDPM with the same heads; more DDIM steps made it worse, not better (README, detail 7).
+PITFALL: on lh_square, DDIM mistimed the grasp (the gripper closed ~2 cm above the handle) and lost 6 points
+of success against DDPM with the same heads (505 against 540 of 600 episodes); more DDIM steps did not
+help (README, implementation detail 7).
 
 Written by hand from the papers' equations (Ho et al. 2020 "DDPM", Song et al. 2021 "DDIM", Nichol &
 Dhariwal 2021 for the cosine schedule) rather than imported: about 50 lines, each step citing its equation.

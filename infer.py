@@ -15,8 +15,9 @@ Writes  runs/<task>/eval_<name>_<B>.json  (config, the hashes of head and encode
     python infer.py --samples 1 --head runs/lh_aloha/head_h2_ptp_s0.pt     # or: --history 2
     python infer.py --samples 1 --corrupt-history shuffle                  # the history diagnostic
 
-50 episodes take ~30 s at B = 5 and chunk 8 on 2 idle cores. Closed loop (--chunk 1) queries 8x as
-often: 1.5-2 min at B = 3 and 6.5 min at B = 10 on one thread beside other jobs (not timed idle).
+50 lh_aloha episodes take 67 s at B = 5 and chunk 8 on 2 idle cores with DDPM (the default), ~30 s with
+DDIM in 10 steps. Closed loop (--chunk 1) queries 8x as often: with DDIM, 1.5-2 min at B = 3 and 6.5 min
+at B = 10 on one thread beside other jobs (not timed idle); DDPM's query costs ~10x DDIM's (not timed here).
 
 One query at time t (To = 4, s = 3 drawn), then `chunk` actions are executed open loop:
 
@@ -65,8 +66,8 @@ class Config:
     chunk: int = field(default=8, metadata={"help": "actions executed per query (1 = closed loop)"})
     episodes: int = field(default=50, metadata={"help": "held-out episodes (seeds EVAL_SEED_BASE + i)"})
     method: str = field(default="ddpm", metadata={
-        "help": "sampler: ddpm (all 100 stochastic steps, as the paper's code) or ddim (--denoise-steps deterministic "
-                "steps: 10x cheaper at 10, but it mistimes grasps: README, implementation detail 7)",
+        "help": "sampler: ddpm (all 100 stochastic steps, as the paper's code) or ddim (--denoise-steps "
+                "deterministic steps: 10x cheaper at 10, but it mistimes grasps: README, implementation detail 7)",
         "choices": ["ddpm", "ddim"]})
     denoise_steps: int = field(default=10, metadata={"help": "DDIM steps (DDPM always uses all 100)"})
     corrupt_history: str = field(default="none", metadata={
