@@ -223,9 +223,12 @@ class Plan:
             res = report.read_json(stem + ".json")
             if not res or not os.path.exists(icfg.head) or res.get("head_hash") != cli.file_hash(icfg.head):
                 return False
-            keys = ["samples", "select", "chunk", "episodes", "corrupt_history"]
-            keys += [] if "_reg_" in f"_{name}" else ["method", "denoise_steps"]  # a regression head has no sampler
-            return all(res["config"].get(k, getattr(infer.Config, k)) == v for k, v in asdict(icfg).items() if k in keys)
+            got = lambda k: res["config"].get(k, getattr(infer.Config, k))
+            keys = ("samples", "select", "chunk", "episodes", "corrupt_history")
+            same = all(got(k) == getattr(icfg, k) for k in keys)
+            regression = "_reg_" in f"_{name}"              # head.variant_name; a regression head has no sampler
+            return same and (regression or infer.sampler_name(got("method"), got("denoise_steps"))
+                             == infer.sampler_name(icfg.method, icfg.denoise_steps))
         key = self.add(Job(f"{runs}/{task} eval {os.path.basename(stem)}", argv, exp, [head_key], check))
         self.evals.append(dict(task=task, exp=exp, name=name, samples=samples, select=select, chunk=chunk,
                                corrupt=corrupt, runs=runs, stem=stem, key=key, head_key=head_key))

@@ -89,15 +89,16 @@ def wilson(k: int, n: int, z: float = 1.96):
     return max(0.0, mid - half), min(1.0, mid + half)
 
 
-def sampler_name(cfg: Config) -> str:
-    """ddpm (always all T steps), or ddim<steps>."""
-    return "ddpm" if cfg.method == "ddpm" else f"ddim{cfg.denoise_steps}"
+def sampler_name(method: str, denoise_steps: int) -> str:
+    """ddpm (always all T steps, whatever denoise_steps says), or ddim<steps>."""
+    return "ddpm" if method == "ddpm" else f"ddim{denoise_steps}"
 
 
 def output_stem(cfg: Config, head_name: str) -> str:
     extra = "" if cfg.select == "ptp" else f"_{cfg.select}"
     extra += "" if cfg.chunk == 8 else f"_chunk{cfg.chunk}"
-    extra += "" if sampler_name(cfg) == sampler_name(Config()) else f"_{sampler_name(cfg)}"
+    sampler = sampler_name(cfg.method, cfg.denoise_steps)
+    extra += "" if sampler == sampler_name(Config.method, Config.denoise_steps) else f"_{sampler}"
     extra += "" if cfg.corrupt_history == "none" else f"_{cfg.corrupt_history}"
     extra += "" if cfg.seed == 0 else f"_seed{cfg.seed}"
     extra += "" if cfg.episodes == Config.episodes else f"_n{cfg.episodes}"  # never overwrite the 50-episode eval

@@ -189,8 +189,9 @@ def write(cfg, plan, ledger_path) -> str:
           f"1,000,000 + i, the SAME seeds for every policy of a task (paired); CI = 95% Wilson interval.\n"]
 
     # ---- 1. main table
-    md.append(f"## 1. Main table (paper Table 1): history 16, chunk 8, one sample per query "
-              f"({infer.sampler_name(infer.Config()).upper()} sampling for the diffusion heads), heads trained "
+    sampler = infer.sampler_name(infer.Config.method, infer.Config.denoise_steps).upper()
+    md.append(f"## 1. Main table (paper Table 1): history 16, chunk 8, one sample per query ({sampler} sampling "
+              f"for the diffusion heads), heads trained "
               f"{plan.cfg.head_steps} steps at lr {head.Config.lr:g}, batch {plan.cfg.head_batch}\n")
     main_res = {(label, task): [R.get(task=task, exp="main", name=plan_name(plan, task, "main", kw, s), samples=1,
                                       chunk=8) for s in range(plan.cfg.seeds)]  # one eval (or None) per head seed
