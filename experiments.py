@@ -226,7 +226,7 @@ class Plan:
             got = lambda k: res["config"].get(k, getattr(infer.Config, k))
             keys = ("samples", "select", "chunk", "episodes", "corrupt_history")
             same = all(got(k) == getattr(icfg, k) for k in keys)
-            regression = "_reg_" in f"_{name}"              # head.variant_name; a regression head has no sampler
+            regression = res.get("head_config", {}).get("regression")   # a regression head has no sampler
             return same and (regression or infer.sampler_name(got("method"), got("denoise_steps"))
                              == infer.sampler_name(icfg.method, icfg.denoise_steps))
         key = self.add(Job(f"{runs}/{task} eval {os.path.basename(stem)}", argv, exp, [head_key], check))
