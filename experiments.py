@@ -11,8 +11,8 @@ rewrites the report. A training job killed mid-run continues from its resumable 
     main            diffusion & regression x {PTP, no-PTP, no-history}, B=1, chunk 8  Table 1
     history         PTP heads at history 2, 4, 8, 16                                  Fig. 6
     diagnostic      h16 heads (PTP, no-PTP) with the history shuffled / truncated     (ours)
-    verify          B = 1, 3, 5, 10, PTP pick vs random pick: closed loop (chunk 1)   Fig. 7
-                    and an under-trained (1,000-step) head
+    verify          B = 1, 3, 5, 10, PTP pick vs random pick: closed loop (chunk 1,   Fig. 7
+                    DDIM-10 for its cost) and an under-trained (1,000-step) head
     predictability  eps_expert / eps_policy, K = 1 and 15, for c = none/half/full     Fig. 2, 5
     caching         success vs training minutes, cached vs uncached (--no-cache)      Fig. 8
     ablations       encoder- vs decoder-PTP (A.1), chunk 1 vs 8 (A.2), past actions   App. A
@@ -60,6 +60,9 @@ EXPERIMENTS = ("main", "history", "diagnostic", "verify", "predictability", "cac
 TASKS = ("lh_aloha", "lh_square", "square")
 SAMPLES = (1, 3, 5, 10)              # verification budgets
 UNDER_TRAINED_STEPS = 1000           # the "under-trained checkpoint" of the verification experiment
+CLOSED_LOOP_SAMPLER = ("ddim", 10)   # verify's closed-loop evals sample with DDIM in 10 steps, not the DDPM default:
+                                     # chunk 1 queries the policy 8x as often and B = 10 denoises 10 candidates a
+                                     # query, so DDPM's 100 steps would make one such eval take most of an hour
 CACHED_STEPS = (1000, 2000, 3000)    # caching curve: shorter cached runs (+ the main 4000-step head) ...
 UNCACHED_STEPS = (150, 300)          # ... against uncached runs of comparable wall-clock time
 REPORT_SEEDS = 3                     # the main table shows every training seed 0..2 that exists (paper: 3)
@@ -208,14 +211,19 @@ class Plan:
         cost = want.steps * want.batch_size * (want.history + want.future)
         return self.add(Job(f"{runs}/{task} head {name}", argv + ["--runs", runs], exp, deps, check, path, cost)), name
 
-    def eval(self, task, exp, head_key_name, samples=1, select="ptp", chunk=8, corrupt="none", runs=None):
+    def eval(self, task, exp, head_key_name, samples=1, select="ptp", chunk=8, corrupt="none", runs=None,
+             sampler=(infer.Config.method, infer.Config.denoise_steps)):
         runs = runs or self.cfg.runs
         head_key, name = head_key_name
+        method, steps = sampler
         icfg = infer.Config(task=task, runs=runs, head=head_file(runs, task, name), samples=samples, select=select,
-                            chunk=chunk, episodes=self.cfg.episodes, corrupt_history=corrupt, gifs=8)
+                            chunk=chunk, episodes=self.cfg.episodes, corrupt_history=corrupt, gifs=8,
+                            method=method, denoise_steps=steps)
         stem = infer.output_stem(icfg, name)
         argv = ["infer.py", "--task", task, "--head", icfg.head, "--samples", str(samples)]
         argv += (["--select", select] if select != "ptp" else []) + (["--chunk", str(chunk)] if chunk != 8 else [])
+        if infer.sampler_name(method, steps) != infer.sampler_name(infer.Config.method, infer.Config.denoise_steps):
+            argv += ["--method", method] + (["--denoise-steps", str(steps)] if method == "ddim" else [])
         argv += ["--corrupt-history", corrupt] if corrupt != "none" else []
         argv += ["--episodes", str(self.cfg.episodes), "--gifs", "8", "--runs", runs]
 
@@ -231,7 +239,8 @@ class Plan:
                              == infer.sampler_name(icfg.method, icfg.denoise_steps))
         key = self.add(Job(f"{runs}/{task} eval {os.path.basename(stem)}", argv, exp, [head_key], check))
         self.evals.append(dict(task=task, exp=exp, name=name, samples=samples, select=select, chunk=chunk,
-                               corrupt=corrupt, runs=runs, stem=stem, key=key, head_key=head_key))
+                               corrupt=corrupt, runs=runs, stem=stem, key=key, head_key=head_key,
+                               sampler=infer.sampler_name(method, steps)))
         self.eval_key[stem] = key
         return stem
 
@@ -287,10 +296,11 @@ def build_plan(cfg: Config, experiments, tasks) -> Plan:
                 p.eval(task, exp, p.head(task, exp, 2))
             elif exp == "verify":
                 under = p.head(task, exp, 16, steps=UNDER_TRAINED_STEPS, name=f"h16_ptp_s0_{UNDER_TRAINED_STEPS}steps")
-                for h, chunk in ((ptp16, 1), (under, 8)):
+                for h, chunk, sampler in ((ptp16, 1, CLOSED_LOOP_SAMPLER), (under, 8, (infer.Config.method,
+                                                                                      infer.Config.denoise_steps))):
                     for b in SAMPLES:
                         for sel in ("ptp", "random") if b > 1 else ("ptp",):
-                            p.eval(task, exp, h, samples=b, select=sel, chunk=chunk)
+                            p.eval(task, exp, h, samples=b, select=sel, chunk=chunk, sampler=sampler)
             elif exp == "predictability":
                 stems = [p.eval(task, exp, p.head(task, exp, seed=0, **kw)) for _, kw in MAIN]
                 stems.append(p.eval(task, exp, p.head(task, exp, 16, past_tokens=7)))  # c = half

@@ -178,8 +178,8 @@ def experiment_time(R, ledger, exp, task):
 
 
 def write(cfg, plan, ledger_path) -> str:
-    from experiments import (MAIN, SAMPLES, CACHED_STEPS, UNCACHED_STEPS, UNDER_TRAINED_STEPS, TASKS, EXPERIMENTS,
-                             BUDGET_TASKS, budget_name, budget_recipes)
+    from experiments import (MAIN, SAMPLES, CACHED_STEPS, UNCACHED_STEPS, UNDER_TRAINED_STEPS, CLOSED_LOOP_SAMPLER,
+                             TASKS, EXPERIMENTS, BUDGET_TASKS, budget_name, budget_recipes)
     R, out_dir, ledger = Results(plan), cfg.runs, read_json(ledger_path) or {"jobs": {}, "sessions": []}
     fig = lambda name: os.path.join(out_dir, f"fig_{name}.png")
     md = [f"# Results\n\nWritten by `python experiments.py` on {time.strftime('%Y-%m-%d %H:%M')} "
@@ -269,9 +269,11 @@ def write(cfg, plan, ledger_path) -> str:
     md.append("\n![history](fig_history.png)\n")
 
     # ---- 4. verification
+    closed_sampler = infer.sampler_name(*CLOSED_LOOP_SAMPLER).upper()
     md.append(f"\n## 4. Verification budget (paper Fig. 7): B candidates, PTP pick vs random pick\n\nTwo settings "
-              f"where a pick can matter: the h16 PTP head run closed loop (chunk 1), and an under-trained head "
-              f"({UNDER_TRAINED_STEPS} steps instead of {plan.cfg.head_steps}) at chunk 8. B = 1 is plain sampling.\n")
+              f"where a pick can matter: the h16 PTP head run closed loop (chunk 1, sampled with {closed_sampler} "
+              f"to keep its cost in bounds), and an under-trained head ({UNDER_TRAINED_STEPS} steps instead of "
+              f"{plan.cfg.head_steps}) at chunk 8 with the default sampler. B = 1 is plain sampling.\n")
     settings, verify_pairs = (("closed loop", "h16_ptp_s0", 1),
                               ("under-trained", f"h16_ptp_s0_{UNDER_TRAINED_STEPS}steps", 8)), []
     for task in TASKS:

@@ -1529,6 +1529,17 @@ def test_experiments_plan_pairs_every_policy_and_shares_jobs(monkeypatch):
         assert e["head_key"] in plan.jobs[e["key"]].deps
     with pytest.raises(cli.UserError, match="--only"):
         experiments.parse_list("main,nope", experiments.EXPERIMENTS, "--only")
+    # verify: closed loop (chunk 1) samples with DDIM-10 for its cost, in its own files; chunk 8 keeps DDPM
+    verify = [e for e in plan.evals if e["exp"] == "verify" and e["task"] == "lh_aloha"]
+    assert len(verify) == 14 and {e["sampler"] for e in verify if e["chunk"] == 1} == {"ddim10"}
+    for e in verify:
+        argv = plan.jobs[e["key"]].argv
+        closed = e["chunk"] == 1
+        assert ("--method" in argv) == closed and e["stem"].endswith("_ddim10") == closed, argv
+        if closed:
+            assert argv[argv.index("--method") + 1:argv.index("--method") + 4] == ["ddim", "--denoise-steps", "10"]
+        assert cli.parse_config(infer.Config, argv[1:]).method == ("ddim" if closed else "ddpm")
+    assert {e["sampler"] for e in plan.evals if e["exp"] != "verify"} == {"ddpm"}
     # budget: the three diffusion rows again at each of BUDGETS, beside the main heads' own (shared) evals
     budget = [e for e in plan.evals if e["exp"] == "budget"]
     assert {e["task"] for e in budget} == set(experiments.BUDGET_TASKS)
