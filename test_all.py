@@ -1376,6 +1376,7 @@ import shlex
 import diagram
 
 README = open(os.path.join(HERE, "README.md")).read()
+HISTORY = open(os.path.join(HERE, "HISTORY.md")).read()   # the record of earlier recipes, moved out of the README
 STAGE_SCRIPTS = ["data.py", "encoder.py", "cache.py", "head.py", "infer.py", "predictability.py", "experiments.py",
                  "bench.py", "diagram.py"]
 
@@ -1406,12 +1407,13 @@ def definition_lines(path, dotted):
 
 
 def test_readme_source_links_point_at_the_definitions():
-    """Every [name](file.py#Lnn) opens the line where `name` is defined; every relative link exists."""
-    for target in re.findall(r"\]\(([^)#\s]+)(?:#[^)]*)?\)", README):
+    """Every [name](file.py#Lnn) of README.md and HISTORY.md opens the line where `name` is defined; every
+    relative link exists."""
+    for target in re.findall(r"\]\(([^)#\s]+)(?:#[^)]*)?\)", README + HISTORY):
         assert target.startswith("http") or os.path.exists(os.path.join(HERE, target)), target
     links = re.findall(r"\[([^\]]+)\]\(([\w.-]+\.py)#L(\d+)\)", README)
     assert len(links) >= 30
-    for text, path, line in links:
+    for text, path, line in links + re.findall(r"\[([^\]]+)\]\(([\w.-]+\.py)#L(\d+)\)", HISTORY):
         name = text.strip("`").removesuffix("()")
         assert re.fullmatch(r"[A-Za-z_][\w.]*", name), f"link text {text!r} is not a name"
         where = definition_lines(os.path.join(HERE, path), name)
