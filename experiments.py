@@ -60,9 +60,10 @@ EXPERIMENTS = ("main", "history", "diagnostic", "verify", "predictability", "cac
 TASKS = ("lh_aloha", "lh_square", "square")
 SAMPLES = (1, 3, 5, 10)              # verification budgets
 UNDER_TRAINED_STEPS = 1000           # the "under-trained checkpoint" of the verification experiment
-CLOSED_LOOP_SAMPLER = ("ddim", 10)   # verify's closed-loop evals sample with DDIM in 10 steps, not the DDPM default:
-                                     # chunk 1 queries the policy 8x as often and B = 10 denoises 10 candidates a
-                                     # query, so DDPM's 100 steps would make one such eval take most of an hour
+DEFAULT_SAMPLER = (infer.Config.method, infer.Config.denoise_steps)   # infer.py's: DDPM in all 100 steps
+CLOSED_LOOP_SAMPLER = ("ddim", 10)   # verify's closed-loop evals sample with DDIM in 10 steps instead: chunk 1
+                                     # queries the policy 8x as often and B = 10 denoises 10 candidates a query;
+                                     # a DDIM-10 one took 6.5 min, DDPM's 100 steps would cost ~10x a query
 CACHED_STEPS = (1000, 2000, 3000)    # caching curve: shorter cached runs (+ the main 4000-step head) ...
 UNCACHED_STEPS = (150, 300)          # ... against uncached runs of comparable wall-clock time
 REPORT_SEEDS = 3                     # the main table shows every training seed 0..2 that exists (paper: 3)
@@ -212,7 +213,7 @@ class Plan:
         return self.add(Job(f"{runs}/{task} head {name}", argv + ["--runs", runs], exp, deps, check, path, cost)), name
 
     def eval(self, task, exp, head_key_name, samples=1, select="ptp", chunk=8, corrupt="none", runs=None,
-             sampler=(infer.Config.method, infer.Config.denoise_steps)):
+             sampler=DEFAULT_SAMPLER):
         runs = runs or self.cfg.runs
         head_key, name = head_key_name
         method, steps = sampler
@@ -222,7 +223,7 @@ class Plan:
         stem = infer.output_stem(icfg, name)
         argv = ["infer.py", "--task", task, "--head", icfg.head, "--samples", str(samples)]
         argv += (["--select", select] if select != "ptp" else []) + (["--chunk", str(chunk)] if chunk != 8 else [])
-        if infer.sampler_name(method, steps) != infer.sampler_name(infer.Config.method, infer.Config.denoise_steps):
+        if infer.sampler_name(method, steps) != infer.sampler_name(*DEFAULT_SAMPLER):
             argv += ["--method", method] + (["--denoise-steps", str(steps)] if method == "ddim" else [])
         argv += ["--corrupt-history", corrupt] if corrupt != "none" else []
         argv += ["--episodes", str(self.cfg.episodes), "--gifs", "8", "--runs", runs]
@@ -296,8 +297,7 @@ def build_plan(cfg: Config, experiments, tasks) -> Plan:
                 p.eval(task, exp, p.head(task, exp, 2))
             elif exp == "verify":
                 under = p.head(task, exp, 16, steps=UNDER_TRAINED_STEPS, name=f"h16_ptp_s0_{UNDER_TRAINED_STEPS}steps")
-                for h, chunk, sampler in ((ptp16, 1, CLOSED_LOOP_SAMPLER), (under, 8, (infer.Config.method,
-                                                                                      infer.Config.denoise_steps))):
+                for h, chunk, sampler in ((ptp16, 1, CLOSED_LOOP_SAMPLER), (under, 8, DEFAULT_SAMPLER)):
                     for b in SAMPLES:
                         for sel in ("ptp", "random") if b > 1 else ("ptp",):
                             p.eval(task, exp, h, samples=b, select=sel, chunk=chunk, sampler=sampler)
