@@ -217,13 +217,14 @@ class Plan:
         runs = runs or self.cfg.runs
         head_key, name = head_key_name
         method, steps = sampler
+        sampler_name = infer.sampler_name(method, steps)
         icfg = infer.Config(task=task, runs=runs, head=head_file(runs, task, name), samples=samples, select=select,
                             chunk=chunk, episodes=self.cfg.episodes, corrupt_history=corrupt, gifs=8,
                             method=method, denoise_steps=steps)
         stem = infer.output_stem(icfg, name)
         argv = ["infer.py", "--task", task, "--head", icfg.head, "--samples", str(samples)]
         argv += (["--select", select] if select != "ptp" else []) + (["--chunk", str(chunk)] if chunk != 8 else [])
-        if infer.sampler_name(method, steps) != infer.sampler_name(*DEFAULT_SAMPLER):
+        if sampler_name != infer.sampler_name(*DEFAULT_SAMPLER):
             argv += ["--method", method] + (["--denoise-steps", str(steps)] if method == "ddim" else [])
         argv += ["--corrupt-history", corrupt] if corrupt != "none" else []
         argv += ["--episodes", str(self.cfg.episodes), "--gifs", "8", "--runs", runs]
@@ -236,12 +237,11 @@ class Plan:
             keys = ("samples", "select", "chunk", "episodes", "corrupt_history")
             same = all(got(k) == getattr(icfg, k) for k in keys)
             regression = res.get("head_config", {}).get("regression")   # a regression head has no sampler
-            return same and (regression or infer.sampler_name(got("method"), got("denoise_steps"))
-                             == infer.sampler_name(icfg.method, icfg.denoise_steps))
+            return same and (regression or infer.sampler_name(got("method"), got("denoise_steps")) == sampler_name)
         key = self.add(Job(f"{runs}/{task} eval {os.path.basename(stem)}", argv, exp, [head_key], check))
         self.evals.append(dict(task=task, exp=exp, name=name, samples=samples, select=select, chunk=chunk,
                                corrupt=corrupt, runs=runs, stem=stem, key=key, head_key=head_key,
-                               sampler=infer.sampler_name(method, steps)))
+                               sampler=sampler_name))
         self.eval_key[stem] = key
         return stem
 

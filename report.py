@@ -178,8 +178,8 @@ def experiment_time(R, ledger, exp, task):
 
 
 def write(cfg, plan, ledger_path) -> str:
-    from experiments import (MAIN, SAMPLES, CACHED_STEPS, UNCACHED_STEPS, UNDER_TRAINED_STEPS, CLOSED_LOOP_SAMPLER,
-                             TASKS, EXPERIMENTS, BUDGET_TASKS, budget_name, budget_recipes)
+    from experiments import (MAIN, SAMPLES, CACHED_STEPS, UNCACHED_STEPS, UNDER_TRAINED_STEPS, DEFAULT_SAMPLER,
+                             CLOSED_LOOP_SAMPLER, TASKS, EXPERIMENTS, BUDGET_TASKS, budget_name, budget_recipes)
     R, out_dir, ledger = Results(plan), cfg.runs, read_json(ledger_path) or {"jobs": {}, "sessions": []}
     fig = lambda name: os.path.join(out_dir, f"fig_{name}.png")
     md = [f"# Results\n\nWritten by `python experiments.py` on {time.strftime('%Y-%m-%d %H:%M')} "
@@ -189,7 +189,7 @@ def write(cfg, plan, ledger_path) -> str:
           f"1,000,000 + i, the SAME seeds for every policy of a task (paired); CI = 95% Wilson interval.\n"]
 
     # ---- 1. main table
-    sampler = infer.sampler_name(infer.Config.method, infer.Config.denoise_steps).upper()
+    sampler = infer.sampler_name(*DEFAULT_SAMPLER).upper()
     md.append(f"## 1. Main table (paper Table 1): history 16, chunk 8, one sample per query ({sampler} sampling "
               f"for the diffusion heads), heads trained "
               f"{plan.cfg.head_steps} steps at lr {head.Config.lr:g}, batch {plan.cfg.head_batch}\n")

@@ -1411,9 +1411,10 @@ def test_readme_source_links_point_at_the_definitions():
     relative link exists."""
     for target in re.findall(r"\]\(([^)#\s]+)(?:#[^)]*)?\)", README + HISTORY):
         assert target.startswith("http") or os.path.exists(os.path.join(HERE, target)), target
-    links = re.findall(r"\[([^\]]+)\]\(([\w.-]+\.py)#L(\d+)\)", README)
+    source_link = re.compile(r"\[([^\]]+)\]\(([\w.-]+\.py)#L(\d+)\)")
+    links = source_link.findall(README)
     assert len(links) >= 30
-    for text, path, line in links + re.findall(r"\[([^\]]+)\]\(([\w.-]+\.py)#L(\d+)\)", HISTORY):
+    for text, path, line in links + source_link.findall(HISTORY):
         name = text.strip("`").removesuffix("()")
         assert re.fullmatch(r"[A-Za-z_][\w.]*", name), f"link text {text!r} is not a name"
         where = definition_lines(os.path.join(HERE, path), name)
