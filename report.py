@@ -126,7 +126,7 @@ def paired_line(pairs):
            + (f"p = {p:.3f}" if p >= 0.001 else "p < 0.001")
 
 
-def outcome_table(evals):
+def outcome_table(evals, first="policy"):
     """{policy: [eval JSON or None, ...]} -> how their episodes ended, every eval pooled: one column per
     outcome (envs.py's Env.outcome, recorded by infer.py), success first, then the commonest."""
     counts = {k: collections.Counter(e.get("outcome", "not recorded") for r in rs if r for e in r["episodes"])
@@ -134,7 +134,7 @@ def outcome_table(evals):
     total = sum(counts.values(), collections.Counter())
     kinds = sorted(total, key=lambda k: (k != "success", -total[k], k))
     rows = [[label, sum(c.values())] + [c[k] or "" for k in kinds] for label, c in counts.items() if c]
-    return table(["policy", "episodes"] + kinds, rows) if rows else "—"
+    return table([first, "episodes"] + kinds, rows) if rows else "—"
 
 
 def gif_links(res, rel):
@@ -277,11 +277,13 @@ def write(cfg, plan, ledger_path) -> str:
     settings, verify_pairs = (("closed loop", "h16_ptp_s0", 1),
                               ("under-trained", f"h16_ptp_s0_{UNDER_TRAINED_STEPS}steps", 8)), []
     for task in TASKS:
-        rows, series, pairs = [], {}, []
+        rows, series, pairs, outcomes = [], {}, [], {}
         for setting, name, chunk in settings:
             got = {sel: [R.get(task=task, exp="verify", name=name, chunk=chunk, samples=b,
                                select="ptp" if b == 1 else sel) for b in SAMPLES] for sel in ("ptp", "random")}
             pairs += list(zip(got["ptp"][1:], got["random"][1:]))  # B > 1: the same B, the two picks
+            outcomes[f"{setting}, B=1"] = got["ptp"][:1]     # which failures a pick removes: memory or manipulation
+            outcomes.update({f"{setting}, {sel} pick, B>1 pooled": got[sel][1:] for sel in ("ptp", "random")})
             for sel, res in got.items():
                 pts = [(b, None if r is None else r["success_rate"]) for b, r in zip(SAMPLES, res)]
                 series[f"{setting}, {sel}"] = pts
@@ -290,6 +292,11 @@ def write(cfg, plan, ledger_path) -> str:
         md.append(table(["setting", "pick"] + [f"B={b}" for b in SAMPLES], rows) + "\n")
         verify_pairs += pairs
         md.append(f"PTP pick against random pick, B > 1, paired by seed: {paired_line(pairs)}\n")
+        if any(r for rs in outcomes.values() for r in rs):
+            pooled = ", ".join(map(str, SAMPLES[1:]))
+            md.append(f"How the episodes ended, B > 1 pooled over B = {pooled} (does a pick remove the memory "
+                      f"failures, WRONG ..., or the manipulation ones?):\n\n"
+                      + outcome_table(outcomes, first="setting") + "\n")
         if any(y is not None for pts in series.values() for _, y in pts):
             plots.lines(fig(f"verify_{task}"), f"Verification budget: {TASK_TITLE[task]}", series, "samples B")
             md.append(f"![verify {task}](fig_verify_{task}.png)\n")
