@@ -274,15 +274,22 @@ def write(cfg, plan, ledger_path) -> str:
               f"where a pick can matter: the h16 PTP head run closed loop (chunk 1, sampled with {closed_sampler} "
               f"to keep its cost in bounds), and an under-trained head ({UNDER_TRAINED_STEPS} steps instead of "
               f"{plan.cfg.head_steps}) at chunk 8 with the default sampler. B = 1 is plain sampling.\n")
-    settings, verify_pairs = (("closed loop", "h16_ptp_s0", 1),
-                              ("under-trained", f"h16_ptp_s0_{UNDER_TRAINED_STEPS}steps", 8)), []
+    settings = (("closed loop", "h16_ptp_s0", 1), ("under-trained", f"h16_ptp_s0_{UNDER_TRAINED_STEPS}steps", 8))
+    # three paired comparisons over B > 1, each pair (a, b) of evals on the same seeds: the paper's (the PTP pick
+    # against a random pick among the same B), what verifying buys over plain sampling, and a control that can
+    # only show noise (a random pick among B samples IS a B = 1 policy in distribution)
+    comparisons = ("PTP pick against random pick", "PTP pick against B = 1 (plain sampling)",
+                   "Control, random pick against B = 1 (the same policy in distribution: any gap is noise)")
+    pooled = {c: [] for c in comparisons}
     for task in TASKS:
-        rows, series, pairs, outcomes = [], {}, [], {}
+        rows, series, outcomes, pairs = [], {}, {}, {c: [] for c in comparisons}
         for setting, name, chunk in settings:
             got = {sel: [R.get(task=task, exp="verify", name=name, chunk=chunk, samples=b,
                                select="ptp" if b == 1 else sel) for b in SAMPLES] for sel in ("ptp", "random")}
-            pairs += list(zip(got["ptp"][1:], got["random"][1:]))  # B > 1: the same B, the two picks
-            outcomes[f"{setting}, B=1"] = got["ptp"][:1]     # which failures a pick removes: memory or manipulation
+            b1, ptp, rnd = got["ptp"][0], got["ptp"][1:], got["random"][1:]
+            for c, pair in zip(comparisons, (zip(ptp, rnd), [(r, b1) for r in ptp], [(r, b1) for r in rnd])):
+                pairs[c] += pair
+            outcomes[f"{setting}, B=1"] = [b1]          # which failures a pick removes: memory or manipulation
             outcomes.update({f"{setting}, {sel} pick, B>1 pooled": got[sel][1:] for sel in ("ptp", "random")})
             for sel, res in got.items():
                 pts = [(b, None if r is None else r["success_rate"]) for b, r in zip(SAMPLES, res)]
@@ -290,19 +297,20 @@ def write(cfg, plan, ledger_path) -> str:
                 rows.append([setting, sel] + ["—" if y is None else f"{y:.2f}" for _, y in pts])
         md.append(f"**{TASK_TITLE[task]}**\n")
         md.append(table(["setting", "pick"] + [f"B={b}" for b in SAMPLES], rows) + "\n")
-        verify_pairs += pairs
-        md.append(f"PTP pick against random pick, B > 1, paired by seed: {paired_line(pairs)}\n")
+        md.append("Paired by seed, B > 1:\n\n" + "".join(f"- {c}: {paired_line(pairs[c])}\n" for c in comparisons))
+        for c in comparisons:
+            pooled[c] += pairs[c]
         if any(r for rs in outcomes.values() for r in rs):
-            pooled = ", ".join(map(str, SAMPLES[1:]))
-            md.append(f"How the episodes ended, B > 1 pooled over B = {pooled} (does a pick remove the memory "
-                      f"failures, WRONG ..., or the manipulation ones?):\n\n"
+            md.append(f"\nHow the episodes ended, B > 1 pooled over B = {', '.join(map(str, SAMPLES[1:]))} (does a "
+                      f"pick remove the memory failures, WRONG ..., or the manipulation ones?):\n\n"
                       + outcome_table(outcomes, first="setting") + "\n")
         if any(y is not None for pts in series.values() for _, y in pts):
             plots.lines(fig(f"verify_{task}"), f"Verification budget: {TASK_TITLE[task]}", series, "samples B")
             md.append(f"![verify {task}](fig_verify_{task}.png)\n")
 
-    md.append(f"All tasks pooled: {paired_line(verify_pairs)}. (Pooling treats the same held-out seeds at several B "
-              f"as independent episodes, which they are not quite: read it as a summary, not an exact test.)\n")
+    md.append("All tasks pooled (this treats the same held-out seeds at several B as independent episodes, which "
+              "they are not quite: read it as a summary, not an exact test):\n\n"
+              + "".join(f"- {c}: {paired_line(pooled[c])}\n" for c in comparisons))
 
     # ---- 5. caching
     md.append("\n## 5. Caching (paper Fig. 8): success vs training wall-clock, cached vs uncached\n\n"
