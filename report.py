@@ -275,10 +275,11 @@ def write(cfg, plan, ledger_path) -> str:
               f"to keep its cost in bounds), and an under-trained head ({UNDER_TRAINED_STEPS} steps instead of "
               f"{plan.cfg.head_steps}) at chunk 8 with the default sampler. B = 1 is plain sampling.\n")
     settings = (("closed loop", "h16_ptp_s0", 1), ("under-trained", f"h16_ptp_s0_{UNDER_TRAINED_STEPS}steps", 8))
-    # three paired comparisons over B > 1, each pair (a, b) of evals on the same seeds: the paper's (the PTP pick
-    # against a random pick among the same B), what verifying buys over plain sampling, and a control that can
-    # only show noise (a random pick among B samples IS a B = 1 policy in distribution)
+    # paired comparisons, each pair (a, b) of evals on the same seeds: the paper's control (the PTP pick against a
+    # random pick among the same B), what verifying buys over plain sampling (at every B > 1, and at the paper's
+    # B = 5), and a control that can only show noise (a random pick among B samples IS a B = 1 policy)
     comparisons = ("PTP pick against random pick", "PTP pick against B = 1 (plain sampling)",
+                   "PTP pick at B = 5 against B = 1 (the paper's 1 -> 5 samples, about +5%)",
                    "Control, random pick against B = 1 (the same policy in distribution: any gap is noise)")
     pooled = {c: [] for c in comparisons}
     for task in TASKS:
@@ -286,8 +287,9 @@ def write(cfg, plan, ledger_path) -> str:
         for setting, name, chunk in settings:
             got = {sel: [R.get(task=task, exp="verify", name=name, chunk=chunk, samples=b,
                                select="ptp" if b == 1 else sel) for b in SAMPLES] for sel in ("ptp", "random")}
-            b1, ptp, rnd = got["ptp"][0], got["ptp"][1:], got["random"][1:]
-            for c, pair in zip(comparisons, (zip(ptp, rnd), [(r, b1) for r in ptp], [(r, b1) for r in rnd])):
+            b1, b5, ptp, rnd = got["ptp"][0], got["ptp"][SAMPLES.index(5)], got["ptp"][1:], got["random"][1:]
+            for c, pair in zip(comparisons, (zip(ptp, rnd), [(r, b1) for r in ptp], [(b5, b1)],
+                                             [(r, b1) for r in rnd])):
                 pairs[c] += pair
             outcomes[f"{setting}, B=1"] = [b1]          # which failures a pick removes: memory or manipulation
             outcomes.update({f"{setting}, {sel} pick, B>1 pooled": got[sel][1:] for sel in ("ptp", "random")})
