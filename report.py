@@ -126,6 +126,23 @@ def paired_line(pairs):
            + (f"p = {p:.3f}" if p >= 0.001 else "p < 0.001")
 
 
+VERIFY_COMPARISONS = ("PTP pick against random pick, B > 1", "PTP pick against B = 1 (plain sampling), B > 1",
+                      "PTP pick at B = 5 against B = 1 (the paper's 1 -> 5 samples, about +5%)",
+                      "Control, random pick against B = 1, B > 1 (the same policy in distribution: any gap is noise)")
+
+
+def verify_pairs(got, samples):
+    """One verification setting's evals {"ptp": [eval at each B of samples], "random": [same]} (B = 1 is plain
+    sampling, read from "ptp") -> {comparison: [(a, b) evals on the same seeds]}, VERIFY_COMPARISONS in order:
+    the paper's control (the PTP pick against a random pick among the same B), what verifying buys over plain
+    sampling (at every B > 1, and at the paper's B = 5), and a control that can only show noise: a random pick
+    among B samples IS the B = 1 policy in distribution."""
+    b1, b5 = got["ptp"][0], got["ptp"][samples.index(5)]
+    ptp, rnd = got["ptp"][1:], got["random"][1:]
+    return dict(zip(VERIFY_COMPARISONS, (list(zip(ptp, rnd)), [(r, b1) for r in ptp], [(b5, b1)],
+                                         [(r, b1) for r in rnd])))
+
+
 def outcome_table(evals, first="policy"):
     """{policy: [eval JSON or None, ...]} -> how their episodes ended, every eval pooled: one column per
     outcome (envs.py's Env.outcome, recorded by infer.py), success first, then the commonest."""
@@ -275,23 +292,15 @@ def write(cfg, plan, ledger_path) -> str:
               f"to keep its cost in bounds), and an under-trained head ({UNDER_TRAINED_STEPS} steps instead of "
               f"{plan.cfg.head_steps}) at chunk 8 with the default sampler. B = 1 is plain sampling.\n")
     settings = (("closed loop", "h16_ptp_s0", 1), ("under-trained", f"h16_ptp_s0_{UNDER_TRAINED_STEPS}steps", 8))
-    # paired comparisons, each pair (a, b) of evals on the same seeds: the paper's control (the PTP pick against a
-    # random pick among the same B), what verifying buys over plain sampling (at every B > 1, and at the paper's
-    # B = 5), and a control that can only show noise (a random pick among B samples IS a B = 1 policy)
-    comparisons = ("PTP pick against random pick", "PTP pick against B = 1 (plain sampling)",
-                   "PTP pick at B = 5 against B = 1 (the paper's 1 -> 5 samples, about +5%)",
-                   "Control, random pick against B = 1 (the same policy in distribution: any gap is noise)")
-    pooled = {c: [] for c in comparisons}
+    pooled = {c: [] for c in VERIFY_COMPARISONS}
     for task in TASKS:
-        rows, series, outcomes, pairs = [], {}, {}, {c: [] for c in comparisons}
+        rows, series, outcomes, pairs = [], {}, {}, {c: [] for c in VERIFY_COMPARISONS}
         for setting, name, chunk in settings:
             got = {sel: [R.get(task=task, exp="verify", name=name, chunk=chunk, samples=b,
                                select="ptp" if b == 1 else sel) for b in SAMPLES] for sel in ("ptp", "random")}
-            b1, b5, ptp, rnd = got["ptp"][0], got["ptp"][SAMPLES.index(5)], got["ptp"][1:], got["random"][1:]
-            for c, pair in zip(comparisons, (zip(ptp, rnd), [(r, b1) for r in ptp], [(b5, b1)],
-                                             [(r, b1) for r in rnd])):
+            for c, pair in verify_pairs(got, SAMPLES).items():
                 pairs[c] += pair
-            outcomes[f"{setting}, B=1"] = [b1]          # which failures a pick removes: memory or manipulation
+            outcomes[f"{setting}, B=1"] = got["ptp"][:1]   # which failures a pick removes: memory or manipulation
             outcomes.update({f"{setting}, {sel} pick, B>1 pooled": got[sel][1:] for sel in ("ptp", "random")})
             for sel, res in got.items():
                 pts = [(b, None if r is None else r["success_rate"]) for b, r in zip(SAMPLES, res)]
@@ -299,8 +308,8 @@ def write(cfg, plan, ledger_path) -> str:
                 rows.append([setting, sel] + ["—" if y is None else f"{y:.2f}" for _, y in pts])
         md.append(f"**{TASK_TITLE[task]}**\n")
         md.append(table(["setting", "pick"] + [f"B={b}" for b in SAMPLES], rows) + "\n")
-        md.append("Paired by seed, B > 1:\n\n" + "".join(f"- {c}: {paired_line(pairs[c])}\n" for c in comparisons))
-        for c in comparisons:
+        md.append("Paired by seed:\n\n" + "".join(f"- {c}: {paired_line(pairs[c])}\n" for c in VERIFY_COMPARISONS))
+        for c in VERIFY_COMPARISONS:
             pooled[c] += pairs[c]
         if any(r for rs in outcomes.values() for r in rs):
             md.append(f"\nHow the episodes ended, B > 1 pooled over B = {', '.join(map(str, SAMPLES[1:]))} (does a "
@@ -312,7 +321,7 @@ def write(cfg, plan, ledger_path) -> str:
 
     md.append("All tasks pooled (this treats the same held-out seeds at several B as independent episodes, which "
               "they are not quite: read it as a summary, not an exact test):\n\n"
-              + "".join(f"- {c}: {paired_line(pooled[c])}\n" for c in comparisons))
+              + "".join(f"- {c}: {paired_line(pooled[c])}\n" for c in VERIFY_COMPARISONS))
 
     # ---- 5. caching
     md.append("\n## 5. Caching (paper Fig. 8): success vs training wall-clock, cached vs uncached\n\n"

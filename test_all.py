@@ -1638,6 +1638,22 @@ def test_paired_sign_test_counts_only_the_discordant_episodes():
         report.discordant(a, {"episodes": a["episodes"][:-1]})
 
 
+def test_verify_pairs_compare_each_pick_with_the_right_baseline():
+    """The verification report's four comparisons pair the right evaluations: the PTP pick against the random
+    pick at the same B, each pick against B = 1 (plain sampling), and the paper's B = 5 against B = 1."""
+    ev = lambda tag: {"tag": tag}                                        # stand-ins: only identity matters here
+    samples = experiments.SAMPLES                                        # (1, 3, 5, 10)
+    got = {"ptp": [ev(f"ptp{b}") for b in samples], "random": [ev(f"rnd{b}") for b in samples]}
+    got["random"][0] = None                                              # B = 1 has no random pick to make
+    tags = lambda pairs: [(a["tag"], b["tag"]) for a, b in pairs]
+    ptp_rnd, ptp_b1, b5_b1, control = (tags(p) for p in report.verify_pairs(got, samples).values())
+    assert ptp_rnd == [("ptp3", "rnd3"), ("ptp5", "rnd5"), ("ptp10", "rnd10")]
+    assert ptp_b1 == [("ptp3", "ptp1"), ("ptp5", "ptp1"), ("ptp10", "ptp1")]
+    assert b5_b1 == [("ptp5", "ptp1")]
+    assert control == [("rnd3", "ptp1"), ("rnd5", "ptp1"), ("rnd10", "ptp1")]
+    assert list(report.verify_pairs(got, samples)) == list(report.VERIFY_COMPARISONS)
+
+
 def test_experiments_resumes_a_training_job_killed_mid_run(tmp_path):
     """Killing experiments.py mid-head leaves head_<name>.resume.pt; the rerun must continue it with --resume
     (head.py refuses to start over it), while the command the report shows stays the plain one."""
