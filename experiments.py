@@ -561,7 +561,16 @@ def parse_list(value, allowed, flag):
     return items
 
 
+def canonical_runs(folder):
+    """One spelling per folder (`runs`, `./runs/` and its absolute path -> `runs`), relative when it lies under the
+    working directory. Job keys start with it and the ledger is keyed by them, so a report run with another
+    spelling of the same --runs still finds each job's wall time (it did not, before session 16)."""
+    rel = os.path.relpath(folder)
+    return os.path.abspath(folder) if rel == ".." or rel.startswith(".." + os.sep) else rel
+
+
 def main(cfg: Config):
+    cfg = replace(cfg, runs=canonical_runs(cfg.runs))
     experiments, tasks = parse_list(cfg.only, EXPERIMENTS, "--only"), parse_list(cfg.task, TASKS, "--task")
     cli.check_range("--seeds", cfg.seeds, 1, 10)
     if cfg.family not in ("", "diffusion", "regression"):

@@ -1638,6 +1638,16 @@ def test_paired_sign_test_counts_only_the_discordant_episodes():
         report.discordant(a, {"episodes": a["episodes"][:-1]})
 
 
+def test_runs_folder_has_one_spelling(tmp_path, monkeypatch):
+    """Job keys (and the ledger's wall times) start with the --runs folder: every spelling of one folder must
+    give the same keys."""
+    monkeypatch.chdir(tmp_path)
+    for spelling in ("runs", "./runs", "runs/", str(tmp_path / "runs"), "sub/../runs"):
+        assert experiments.canonical_runs(spelling) == "runs", spelling
+    outside = str(tmp_path.parent / "elsewhere")                          # not under the working directory
+    assert experiments.canonical_runs(outside) == outside and experiments.canonical_runs("..") == str(tmp_path.parent)
+
+
 def test_verify_pairs_compare_each_pick_with_the_right_baseline():
     """The verification report's four comparisons pair the right evaluations: the PTP pick against the random
     pick at the same B, each pick against B = 1 (plain sampling), and the paper's B = 5 against B = 1."""
