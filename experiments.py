@@ -63,7 +63,7 @@ UNDER_TRAINED_STEPS = 1000           # the "under-trained checkpoint" of the ver
 DEFAULT_SAMPLER = (infer.Config.method, infer.Config.denoise_steps)   # infer.py's: DDPM in all 100 steps
 CLOSED_LOOP_SAMPLER = ("ddim", 10)   # verify's closed-loop evals sample with DDIM in 10 steps instead: chunk 1
                                      # queries the policy 8x as often and B = 10 denoises 10 candidates a query;
-                                     # a DDIM-10 one took 6.5 min, DDPM's 100 steps would cost ~10x a query
+                                     # session 16, lh_square, B = 1: 58 s with DDIM-10, 432 s with DDPM; B = 10 ~5x
 CACHED_STEPS = (1000, 2000, 3000)    # caching curve: shorter cached runs (+ the main 4000-step head) ...
 UNCACHED_STEPS = (150, 300)          # ... against uncached runs of comparable wall-clock time
 REPORT_SEEDS = 3                     # the main table shows every training seed 0..2 that exists (paper: 3)
