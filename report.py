@@ -131,6 +131,23 @@ VERIFY_COMPARISONS = ("PTP pick against random pick, B > 1", "PTP pick against B
                       "Control, random pick against B = 1, B > 1 (the same policy in distribution: any gap is noise)")
 
 
+ABLATION_COLUMNS = (  # (label, which eval, in the --no-ptp encoder's runs folder?); the heads are seed 0's
+    ("full PTP", dict(name="h16_ptp_s0", chunk=8), False), ("encoder-PTP", dict(name="h16_noptp_s0", chunk=8), False),
+    ("decoder-PTP", dict(name="h16_ptp_s0", chunk=8), True),
+    ("PTP chunk 1", dict(name="h16_ptp_s0", chunk=1), False), ("no-PTP chunk 1", dict(name="h16_noptp_s0", chunk=1), False),
+    ("2 frames chunk 1", dict(name="h2_ptp_s0", chunk=1), False),
+    ("PTP + past actions", dict(name="h16_ptp_pa_s0", chunk=8), False),
+    ("no-PTP + past actions", dict(name="h16_noptp_pa_s0", chunk=8), False))
+ABLATION_PAIRS = (  # (a, b, what the pair tests), the labels of section 6's columns; a against b
+    ("decoder-PTP", "full PTP", "A.1: PTP in the head only"), ("encoder-PTP", "full PTP", "A.1: PTP in the encoder only"),
+    ("PTP chunk 1", "full PTP", "A.2: closed loop, PTP"), ("no-PTP chunk 1", "encoder-PTP", "A.2: closed loop, no-PTP"),
+    ("no-PTP chunk 1", "PTP chunk 1", "A.2: does PTP matter in closed loop"),
+    ("2 frames chunk 1", "PTP chunk 1", "A.2: history in closed loop"),
+    ("PTP + past actions", "full PTP", "A.3: past actions, PTP"),
+    ("no-PTP + past actions", "encoder-PTP", "A.3: past actions, no-PTP"),
+    ("no-PTP + past actions", "PTP + past actions", "A.3: does PTP matter with past actions"))
+
+
 def verify_pairs(got, samples):
     """One verification setting's evals {"ptp": [eval at each B of samples], "random": [same]} (B = 1 is plain
     sampling, read from "ptp") -> {comparison: [(a, b) evals on the same seeds]}, VERIFY_COMPARISONS in order:
@@ -357,18 +374,24 @@ def write(cfg, plan, ledger_path) -> str:
               "(`encoder.py --no-ptp`, in runs/ablation_encoder_noptp/), head with PTP. Chunk 1 vs 8 (A.2), and the "
               "2-frame head in closed loop (the paper's short-context short-chunk policy). "
               "Past actions as inputs (A.3, `head.py --past-actions`): every past observation token also "
-              "carries the action executed at its time, with and without PTP. B = 1 throughout.\n")
+              "carries the action executed at its time, with and without PTP. B = 1 and "
+              f"{infer.sampler_name(*DEFAULT_SAMPLER).upper()} sampling throughout.\n")
     from experiments import ABLATION_RUNS
     abl = os.path.join(cfg.runs, ABLATION_RUNS)
-    cols = [("full PTP", dict(name="h16_ptp_s0", chunk=8)), ("encoder-PTP", dict(name="h16_noptp_s0", chunk=8)),
-            ("decoder-PTP", dict(name="h16_ptp_s0", chunk=8, runs=abl)),
-            ("PTP chunk 1", dict(name="h16_ptp_s0", chunk=1)), ("no-PTP chunk 1", dict(name="h16_noptp_s0", chunk=1)),
-            ("2 frames chunk 1", dict(name="h2_ptp_s0", chunk=1)),
-            ("PTP + past actions", dict(name="h16_ptp_pa_s0", chunk=8)),
-            ("no-PTP + past actions", dict(name="h16_noptp_pa_s0", chunk=8))]
-    rows = [[TASK_TITLE[task]] + [cell(R.get(task=task, exp="ablations", samples=1, **{"runs": cfg.runs, **kw}))
-                                  for _, kw in cols] for task in TASKS]
-    md.append(table(["task"] + [c for c, _ in cols], rows))
+    rows, paired = [], []
+    for task in TASKS:
+        got = {c: R.get(task=task, exp="ablations", samples=1, runs=abl if own_encoder else cfg.runs, **kw)
+               for c, kw, own_encoder in ABLATION_COLUMNS}
+        rows.append([TASK_TITLE[task]] + [cell(got[c]) for c, _, _ in ABLATION_COLUMNS])
+        # the closed loop of section 4 (B = 1): the same head and episodes, sampled with CLOSED_LOOP_SAMPLER
+        got[f"PTP chunk 1, {closed_sampler}"] = R.get(task=task, exp="verify", name="h16_ptp_s0", chunk=1,
+                                                     samples=1, select="ptp")
+        paired += [f"- {TASK_TITLE[task]}, {a} against {b} ({why}): {paired_line([(got[a], got[b])])}"
+                   for a, b, why in ABLATION_PAIRS + ((f"PTP chunk 1, {closed_sampler}", "PTP chunk 1",
+                                                       "section 4's closed-loop sampler against the default one"),)]
+    md.append(table(["task"] + [c for c, _, _ in ABLATION_COLUMNS], rows))
+    md.append("\nPaired by held-out seed (a against b: the episodes only one of the two solves decide a sign test):\n")
+    md += paired
 
     # ---- 7. diagnostic
     md.append("\n## 7. Does the policy use its history? (ours)\n\nThe h16 heads evaluated with their past frames "

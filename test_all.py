@@ -1664,6 +1664,16 @@ def test_verify_pairs_compare_each_pick_with_the_right_baseline():
     assert list(report.verify_pairs(got, samples)) == list(report.VERIFY_COMPARISONS)
 
 
+def test_ablation_pairs_compare_columns_of_the_ablation_table():
+    """Each paired comparison of the ablations section names two of its columns, and each A.1-A.3 question
+    is asked once: a renamed column would otherwise leave its pair printing '—' without a word."""
+    labels = [c for c, _, _ in report.ABLATION_COLUMNS]
+    assert len(set(labels)) == len(labels)
+    pairs = [(a, b) for a, b, _ in report.ABLATION_PAIRS]
+    assert all(a in labels and b in labels and a != b for a, b in pairs) and len(set(pairs)) == len(pairs)
+    assert sum(own for _, _, own in report.ABLATION_COLUMNS) == 1          # only decoder-PTP has its own encoder
+
+
 def test_experiments_resumes_a_training_job_killed_mid_run(tmp_path):
     """Killing experiments.py mid-head leaves head_<name>.resume.pt; the rerun must continue it with --resume
     (head.py refuses to start over it), while the command the report shows stays the plain one."""
