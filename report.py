@@ -383,12 +383,15 @@ def write(cfg, plan, ledger_path) -> str:
         got = {c: R.get(task=task, exp="ablations", samples=1, runs=abl if own_encoder else cfg.runs, **kw)
                for c, kw, own_encoder in ABLATION_COLUMNS}
         rows.append([TASK_TITLE[task]] + [cell(got[c]) for c, _, _ in ABLATION_COLUMNS])
-        # the closed loop of section 4 (B = 1): the same head and episodes, sampled with CLOSED_LOOP_SAMPLER
+        # two evals of other sections on the same episodes: section 4's closed loop (B = 1, CLOSED_LOOP_SAMPLER)
+        # and the main table's no-history head (chunk 8)
         got[f"PTP chunk 1, {closed_sampler}"] = R.get(task=task, exp="verify", name="h16_ptp_s0", chunk=1,
                                                      samples=1, select="ptp")
+        got["2 frames chunk 8"] = R.get(task=task, exp="main", name="h2_ptp_s0", chunk=8, samples=1)
+        borrowed = ((f"PTP chunk 1, {closed_sampler}", "PTP chunk 1", "section 4's closed-loop sampler against "
+                     "the default one"), ("2 frames chunk 1", "2 frames chunk 8", "A.2: closed loop, no history"))
         paired += [f"- {TASK_TITLE[task]}, {a} against {b} ({why}): {paired_line([(got[a], got[b])])}"
-                   for a, b, why in ABLATION_PAIRS + ((f"PTP chunk 1, {closed_sampler}", "PTP chunk 1",
-                                                       "section 4's closed-loop sampler against the default one"),)]
+                   for a, b, why in ABLATION_PAIRS + borrowed]
     md.append(table(["task"] + [c for c, _, _ in ABLATION_COLUMNS], rows))
     md.append("\nPaired by held-out seed (a against b: the episodes only one of the two solves decide a sign test):\n")
     md += paired
