@@ -45,9 +45,14 @@ def cli_error(msg: str, code: int = 2):
 def run_main(main, cfg):
     """Run a stage's main(cfg), turning UserError into a one-line message and exit code 2."""
     try:
-        return main(cfg)
+        out = main(cfg)
+        sys.stdout.flush()  # a reader that went away shows here, inside the try, not as noise at Python's exit
+        return out
     except UserError as e:
         cli_error(str(e), e.exit_code)
+    except BrokenPipeError:  # piped into `head` or the like, which stopped reading: not an error of ours
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())  # so the exit's own flush stays quiet
+        sys.exit(141)  # what a shell reports for a process killed by SIGPIPE
     except KeyboardInterrupt:  # outside training (which saves first): every write is atomic, so no half files
         cli_error("interrupted; files on disk are either complete or as they were", 130)
 

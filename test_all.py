@@ -1004,6 +1004,17 @@ BAD_INPUT = [  # (script, arguments, runs variant, words the one-line error must
 ]
 
 
+def test_output_into_a_closed_pipe_ends_quietly(tmp_path):
+    """`python experiments.py --dry-run | head -1`: the reader stops early and the write fails with EPIPE.
+    That is the user's choice, not our error: no traceback, and the SIGPIPE exit status a shell expects."""
+    proc = subprocess.Popen([sys.executable, os.path.join(HERE, "experiments.py"), "--dry-run", "--only", "main",
+                             "--task", "lh_aloha", "--runs", str(tmp_path)], cwd=HERE, stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True)
+    proc.stdout.close()                          # gone before the plan is printed (its imports take seconds)
+    err = proc.stderr.read()
+    assert proc.wait(timeout=120) == 141 and "Traceback" not in err and "Exception ignored" not in err, err
+
+
 def test_bad_input_one_line_exit_2_nothing_touched(bad_runs):
     cases = []
     for script, args, variant, _ in BAD_INPUT:
