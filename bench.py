@@ -21,9 +21,11 @@ The table's last column says whether a target is met (PASS / MISS), whatever the
    dropped as warm-up. Targets: cached >= 20x uncached at To = 16; the cached run's own peak memory
    nearly flat in To (To 16 <= 1.5x To 2) while the uncached one grows.
 2. Verification overhead. One policy query as infer.py times it (head.sample_actions + verify_select)
-   for ONE environment, B = 1, 5, 10 candidates, DDIM 10 steps (the default) and DDPM 100 steps, with a
-   randomly initialised head of the default size (width 64, 3 layers, To 16, H 32): latency does not
-   depend on the weights. Targets: B = 5 <= 1.5x B = 1; B = 5 median <= 25 ms.
+   for ONE environment, B = 1, 5, 10 candidates, DDIM 10 steps and DDPM 100 steps (infer.py's default),
+   with a randomly initialised head of the default size (width 64, 3 layers, To 16, H 32): latency does
+   not depend on the weights. Then DDIM for infer.py's batch of 50 environments, where B costs nearly
+   B-fold (the batch is compute-bound already at B = 1). Targets, one environment: B = 5 <= 1.5x B = 1;
+   B = 5 median <= 25 ms.
 3. Rolling encoder buffer. The encoder's cost per control step with infer.py's history buffer (encode
    the newest frame only) vs re-encoding all To = 16 frames of the window, for 1 environment and for 50
    in lockstep (infer.py's default --episodes).
@@ -307,7 +309,10 @@ def caching(cfg: Config, hs: tuple) -> dict:
 
 
 # ----------------------------------------------------------------------------------------------
-# 2. verification overhead: one policy query for one environment
+# 2. verification overhead: one policy query, for one environment and for infer.py's batch of 50
+
+EVAL_ENVS = 50                    # infer.py steps all its episodes together: --episodes 50 is one batch of 50
+
 
 def default_head():
     """A head of the default size, randomly initialised -> (model in eval mode, schedule, To, H)."""
@@ -321,34 +326,42 @@ def default_head():
 
 @torch.no_grad()
 def verification(cfg: Config) -> dict:
+    """B / B=1 of a query depends on how many environments share it. One environment (a deployed robot): a
+    B = 1 call is mostly fixed overhead, which B = 10 shares. infer.py's 50 (an evaluation): the B = 1 call
+    already denoises 50 sequences, so the batch is compute-bound and B multiplies its cost nearly B-fold."""
     model, sched, To, H = default_head()
     g = torch.Generator().manual_seed(0)
-    tokens = torch.randn(1, To, model.cfg.obs_dim, generator=g)  # (1, To, E+P): one environment
-    valid = torch.ones(1, To - 1, dtype=torch.bool)  # (1, To-1): mid-episode, every past token exists
-    executed = torch.rand(1, To - 1, A, generator=g) * 2 - 1  # (1, To-1, A)
+    inputs = {}
+    for n in (1, EVAL_ENVS):
+        inputs[n] = (torch.randn(n, To, model.cfg.obs_dim, generator=g),      # (n, To, E+P)
+                     torch.ones(n, To - 1, dtype=torch.bool),                 # (n, To-1): mid-episode, all past valid
+                     torch.rand(n, To - 1, A, generator=g) * 2 - 1)           # (n, To-1, A): executed actions
 
-    def query(method, steps, B):  # the block infer.py times as "policy query"
-        cand = head.sample_actions(model, sched, tokens, B, g, method, steps, past_valid=valid)  # (1, B, H, A)
-        head.verify_select(cand, executed, valid)  # (1,)
+    def query(method, steps, B, n):  # the block infer.py times as "policy query"
+        tokens, valid, executed = inputs[n]
+        cand = head.sample_actions(model, sched, tokens, B, g, method, steps, past_valid=valid)  # (n, B, H, A)
+        head.verify_select(cand, executed, valid)  # (n,)
 
-    variants = [("ddim", 10, B) for B in CANDIDATES] + [("ddpm", sched.T, B) for B in CANDIDATES]
-    n_ddpm = max(2, cfg.queries // 6)
+    # DDIM-10 at both sizes, DDPM-100 for one environment only (at 50 a B = 10 query takes seconds)
+    kinds = (("ddim", 10, 1), ("ddpm", sched.T, 1), ("ddim", 10, EVAL_ENVS))
+    variants = [(m, steps, B, n) for m, steps, n in kinds for B in CANDIDATES]
+    every = max(1, cfg.queries // max(2, cfg.queries // 6))  # the costly kinds are timed every 6th round
     times = {v: [] for v in variants}
     for v in variants:  # warm-up
         query(*v)
     for r in range(cfg.queries):
-        todo = [v for v in variants if v[0] == "ddim" or r % max(1, cfg.queries // n_ddpm) == 0]
+        todo = [v for v in variants if (v[0], v[3]) == ("ddim", 1) or r % every == 0]
         for v in rotated(todo, r):
             times[v].append(timed(lambda: query(*v)))
     res = {}
-    for method, steps in (("ddim", 10), ("ddpm", sched.T)):
-        row = {f"B{B}": stats_ms(times[(method, steps, B)]) for B in CANDIDATES}
+    for method, steps, n in kinds:
+        row = {f"B{B}": stats_ms(times[(method, steps, B, n)]) for B in CANDIDATES}
         for B in CANDIDATES[1:]:
             row[f"B{B}_over_B1"] = row[f"B{B}"]["median_ms"] / row["B1"]["median_ms"]
-        res[f"{method}{steps}"] = row
+        res[f"{method}{steps}" + (f"_{n}envs" if n > 1 else "")] = row
     return {"head": {"width": model.cfg.width, "layers": model.cfg.layers, "To": To, "H": H,
-                     "params": sum(p.numel() for p in model.parameters())}, "envs": 1,
-            "threads": torch.get_num_threads(), **res}
+                     "params": sum(p.numel() for p in model.parameters())},
+            "threads": torch.get_num_threads(), **res}  # a key ending _50envs: 50 environments, else one
 
 
 # ----------------------------------------------------------------------------------------------
@@ -537,7 +550,7 @@ def table_rows(rep: dict, hs: tuple) -> list:
             note = f"whole process {whole:.2f}x" + (f"; target <= 1.5x: {verdict(own <= 1.5)}" if mode == "cached" else "")
             rows.append(("caching", f"{mode} own peak memory To=16 / To=2", f"{own:.2f}x", note))
     v = rep["verification"]
-    for key in ("ddim10", "ddpm100"):
+    for key in ("ddim10", "ddpm100", f"ddim10_{EVAL_ENVS}envs"):
         for B in CANDIDATES:
             s = v[key][f"B{B}"]
             note = ""

@@ -1354,6 +1354,7 @@ def test_bench_quick_writes_every_section(tmp_path):
         assert c[h]["cached"]["samples_per_s"] > 0 and c[h]["uncached"]["peak_rss_delta_mb"] > 0
     assert c["16"]["uncached"]["peak_rss_delta_mb"] > c["2"]["uncached"]["peak_rss_delta_mb"]  # 8x the frames
     assert set(saved["verification"]["ddim10"]) >= {"B1", "B5", "B10", "B5_over_B1"}
+    assert set(saved["verification"][f"ddim10_{bench.EVAL_ENVS}envs"]) >= {"B1", "B10", "B10_over_B1"}
     assert set(saved["environment"]) == set(envs.TASKS)
     assert all(saved["stages"][s]["seconds"] is None and "not recorded" in saved["stages"][s]["note"]
                for s in ("demos", "encoder", "cache", "head", "eval"))  # no runs folder: nothing to read
