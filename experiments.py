@@ -56,6 +56,9 @@ import predictability
 import report
 import train
 
+UNCACHED_STEP_COST = 15  # an h16 --no-cache step against a cached one: 15x in session 17's caching run (6.7-7.0
+#                          against 0.4-0.5 steps/s, each beside one other job), 17x in bench.py. Without it
+#                          start_order ran the 300-step uncached head, the longest job, after the cached ones.
 EXPERIMENTS = ("main", "history", "diagnostic", "verify", "predictability", "caching", "ablations", "budget")
 TASKS = ("lh_aloha", "lh_square", "square")
 SAMPLES = (1, 3, 5, 10)              # verification budgets
@@ -210,6 +213,7 @@ class Plan:
                 return False
             return same_config(ck["config"], want)
         cost = want.steps * want.batch_size * (want.history + want.future)
+        cost *= UNCACHED_STEP_COST if want.no_cache else 1
         return self.add(Job(f"{runs}/{task} head {name}", argv + ["--runs", runs], exp, deps, check, path, cost)), name
 
     def eval(self, task, exp, head_key_name, samples=1, select="ptp", chunk=8, corrupt="none", runs=None,

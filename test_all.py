@@ -1615,6 +1615,15 @@ def test_experiments_evaluate_each_head_before_training_the_next():
     assert all(n.startswith("h16_") for n in names[:8]) and all(n.startswith("h2_") for n in names[8:])
 
 
+def test_experiments_start_the_uncached_heads_by_their_real_cost():
+    """An uncached step runs the encoder on every frame of the window: the 300-step uncached head is the
+    caching experiment's longest job and starts before the cached ones, not last beside an idle core."""
+    plan = experiments.build_plan(experiments.Config(), ["caching"], ["lh_aloha"])
+    heads = {k.split(" head ")[1]: k for k in plan.jobs if " head " in k}
+    order = experiments.start_order(plan, list(heads.values()), {k: 1 for k in heads.values()})
+    assert order[0] == heads[f"h16_ptp_s0_nocache_{max(experiments.UNCACHED_STEPS)}steps"], order
+
+
 def test_experiments_redo_a_done_job_whose_input_was_just_redone():
     """An evaluation whose file matches the head on disk counts as done when the run starts, while that head
     is about to be retrained (say at another --head-steps). Once the new head exists, the evaluation must
