@@ -104,7 +104,8 @@ class Job:
     deps: list = field(default_factory=list)
     check: object = None     # () -> True when the job's artefact exists and matches its inputs
     artefact: str = ""       # the model file a training job writes (its checkpoint records the training time)
-    cost: float = 0.0        # rough relative run time of a head (steps x batch x action tokens): see start_order
+    cost: float = 0.0        # rough relative run time of a head (steps x batch x tokens, x UNCACHED_STEP_COST
+    #                          without the cache): see start_order
 
     @property
     def command(self):
