@@ -57,7 +57,7 @@ import report
 import train
 
 UNCACHED_STEP_COST = 15  # an h16 --no-cache step against a cached one: 15x in session 17's caching run (6.7-7.0
-#                          against 0.4-0.5 steps/s, each beside one other job), 17x in bench.py. Without it
+#                          against 0.4-0.5 steps/s, each beside one other job), 13-18x in bench.py. Without it
 #                          start_order ran the 300-step uncached head, the longest job, after the cached ones.
 EXPERIMENTS = ("main", "history", "diagnostic", "verify", "predictability", "caching", "ablations", "budget")
 TASKS = ("lh_aloha", "lh_square", "square")
