@@ -345,7 +345,8 @@ def verification(cfg: Config) -> dict:
     # DDIM-10 at both sizes, DDPM-100 for one environment only (at 50 a B = 10 query takes seconds)
     kinds = (("ddim", 10, 1), ("ddpm", sched.T, 1), ("ddim", 10, EVAL_ENVS))
     variants = [(m, steps, B, n) for m, steps, n in kinds for B in CANDIDATES]
-    every = max(1, cfg.queries // max(2, cfg.queries // 6))  # the costly kinds are timed every 6th round
+    n_costly = max(2, cfg.queries // 6)          # the costly kinds (DDPM, 50 envs) get a sixth of the timings
+    every = max(1, cfg.queries // n_costly)      # ... spread evenly over the rounds
     times = {v: [] for v in variants}
     for v in variants:  # warm-up
         query(*v)
