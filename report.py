@@ -2,6 +2,11 @@
 
 Each number is read from an artefact that is CURRENT (its job's hash check passes); anything missing
 or stale is shown as "—" with the command that makes it, so the report never mixes old and new runs.
+
+Run on its own, it compares evaluations of the same held-out seeds episode by episode, the paired counts
+the README quotes beside its tables:
+
+    python report.py --pairs runs/lh_square/eval_h16_ptp_s0_1.json:runs/lh_square/eval_h16_noptp_s0_1.json
 """
 from __future__ import annotations
 
@@ -11,6 +16,7 @@ import math
 import os
 import platform
 import time
+from dataclasses import dataclass, field
 
 import numpy as np
 import torch
@@ -488,3 +494,50 @@ def plan_name(plan, task, exp, kw, seed):
     from experiments import head_args
     kw = dict(kw)
     return head_args(task, steps=plan.cfg.head_steps, seed=seed, **kw)[1]
+
+
+# ----------------------------------------------------------------------------------------------
+# python report.py --pairs A:B,...: paired comparisons of any evaluations, the same test as the report's
+
+@dataclass
+class Config:
+    """Compare evaluations of the same held-out seeds episode by episode (A against B): success counts,
+    discordant episodes and the sign test, for each pair and pooled over all of them."""
+    pairs: str = field(default="", metadata={"help": "comma-separated A:B pairs of infer.py eval JSONs, e.g. "
+                                                     "runs/square/eval_h16_ptp_s0_1.json:runs/square/eval_h2_ptp_s0_1.json"})
+
+
+def load_eval(path):
+    if not os.path.isfile(path):
+        raise cli.UserError(f"--pairs: {path} not found; infer.py writes runs/<task>/eval_<head>_<B>.json")
+    res = read_json(path)
+    if not isinstance(res, dict) or not isinstance(res.get("episodes"), list) or "success_rate" not in res:
+        raise cli.UserError(f"--pairs: {path} is not an evaluation JSON of infer.py (no episodes in it)")
+    return res
+
+
+def compare(cfg: Config) -> list:
+    """-> one line per pair, then the pooled line (also printed)."""
+    items = [p for p in cfg.pairs.split(",") if p.strip()]
+    if not items or any(p.count(":") != 1 for p in items):
+        raise cli.UserError("--pairs must be comma-separated A.json:B.json pairs, e.g. --pairs "
+                            "runs/square/eval_h16_ptp_s0_1.json:runs/square/eval_h2_ptp_s0_1.json")
+    pairs, lines = [], []
+    for item in items:
+        a_path, b_path = (p.strip() for p in item.split(":"))
+        a, b = load_eval(a_path), load_eval(b_path)
+        try:
+            w, l = discordant(a, b)
+        except ValueError as e:
+            raise cli.UserError(f"--pairs {a_path}:{b_path}: {e}")
+        n, ka, kb = len(a["episodes"]), sum(e["success"] for e in a["episodes"]), sum(e["success"] for e in b["episodes"])
+        lines.append(f"{a_path} {ka}/{n} against {b_path} {kb}/{n}: discordant episodes {w}:{l}, "
+                     f"sign test p = {sign_test(w, l):.3f}")
+        pairs.append((a, b))
+    lines.append("pooled: " + paired_line(pairs))
+    print("\n".join(lines))
+    return lines
+
+
+if __name__ == "__main__":
+    cli.run_main(compare, cli.parse_config(Config))

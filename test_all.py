@@ -1659,6 +1659,29 @@ def test_paired_sign_test_counts_only_the_discordant_episodes():
         report.discordant(a, {"episodes": a["episodes"][:-1]})
 
 
+def test_report_pairs_command_compares_evals_by_seed(tmp_path, capsys):
+    """python report.py --pairs A:B,C:D prints each pair's counts and the pooled test; bad input is one line, exit 2."""
+    ep = lambda won, n=20: {"episodes": [{"seed": 1_000_000 + i, "success": won(i)} for i in range(n)],
+                            "success_rate": sum(map(won, range(n))) / n}
+    files = {}
+    for name, res in {"a": ep(lambda i: i < 12), "b": ep(lambda i: 2 <= i < 4 or i >= 18), "c": ep(lambda i: i < 5),
+                      "d": ep(lambda i: i < 3), "short": ep(lambda i: True, 19), "junk": {"config": {}}}.items():
+        files[name] = str(tmp_path / f"eval_{name}.json")
+        with open(files[name], "w") as fh:
+            json.dump(res, fh)
+    lines = report.compare(report.Config(pairs=f"{files['a']}:{files['b']}, {files['c']}:{files['d']}"))
+    assert lines[0] == f"{files['a']} 12/20 against {files['b']} 4/20: discordant episodes 10:2, sign test p = 0.039"
+    assert lines[1].endswith("5/20 against " + files["d"] + " 3/20: discordant episodes 2:0, sign test p = 0.500")
+    assert lines[2] == "pooled: 2 paired evals, mean gain +25.0 pts, discordant episodes 12:2, sign test p = 0.013"
+    assert capsys.readouterr().out.splitlines() == lines
+    for pairs, msg in [("", "comma-separated A.json:B.json"), (files["a"], "comma-separated A.json:B.json"),
+                       (f"{files['a']}:{tmp_path}/none.json", "none.json not found"),
+                       (f"{files['a']}:{files['junk']}", "not an evaluation JSON"),
+                       (f"{files['a']}:{files['short']}", "different initial states")]:
+        with pytest.raises(SystemExit) as exit_:
+            cli.run_main(report.compare, report.Config(pairs=pairs))
+        assert exit_.value.code == 2 and msg in capsys.readouterr().err
+
 def test_runs_folder_has_one_spelling(tmp_path, monkeypatch):
     """Job keys (and the ledger's wall times) start with the --runs folder: every spelling of one folder must
     give the same keys."""
