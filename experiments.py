@@ -12,7 +12,8 @@ rewrites the report. A training job killed mid-run continues from its resumable 
     history         PTP heads at history 2, 4, 8, 16                                  Fig. 6
     diagnostic      h16 heads (PTP, no-PTP) with the history shuffled / truncated     (ours)
     verify          B = 1, 3, 5, 10, PTP pick vs random pick: closed loop (chunk 1,   Fig. 7
-                    DDIM-10 for its cost) and an under-trained (1,000-step) head
+                    DDIM-10 for its cost; B = 1, 5 also with DDPM) and an under-trained
+                    (1,000-step) head
     predictability  eps_expert / eps_policy, K = 1 and 15, for c = none/half/full     Fig. 2, 5
     caching         success vs training minutes, cached vs uncached (--no-cache)      Fig. 8
     ablations       encoder- vs decoder-PTP (A.1), chunk 1 vs 8 (A.2), past actions   App. A
@@ -67,6 +68,8 @@ DEFAULT_SAMPLER = (infer.Config.method, infer.Config.denoise_steps)   # infer.py
 CLOSED_LOOP_SAMPLER = ("ddim", 10)   # verify's closed-loop evals sample with DDIM in 10 steps instead: chunk 1
                                      # queries the policy 8x as often and B = 10 denoises 10 candidates a query;
                                      # session 16, lh_square, B = 1: 58 s with DDIM-10, 432 s with DDPM; B = 10 ~5x
+DEFAULT_CLOSED_LOOP_SAMPLES = (1, 5)  # ... and the closed loop with the default sampler at the paper's 1 -> 5 only:
+                                     # a B = 5 DDPM closed-loop eval took 16-19 min on one thread (session 17)
 CACHED_STEPS = (1000, 2000, 3000)    # caching curve: shorter cached runs (+ the main 4000-step head) ...
 UNCACHED_STEPS = (150, 300)          # ... against uncached runs of comparable wall-clock time
 REPORT_SEEDS = 3                     # the main table shows every training seed 0..2 that exists (paper: 3)
@@ -254,11 +257,12 @@ class Plan:
         files = [s + ".npz" for s in stems]
         out = os.path.join(self.cfg.runs, task, "predictability.json")
 
-        def check():
+        def check():  # the rollouts by file name: their stored paths are spelled as on the command line that ran
             res = report.read_json(out)
-            if not res or res.get("folds") != predictability.Config.folds or set(res["rollouts"]) != set(files):
+            got = {os.path.basename(f): r for f, r in (res or {}).get("rollouts", {}).items()}
+            if not res or res.get("folds") != predictability.Config.folds or set(got) != set(map(os.path.basename, files)):
                 return False
-            return all(os.path.exists(f) and res["rollouts"][f]["hash"] == cli.file_hash(f) for f in files) \
+            return all(os.path.exists(f) and got[os.path.basename(f)]["hash"] == cli.file_hash(f) for f in files) \
                 and res["expert"]["hash"] == cli.file_hash(data.demos_path(self.cfg.runs, task))
         deps = [self.eval_key[s] for s in stems]
         argv = ["predictability.py", "--task", task, "--rollouts", ",".join(files), "--out", out,
@@ -302,8 +306,9 @@ def build_plan(cfg: Config, experiments, tasks) -> Plan:
                 p.eval(task, exp, p.head(task, exp, 2))
             elif exp == "verify":
                 under = p.head(task, exp, 16, steps=UNDER_TRAINED_STEPS, name=f"h16_ptp_s0_{UNDER_TRAINED_STEPS}steps")
-                for h, chunk, sampler in ((ptp16, 1, CLOSED_LOOP_SAMPLER), (under, 8, DEFAULT_SAMPLER)):
-                    for b in SAMPLES:
+                for h, chunk, sampler, budgets in ((ptp16, 1, CLOSED_LOOP_SAMPLER, SAMPLES), (under, 8, DEFAULT_SAMPLER,
+                                                   SAMPLES), (ptp16, 1, DEFAULT_SAMPLER, DEFAULT_CLOSED_LOOP_SAMPLES)):
+                    for b in budgets:
                         for sel in ("ptp", "random") if b > 1 else ("ptp",):
                             p.eval(task, exp, h, samples=b, select=sel, chunk=chunk, sampler=sampler)
             elif exp == "predictability":

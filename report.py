@@ -219,7 +219,7 @@ def experiment_time(R, ledger, exp, task):
 
 def write(cfg, plan, ledger_path) -> str:
     from experiments import (MAIN, SAMPLES, CACHED_STEPS, UNCACHED_STEPS, UNDER_TRAINED_STEPS, DEFAULT_SAMPLER,
-                             CLOSED_LOOP_SAMPLER, TASKS, EXPERIMENTS, BUDGET_TASKS, budget_name, budget_recipes)
+                             CLOSED_LOOP_SAMPLER, DEFAULT_CLOSED_LOOP_SAMPLES, TASKS, EXPERIMENTS, BUDGET_TASKS, budget_name, budget_recipes)
     R, out_dir, ledger = Results(plan), cfg.runs, read_json(ledger_path) or {"jobs": {}, "sessions": []}
     fig = lambda name: os.path.join(out_dir, f"fig_{name}.png")
     md = [f"# Results\n\nWritten by `python experiments.py` on {time.strftime('%Y-%m-%d %H:%M')} "
@@ -284,7 +284,7 @@ def write(cfg, plan, ledger_path) -> str:
         rows = [["expert demos", "—"] + [f"{pj['expert']['eps'][str(k)]:.5f} / 1.00" for k in pj["windows"]]]
         groups[TASK_TITLE[task]] = {}
         for f, r in pj["rollouts"].items():
-            res = read_json(f[:-len(".npz")] + ".json")
+            res = read_json(os.path.join(out_dir, task, os.path.basename(f))[:-len(".npz")] + ".json")  # f: as run
             name = os.path.basename(f)[len("eval_"):-len(".npz")]
             rows.append([name, f"{res['success_rate']:.2f}" if res else "?"] +
                         [f"{r['eps'][str(k)]:.5f} / {r['ratio'][str(k)]:.2f}" for k in pj["windows"]])
@@ -309,35 +309,42 @@ def write(cfg, plan, ledger_path) -> str:
     md.append("\n![history](fig_history.png)\n")
 
     # ---- 4. verification
-    closed_sampler = infer.sampler_name(*CLOSED_LOOP_SAMPLER).upper()
+    closed_sampler, default_sampler = (infer.sampler_name(*sm) for sm in (CLOSED_LOOP_SAMPLER, DEFAULT_SAMPLER))
     md.append(f"\n## 4. Verification budget (paper Fig. 7): B candidates, PTP pick vs random pick\n\nTwo settings "
-              f"where a pick can matter: the h16 PTP head run closed loop (chunk 1, sampled with {closed_sampler} "
-              f"to keep its cost in bounds), and an under-trained head ({UNDER_TRAINED_STEPS} steps instead of "
-              f"{plan.cfg.head_steps}) at chunk 8 with the default sampler. B = 1 is plain sampling.\n")
-    settings = (("closed loop", "h16_ptp_s0", 1), ("under-trained", f"h16_ptp_s0_{UNDER_TRAINED_STEPS}steps", 8))
+              f"where a pick can matter: the h16 PTP head run closed loop (chunk 1, sampled with "
+              f"{closed_sampler.upper()} to keep its cost in bounds, and at B = "
+              f"{', '.join(map(str, DEFAULT_CLOSED_LOOP_SAMPLES))} also with the default sampler, "
+              f"{default_sampler.upper()}), and an under-trained head ({UNDER_TRAINED_STEPS} steps instead of "
+              f"{plan.cfg.head_steps}) at chunk 8 with the default sampler. B = 1 is plain sampling; a blank cell "
+              f"is a budget not planned.\n")
+    settings = ((f"closed loop, {closed_sampler.upper()}", "h16_ptp_s0", 1, closed_sampler, SAMPLES),
+                (f"closed loop, {default_sampler.upper()}", "h16_ptp_s0", 1, default_sampler, DEFAULT_CLOSED_LOOP_SAMPLES),
+                ("under-trained", f"h16_ptp_s0_{UNDER_TRAINED_STEPS}steps", 8, default_sampler, SAMPLES))
     pooled = {c: [] for c in VERIFY_COMPARISONS}
     for task in TASKS:
         rows, series, outcomes, pairs = [], {}, {}, {c: [] for c in VERIFY_COMPARISONS}
-        for setting, name, chunk in settings:
-            got = {sel: [R.get(task=task, exp="verify", name=name, chunk=chunk, samples=b,
-                               select="ptp" if b == 1 else sel) for b in SAMPLES] for sel in ("ptp", "random")}
-            for c, pair in verify_pairs(got, SAMPLES).items():
+        for setting, name, chunk, sampler, budgets in settings:
+            got = {sel: [R.get(task=task, exp="verify", name=name, chunk=chunk, samples=b, sampler=sampler,
+                               select="ptp" if b == 1 else sel) for b in budgets] for sel in ("ptp", "random")}
+            for c, pair in verify_pairs(got, budgets).items():
                 pairs[c] += pair
             outcomes[f"{setting}, B=1"] = got["ptp"][:1]   # which failures a pick removes: memory or manipulation
-            outcomes.update({f"{setting}, {sel} pick, B>1 pooled": got[sel][1:] for sel in ("ptp", "random")})
+            outcomes.update({f"{setting}, {sel} pick, B = {', '.join(map(str, budgets[1:]))}": got[sel][1:]
+                             for sel in ("ptp", "random")})
             for sel, res in got.items():
-                pts = [(b, None if r is None else r["success_rate"]) for b, r in zip(SAMPLES, res)]
+                pts = [(b, None if r is None else r["success_rate"]) for b, r in zip(budgets, res)]
                 series[f"{setting}, {sel}"] = pts
-                rows.append([setting, sel] + ["—" if y is None else f"{y:.2f}" for _, y in pts])
+                rate = dict(pts)
+                rows.append([setting, sel] + ["" if b not in rate else "—" if rate[b] is None else f"{rate[b]:.2f}"
+                                              for b in SAMPLES])
         md.append(f"**{TASK_TITLE[task]}**\n")
         md.append(table(["setting", "pick"] + [f"B={b}" for b in SAMPLES], rows) + "\n")
         md.append("Paired by seed:\n\n" + "".join(f"- {c}: {paired_line(pairs[c])}\n" for c in VERIFY_COMPARISONS))
         for c in VERIFY_COMPARISONS:
             pooled[c] += pairs[c]
         if any(r for rs in outcomes.values() for r in rs):
-            md.append(f"\nHow the episodes ended, B > 1 pooled over B = {', '.join(map(str, SAMPLES[1:]))} (does a "
-                      f"pick remove the memory failures, WRONG ..., or the manipulation ones?):\n\n"
-                      + outcome_table(outcomes, first="setting") + "\n")
+            md.append("\nHow the episodes ended, each pick's B > 1 pooled (does a pick remove the memory failures, "
+                      "WRONG ..., or the manipulation ones?):\n\n" + outcome_table(outcomes, first="setting") + "\n")
         if any(y is not None for pts in series.values() for _, y in pts):
             plots.lines(fig(f"verify_{task}"), f"Verification budget: {TASK_TITLE[task]}", series, "samples B")
             md.append(f"![verify {task}](fig_verify_{task}.png)\n")
@@ -391,10 +398,10 @@ def write(cfg, plan, ledger_path) -> str:
         rows.append([TASK_TITLE[task]] + [cell(got[c]) for c, _, _ in ABLATION_COLUMNS])
         # two evals of other sections on the same episodes: section 4's closed loop (B = 1, CLOSED_LOOP_SAMPLER)
         # and the main table's no-history head (chunk 8)
-        got[f"PTP chunk 1, {closed_sampler}"] = R.get(task=task, exp="verify", name="h16_ptp_s0", chunk=1,
-                                                     samples=1, select="ptp")
+        got[f"PTP chunk 1, {closed_sampler.upper()}"] = R.get(task=task, exp="verify", name="h16_ptp_s0", chunk=1,
+                                                             samples=1, select="ptp", sampler=closed_sampler)
         got["2 frames chunk 8"] = R.get(task=task, exp="main", name="h2_ptp_s0", chunk=8, samples=1)
-        borrowed = ((f"PTP chunk 1, {closed_sampler}", "PTP chunk 1", "section 4's closed-loop sampler against "
+        borrowed = ((f"PTP chunk 1, {closed_sampler.upper()}", "PTP chunk 1", "section 4's closed-loop sampler against "
                      "the default one"), ("2 frames chunk 1", "2 frames chunk 8", "A.2: closed loop, no history"))
         paired += [f"- {TASK_TITLE[task]}, {a} against {b} ({why}): {paired_line([(got[a], got[b])])}"
                    for a, b, why in ABLATION_PAIRS + borrowed]

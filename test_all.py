@@ -1544,16 +1544,22 @@ def test_experiments_plan_pairs_every_policy_and_shares_jobs(monkeypatch):
         assert e["head_key"] in plan.jobs[e["key"]].deps
     with pytest.raises(cli.UserError, match="--only"):
         experiments.parse_list("main,nope", experiments.EXPERIMENTS, "--only")
-    # verify: closed loop (chunk 1) samples with DDIM-10 for its cost, in its own files; chunk 8 keeps DDPM
+    # verify: closed loop (chunk 1) samples with DDIM-10 for its cost, in its own files, and at B = 1, 5 also with
+    # DDPM (B = 1 is the ablations' own eval, one job); chunk 8 keeps DDPM
     verify = [e for e in plan.evals if e["exp"] == "verify" and e["task"] == "lh_aloha"]
-    assert len(verify) == 14 and {e["sampler"] for e in verify if e["chunk"] == 1} == {"ddim10"}
+    closed_ddpm = {(e["samples"], e["select"]) for e in verify if e["chunk"] == 1 and e["sampler"] == "ddpm"}
+    assert len(verify) == 17 and closed_ddpm == {(1, "ptp"), (5, "ptp"), (5, "random")}
+    assert sorted((e["chunk"], e["sampler"]) for e in verify) == [(1, "ddim10")] * 7 + [(1, "ddpm")] * 3 + [(8, "ddpm")] * 7
+    ablation_b1 = [e["key"] for e in plan.evals if e["exp"] == "ablations" and e["task"] == "lh_aloha"
+                   and e["name"] == "h16_ptp_s0" and e["chunk"] == 1]
+    assert ablation_b1 == [e["key"] for e in verify if e["chunk"] == 1 and e["sampler"] == "ddpm" and e["samples"] == 1]
     for e in verify:
         argv = plan.jobs[e["key"]].argv
-        closed = e["chunk"] == 1
-        assert ("--method" in argv) == closed and e["stem"].endswith("_ddim10") == closed, argv
-        if closed:
+        ddim = e["sampler"] == "ddim10"
+        assert ("--method" in argv) == ddim and e["stem"].endswith("_ddim10") == ddim, argv
+        if ddim:
             assert argv[argv.index("--method") + 1:argv.index("--method") + 4] == ["ddim", "--denoise-steps", "10"]
-        assert cli.parse_config(infer.Config, argv[1:]).method == ("ddim" if closed else "ddpm")
+        assert cli.parse_config(infer.Config, argv[1:]).method == ("ddim" if ddim else "ddpm")
     assert {e["sampler"] for e in plan.evals if e["exp"] != "verify"} == {"ddpm"}
     # budget: the three diffusion rows again at each of BUDGETS, beside the main heads' own (shared) evals
     budget = [e for e in plan.evals if e["exp"] == "budget"]
@@ -1691,6 +1697,30 @@ def test_runs_folder_has_one_spelling(tmp_path, monkeypatch):
     outside = str(tmp_path.parent / "elsewhere")                          # not under the working directory
     assert experiments.canonical_runs(outside) == outside and experiments.canonical_runs("..") == str(tmp_path.parent)
 
+
+def test_predictability_job_stays_done_from_another_working_directory(tmp_path, monkeypatch):
+    """predictability.json stores its rollouts' paths as spelled on the command line that ran: from another working
+    directory (--runs spelled as an absolute path) the job must still count as done, not be fitted again."""
+    def job(runs):
+        plan = experiments.build_plan(experiments.Config(runs=runs), ("predictability",), ("lh_aloha",))
+        return plan.jobs[f"{experiments.canonical_runs(runs)}/lh_aloha predictability"]
+    monkeypatch.chdir(tmp_path)
+    (tmp_path / "sub").mkdir()
+    argv = job("runs").argv
+    files = argv[argv.index("--rollouts") + 1].split(",")
+    assert files[0].startswith("runs/lh_aloha/eval_")
+    for f in files + [data.demos_path("runs", "lh_aloha")]:
+        os.makedirs(os.path.dirname(f), exist_ok=True)
+        open(f, "wb").write(f.encode())                                  # stand-ins: only their hashes matter
+    res = {"folds": predictability.Config.folds, "expert": {"hash": cli.file_hash(data.demos_path("runs", "lh_aloha"))},
+           "rollouts": {f: {"hash": cli.file_hash(f)} for f in files}}
+    with open("runs/lh_aloha/predictability.json", "w") as fh:
+        json.dump(res, fh)
+    assert job("runs").check()
+    monkeypatch.chdir(tmp_path / "sub")
+    assert job(str(tmp_path / "runs")).check()                           # paths now /tmp/.../runs/lh_aloha/...
+    open(str(tmp_path / files[-1]), "ab").write(b"changed")
+    assert not job(str(tmp_path / "runs")).check()                       # a rollout that changed still counts
 
 def test_verify_pairs_compare_each_pick_with_the_right_baseline():
     """The verification report's four comparisons pair the right evaluations: the PTP pick against the random
