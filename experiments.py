@@ -306,8 +306,9 @@ def build_plan(cfg: Config, experiments, tasks) -> Plan:
                 p.eval(task, exp, p.head(task, exp, 2))
             elif exp == "verify":
                 under = p.head(task, exp, 16, steps=UNDER_TRAINED_STEPS, name=f"h16_ptp_s0_{UNDER_TRAINED_STEPS}steps")
-                for h, chunk, sampler, budgets in ((ptp16, 1, CLOSED_LOOP_SAMPLER, SAMPLES), (under, 8, DEFAULT_SAMPLER,
-                                                   SAMPLES), (ptp16, 1, DEFAULT_SAMPLER, DEFAULT_CLOSED_LOOP_SAMPLES)):
+                settings = ((ptp16, 1, CLOSED_LOOP_SAMPLER, SAMPLES), (under, 8, DEFAULT_SAMPLER, SAMPLES),
+                            (ptp16, 1, DEFAULT_SAMPLER, DEFAULT_CLOSED_LOOP_SAMPLES))  # (head, chunk, sampler, B's)
+                for h, chunk, sampler, budgets in settings:
                     for b in budgets:
                         for sel in ("ptp", "random") if b > 1 else ("ptp",):
                             p.eval(task, exp, h, samples=b, select=sel, chunk=chunk, sampler=sampler)

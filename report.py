@@ -219,7 +219,8 @@ def experiment_time(R, ledger, exp, task):
 
 def write(cfg, plan, ledger_path) -> str:
     from experiments import (MAIN, SAMPLES, CACHED_STEPS, UNCACHED_STEPS, UNDER_TRAINED_STEPS, DEFAULT_SAMPLER,
-                             CLOSED_LOOP_SAMPLER, DEFAULT_CLOSED_LOOP_SAMPLES, TASKS, EXPERIMENTS, BUDGET_TASKS, budget_name, budget_recipes)
+                             CLOSED_LOOP_SAMPLER, DEFAULT_CLOSED_LOOP_SAMPLES, TASKS, EXPERIMENTS, BUDGET_TASKS,
+                             budget_name, budget_recipes)
     R, out_dir, ledger = Results(plan), cfg.runs, read_json(ledger_path) or {"jobs": {}, "sessions": []}
     fig = lambda name: os.path.join(out_dir, f"fig_{name}.png")
     md = [f"# Results\n\nWritten by `python experiments.py` on {time.strftime('%Y-%m-%d %H:%M')} "
