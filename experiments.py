@@ -260,7 +260,8 @@ class Plan:
         def check():  # the rollouts by file name: their stored paths are spelled as on the command line that ran
             res = report.read_json(out)
             got = {os.path.basename(f): r for f, r in (res or {}).get("rollouts", {}).items()}
-            if not res or res.get("folds") != predictability.Config.folds or set(got) != set(map(os.path.basename, files)):
+            names = {os.path.basename(f) for f in files}
+            if not res or res.get("folds") != predictability.Config.folds or set(got) != names:
                 return False
             return all(os.path.exists(f) and got[os.path.basename(f)]["hash"] == cli.file_hash(f) for f in files) \
                 and res["expert"]["hash"] == cli.file_hash(data.demos_path(self.cfg.runs, task))

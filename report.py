@@ -319,7 +319,8 @@ def write(cfg, plan, ledger_path) -> str:
               f"{plan.cfg.head_steps}) at chunk 8 with the default sampler. B = 1 is plain sampling; a blank cell "
               f"is a budget not planned.\n")
     settings = ((f"closed loop, {closed_sampler.upper()}", "h16_ptp_s0", 1, closed_sampler, SAMPLES),
-                (f"closed loop, {default_sampler.upper()}", "h16_ptp_s0", 1, default_sampler, DEFAULT_CLOSED_LOOP_SAMPLES),
+                (f"closed loop, {default_sampler.upper()}", "h16_ptp_s0", 1, default_sampler,
+                 DEFAULT_CLOSED_LOOP_SAMPLES),
                 ("under-trained", f"h16_ptp_s0_{UNDER_TRAINED_STEPS}steps", 8, default_sampler, SAMPLES))
     pooled = {c: [] for c in VERIFY_COMPARISONS}
     for task in TASKS:
