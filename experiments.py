@@ -22,7 +22,7 @@ rewrites the report. A training job killed mid-run continues from its resumable 
                     old default) and x 12000 steps, on the two history tasks
 
     python experiments.py --only main                   # the main table, one training seed, 3 tasks (83-116 min)
-    python experiments.py --only main --head-batch 64 --head-steps 3000 --encoder-steps 4000   # another recipe
+    python experiments.py --only main --head-batch 64 --runs runs_b64   # the same at batch 64 (73 min, session 18)
     python experiments.py --only main --task lh_square  # one task
     python experiments.py --only main --seeds 3 --family diffusion   # + seeds 1, 2 of the diffusion rows
     python experiments.py                               # everything (see README for the times)
