@@ -39,6 +39,14 @@ def _axes(draw, title, ylabel, ymax, ticks=5):
     return x0, y0, x1, y1
 
 
+def _canvas(names):
+    """A white W x H canvas, widened to the right when the longest legend name would not fit in the right
+    margin (the plot area keeps its size and place). -> (image, draw)"""
+    need = 33 + max((_font().getlength(n) for n in names), default=0) + 8  # swatch, gap, text, border
+    img = Image.new("RGB", (W + max(0, math.ceil(need - RIGHT)), H), "white")
+    return img, ImageDraw.Draw(img)
+
+
 def _legend(draw, names):
     font = _font()
     for i, name in enumerate(names):
@@ -57,10 +65,9 @@ def bars(path, title, groups: dict, ylabel="success rate", ymax=1.0, refs=None, 
     """groups {group label: {series name: value or None}} -> grouped bar chart PNG. refs, in the same
     layout, draws a black tick across each bar at a reference value (the paper's number); hline, a dashed
     line across the chart (the expert's ratio, 1)."""
-    img = Image.new("RGB", (W, H), "white")
-    draw = ImageDraw.Draw(img)
-    x0, y0, x1, y1 = _axes(draw, title, ylabel, ymax)
     series = list(dict.fromkeys(s for g in groups.values() for s in g))
+    img, draw = _canvas(series)
+    x0, y0, x1, y1 = _axes(draw, title, ylabel, ymax)
     gw = (x1 - x0) / max(1, len(groups))
     bw = gw * 0.8 / max(1, len(series))
     font = _font(11)
@@ -95,8 +102,7 @@ def bars(path, title, groups: dict, ylabel="success rate", ymax=1.0, refs=None, 
 def lines(path, title, series: dict, xlabel, ylabel="success rate", ymax=1.0, log_x=False, ticks=None):
     """series {name: [(x, y or None), ...]} -> line chart PNG; x positions spaced evenly by rank when log_x.
     ticks: the x values labelled (default: every x of the data); the axis spans both."""
-    img = Image.new("RGB", (W, H), "white")
-    draw = ImageDraw.Draw(img)
+    img, draw = _canvas(series)
     x0, y0, x1, y1 = _axes(draw, title, ylabel, ymax)
     xs = sorted({x for pts in series.values() for x, _ in pts})
     ticks = xs if ticks is None else sorted(ticks)

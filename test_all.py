@@ -1935,3 +1935,21 @@ def test_readme_file_tree_lists_every_source_file():
     listed = {line.split()[0] for line in tree[:tree.index("```")].splitlines() if line.strip()}
     sources = {f for f in os.listdir(HERE) if f.endswith(".py")}
     assert sources <= listed, f"README's file tree misses {sorted(sources - listed)}"
+
+
+def test_plot_legend_names_are_never_cut_off(tmp_path):
+    """A legend name longer than the right margin widens the canvas instead of running off its edge
+    (session 18: "closed loop, DDPM, random" lost its last letters)."""
+    import numpy as np
+    from PIL import Image
+    import plots
+    for names in (["ptp", "random"], ["closed loop, DDPM, random", "an even longer legend name than that one, x"]):
+        path = str(tmp_path / "fig.png")
+        plots.lines(path, "t", {n: [(1, 0.5), (5, 0.9)] for n in names}, "samples B")
+        img = np.asarray(Image.open(path).convert("L"))
+        inked = np.nonzero((img < 200).any(axis=0))[0]                # columns with anything drawn in them
+        assert img.shape[1] >= plots.W and inked.max() < img.shape[1] - 4, (names, img.shape, inked.max())
+        plots.bars(path, "t", {"task": {n: 0.5 for n in names}})
+        img = np.asarray(Image.open(path).convert("L"))
+        assert np.nonzero((img < 200).any(axis=0))[0].max() < img.shape[1] - 4
+    assert img.shape[1] > plots.W                                      # the long names did widen it
