@@ -12,7 +12,7 @@ rewrites the report. A training job killed mid-run continues from its resumable 
     history         PTP heads at history 2, 4, 8, 16                                  Fig. 6
     diagnostic      h16 heads (PTP, no-PTP) with the history shuffled / truncated     (ours)
     verify          B = 1, 3, 5, 10, PTP pick vs random pick: closed loop (chunk 1,   Fig. 7
-                    DDIM-10 for its cost; B = 1, 5 also with DDPM) and an under-trained
+                    DDIM-10 for its cost; B = 1, 3, 5 also with DDPM) and an under-trained
                     (1,000-step) head
     predictability  eps_expert / eps_policy, K = 1 and 15, for c = none/half/full     Fig. 2, 5
     caching         success vs training minutes, cached vs uncached (--no-cache)      Fig. 8
@@ -68,8 +68,8 @@ DEFAULT_SAMPLER = (infer.Config.method, infer.Config.denoise_steps)   # infer.py
 CLOSED_LOOP_SAMPLER = ("ddim", 10)   # verify's closed-loop evals sample with DDIM in 10 steps instead: chunk 1
                                      # queries the policy 8x as often and B = 10 denoises 10 candidates a query;
                                      # session 16, lh_square, B = 1: 58 s with DDIM-10, 432 s with DDPM; B = 10 ~5x
-DEFAULT_CLOSED_LOOP_SAMPLES = (1, 5)  # ... and the closed loop with the default sampler at the paper's 1 -> 5 only:
-                                     # a B = 5 DDPM closed-loop eval took 16-19 min on one thread (session 17)
+DEFAULT_CLOSED_LOOP_SAMPLES = (1, 3, 5)  # ... and the closed loop with the default sampler up to the paper's B = 5:
+                                     # a B = 5 DDPM closed-loop eval took 10-19 min on one thread (sessions 17-18)
 CACHED_STEPS = (1000, 2000, 3000)    # caching curve: shorter cached runs (+ the main 4000-step head) ...
 UNCACHED_STEPS = (150, 300)          # ... against uncached runs of comparable wall-clock time
 REPORT_SEEDS = 3                     # the main table shows every training seed 0..2 that exists (paper: 3)

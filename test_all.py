@@ -1544,12 +1544,12 @@ def test_experiments_plan_pairs_every_policy_and_shares_jobs(monkeypatch):
         assert e["head_key"] in plan.jobs[e["key"]].deps
     with pytest.raises(cli.UserError, match="--only"):
         experiments.parse_list("main,nope", experiments.EXPERIMENTS, "--only")
-    # verify: closed loop (chunk 1) samples with DDIM-10 for its cost, in its own files, and at B = 1, 5 also with
+    # verify: closed loop (chunk 1) samples with DDIM-10 for its cost, in its own files, and at B = 1, 3, 5 also with
     # DDPM (B = 1 is the ablations' own eval, one job); chunk 8 keeps DDPM
     verify = [e for e in plan.evals if e["exp"] == "verify" and e["task"] == "lh_aloha"]
     closed_ddpm = {(e["samples"], e["select"]) for e in verify if e["chunk"] == 1 and e["sampler"] == "ddpm"}
-    assert len(verify) == 17 and closed_ddpm == {(1, "ptp"), (5, "ptp"), (5, "random")}
-    assert sorted((e["chunk"], e["sampler"]) for e in verify) == [(1, "ddim10")] * 7 + [(1, "ddpm")] * 3 + [(8, "ddpm")] * 7
+    assert len(verify) == 19 and closed_ddpm == {(1, "ptp"), (3, "ptp"), (3, "random"), (5, "ptp"), (5, "random")}
+    assert sorted((e["chunk"], e["sampler"]) for e in verify) == [(1, "ddim10")] * 7 + [(1, "ddpm")] * 5 + [(8, "ddpm")] * 7
     ablation_b1 = [e["key"] for e in plan.evals if e["exp"] == "ablations" and e["task"] == "lh_aloha"
                    and e["name"] == "h16_ptp_s0" and e["chunk"] == 1]
     assert ablation_b1 == [e["key"] for e in verify if e["chunk"] == 1 and e["sampler"] == "ddpm" and e["samples"] == 1]
