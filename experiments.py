@@ -70,6 +70,9 @@ CLOSED_LOOP_SAMPLER = ("ddim", 10)   # verify's closed-loop evals sample with DD
                                      # session 16, lh_square, B = 1: 58 s with DDIM-10, 432 s with DDPM; B = 10 ~5x
 DEFAULT_CLOSED_LOOP_SAMPLES = (1, 3, 5)  # ... and the closed loop with the default sampler up to the paper's B = 5:
                                      # a B = 5 DDPM closed-loop eval took 10-19 min on one thread (sessions 17-18)
+VERIFY_SETTINGS = (  # verify's evals, in the report's order: (under-trained head?, chunk, sampler, budgets B)
+    (False, 1, CLOSED_LOOP_SAMPLER, SAMPLES), (False, 1, DEFAULT_SAMPLER, DEFAULT_CLOSED_LOOP_SAMPLES),
+    (True, 8, DEFAULT_SAMPLER, SAMPLES))
 CACHED_STEPS = (1000, 2000, 3000)    # caching curve: shorter cached runs (+ the main 4000-step head) ...
 UNCACHED_STEPS = (150, 300)          # ... against uncached runs of comparable wall-clock time
 REPORT_SEEDS = 3                     # the main table shows every training seed 0..2 that exists (paper: 3)
@@ -307,12 +310,11 @@ def build_plan(cfg: Config, experiments, tasks) -> Plan:
                 p.eval(task, exp, p.head(task, exp, 2))
             elif exp == "verify":
                 under = p.head(task, exp, 16, steps=UNDER_TRAINED_STEPS, name=f"h16_ptp_s0_{UNDER_TRAINED_STEPS}steps")
-                settings = ((ptp16, 1, CLOSED_LOOP_SAMPLER, SAMPLES), (under, 8, DEFAULT_SAMPLER, SAMPLES),
-                            (ptp16, 1, DEFAULT_SAMPLER, DEFAULT_CLOSED_LOOP_SAMPLES))  # (head, chunk, sampler, B's)
-                for h, chunk, sampler, budgets in settings:
+                for under_trained, chunk, sampler, budgets in VERIFY_SETTINGS:
                     for b in budgets:
                         for sel in ("ptp", "random") if b > 1 else ("ptp",):
-                            p.eval(task, exp, h, samples=b, select=sel, chunk=chunk, sampler=sampler)
+                            p.eval(task, exp, under if under_trained else ptp16, samples=b, select=sel, chunk=chunk,
+                                   sampler=sampler)
             elif exp == "predictability":
                 stems = [p.eval(task, exp, p.head(task, exp, seed=0, **kw)) for _, kw in MAIN]
                 stems.append(p.eval(task, exp, p.head(task, exp, 16, past_tokens=7)))  # c = half

@@ -219,8 +219,8 @@ def experiment_time(R, ledger, exp, task):
 
 def write(cfg, plan, ledger_path) -> str:
     from experiments import (MAIN, SAMPLES, CACHED_STEPS, UNCACHED_STEPS, UNDER_TRAINED_STEPS, DEFAULT_SAMPLER,
-                             CLOSED_LOOP_SAMPLER, DEFAULT_CLOSED_LOOP_SAMPLES, TASKS, EXPERIMENTS, BUDGET_TASKS,
-                             budget_name, budget_recipes)
+                             CLOSED_LOOP_SAMPLER, DEFAULT_CLOSED_LOOP_SAMPLES, VERIFY_SETTINGS, TASKS, EXPERIMENTS,
+                             BUDGET_TASKS, budget_name, budget_recipes)
     R, out_dir, ledger = Results(plan), cfg.runs, read_json(ledger_path) or {"jobs": {}, "sessions": []}
     fig = lambda name: os.path.join(out_dir, f"fig_{name}.png")
     md = [f"# Results\n\nWritten by `python experiments.py` on {time.strftime('%Y-%m-%d %H:%M')} "
@@ -318,10 +318,11 @@ def write(cfg, plan, ledger_path) -> str:
               f"{default_sampler.upper()}), and an under-trained head ({UNDER_TRAINED_STEPS} steps instead of "
               f"{plan.cfg.head_steps}) at chunk 8 with the default sampler. B = 1 is plain sampling; a blank cell "
               f"is a budget not planned.\n")
-    settings = ((f"closed loop, {closed_sampler.upper()}", "h16_ptp_s0", 1, closed_sampler, SAMPLES),
-                (f"closed loop, {default_sampler.upper()}", "h16_ptp_s0", 1, default_sampler,
-                 DEFAULT_CLOSED_LOOP_SAMPLES),
-                ("under-trained", f"h16_ptp_s0_{UNDER_TRAINED_STEPS}steps", 8, default_sampler, SAMPLES))
+    settings = []  # (label, head name, chunk, sampler name, budgets B): experiments.py's VERIFY_SETTINGS
+    for under, chunk, sm, budgets in VERIFY_SETTINGS:
+        name = infer.sampler_name(*sm)
+        settings.append(("under-trained", f"h16_ptp_s0_{UNDER_TRAINED_STEPS}steps", chunk, name, budgets) if under
+                        else (f"closed loop, {name.upper()}", "h16_ptp_s0", chunk, name, budgets))
     pooled = {c: [] for c in VERIFY_COMPARISONS}
     for task in TASKS:
         rows, series, outcomes, pairs = [], {}, {}, {c: [] for c in VERIFY_COMPARISONS}
@@ -508,12 +509,15 @@ def plan_name(plan, task, exp, kw, seed):
 # ----------------------------------------------------------------------------------------------
 # python report.py --pairs A:B,...: paired comparisons of any evaluations, the same test as the report's
 
+PAIRS_EXAMPLE = "runs/square/eval_h16_ptp_s0_1.json:runs/square/eval_h2_ptp_s0_1.json"
+
+
 @dataclass
 class Config:
     """Compare evaluations of the same held-out seeds episode by episode (A against B): success counts,
     discordant episodes and the sign test, for each pair and pooled over all of them."""
-    pairs: str = field(default="", metadata={"help": "comma-separated A:B pairs of infer.py eval JSONs, e.g. "
-                                                     "runs/square/eval_h16_ptp_s0_1.json:runs/square/eval_h2_ptp_s0_1.json"})
+    pairs: str = field(default="", metadata={"help": f"comma-separated A:B pairs of infer.py eval JSONs, e.g. "
+                                                     f"{PAIRS_EXAMPLE}"})
 
 
 def load_eval(path):
@@ -529,8 +533,7 @@ def compare(cfg: Config) -> list:
     """-> one line per pair, then the pooled line (also printed)."""
     items = [p for p in cfg.pairs.split(",") if p.strip()]
     if not items or any(p.count(":") != 1 for p in items):
-        raise cli.UserError("--pairs must be comma-separated A.json:B.json pairs, e.g. --pairs "
-                            "runs/square/eval_h16_ptp_s0_1.json:runs/square/eval_h2_ptp_s0_1.json")
+        raise cli.UserError(f"--pairs must be comma-separated A.json:B.json pairs, e.g. --pairs {PAIRS_EXAMPLE}")
     pairs, lines = [], []
     for item in items:
         a_path, b_path = (p.strip() for p in item.split(":"))
