@@ -12,7 +12,8 @@ import sys
 import time
 from dataclasses import asdict, replace
 
-import mujoco
+os.environ.setdefault("MUJOCO_GL", "egl")  # as sim.py does, but mujoco is imported here first: without it, a shell
+import mujoco                              # with no display and no MUJOCO_GL aborts in the first render (glfw)
 import numpy as np
 import pytest
 import torch
