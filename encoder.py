@@ -107,8 +107,8 @@ class Encoder(nn.Module):
                  torch.arange(3, device=x.device)[None, :, None, None], rows, cols]          # (N, 3, C, C)
 
     def forward(self, images, generator=None):
-        x = images.permute(0, 3, 1, 2).float() / 127.5 - 1.0                   # (N, 3, S, S) in [-1, 1]
-        x = self.crop(x, generator)                                            # (N, 3, C, C)
+        x = self.crop(images.permute(0, 3, 1, 2), generator)                  # (N, 3, C, C) uint8, cropped first:
+        x = x.float() / 127.5 - 1.0                                           # in [-1, 1], fewer pixels to convert
         x = self.blocks(self.stem(x))                                          # (N, c3, C/8, C/8)
         return self.proj(self.pool(self.keypoints(x)))                         # (N, E)
 

@@ -51,7 +51,11 @@ def fit(cfg, model, sched, loss_fn, obs_fn, actions, win, resume_path=None, run_
     gen = torch.Generator(actions.device).manual_seed(cfg.seed)  # diffusion noise and steps
     gens = {"noise": gen, **(generators or {})}
     ema = copy.deepcopy(model).requires_grad_(False)
-    opt = torch.optim.AdamW(model.parameters(), lr=cfg.lr, betas=(0.9, 0.95), weight_decay=cfg.weight_decay)
+    # foreach: one call per update over all ~80 weight tensors instead of a Python loop over them. The same
+    # per-tensor arithmetic, so the weights come out bit-identical; measured: 7% off a head step on this CPU (session 19)
+    opt = torch.optim.AdamW(model.parameters(), lr=cfg.lr, betas=(0.9, 0.95), weight_decay=cfg.weight_decay,
+                            foreach=True)
+    ema_params, params = list(ema.parameters()), list(model.parameters())
     warm = max(1, min(cfg.warmup, cfg.steps // 10))
     cosine = lambda s: 0.5 * (1 + math.cos(math.pi * (s - warm) / max(1, cfg.steps - warm)))
     lr_sched = torch.optim.lr_scheduler.LambdaLR(opt, lambda s: (s + 1) / warm if s < warm else cosine(s))
@@ -100,8 +104,7 @@ def fit(cfg, model, sched, loss_fn, obs_fn, actions, win, resume_path=None, run_
             lr_sched.step()
             with torch.no_grad():  # EMA with DP's warm-up: early on the average follows the raw weights closely
                 decay = min(1 - (1 + step) ** -cfg.ema_power, 0.9999)
-                for p_ema, p in zip(ema.parameters(), model.parameters()):
-                    p_ema.lerp_(p, 1 - decay)
+                torch._foreach_lerp_(ema_params, params, 1 - decay)  # p_ema += (1 - decay) * (p - p_ema), each tensor
             running += loss_value
             bar.set_postfix(loss=f"{loss_value:.4f}", refresh=False)
             if (step + 1) % cfg.log_every == 0 or step + 1 == cfg.steps:
