@@ -4,6 +4,7 @@
                                # (430 s with --levers on a slow day)
     python bench.py --quick    # fewer repeats: a smoke run, rough numbers; 42 s niced on a busy 2-core box
     python bench.py --levers compile,bf16   # + section 6: the training step with each of these levers
+    python bench.py --quick --levers loops --lever-steps 12 --rounds 6   # foreach AdamW + EMA vs loops, ~4 min
 
 Prints ONE table and writes it, with the raw numbers, to --out (atomically). Machines are noisy, so
 every number is a median over repeats, the compared variants ALTERNATE within one run (A B B A ...,
@@ -57,7 +58,8 @@ busy 2-core machine: shares are indicative, absolute times are not)
   + backward ~20%, reshaping copies ~8%, GELU forward + backward ~8%, layer norm ~6%, AdamW + EMA ~5%;
   gathering the batch from the cache ~0.4%. The uncached step adds B x To = 2,048 encoder forwards.
   Tried on the step and measured (alternating, same process, 2 threads): foreach AdamW + foreach EMA
-  0.93x and foreach + hand-written attention instead of SDPA 0.92x (72.9 / 78.3 / 79.3 ms); bf16
+  0.93x and foreach + hand-written attention instead of SDPA 0.92x (72.9 / 78.3 / 79.3 ms); foreach
+  re-measured in session 19 by --levers loops at 1.02x, bit-identical weights, so train.fit now uses it; bf16
   autocast 0.40x (80 vs 202 ms: at width 64 the casts cost more than this CPU's AMX matrix units save),
   though it makes the conv encoder's training step 1.4x faster (55 vs 39 ms, batch 64). So the eager
   step is close to what PyTorch gives here. Kernel fusion does not change that: torch.compile (inductor,
@@ -65,9 +67,9 @@ busy 2-core machine: shares are indicative, absolute times are not)
   a standalone prototype of this step), after 22-41 s of compilation with an empty inductor cache.
   Section 6 (--levers) re-measures torch.compile and bf16 through train.fit itself: 0.99x and 0.40x
   (104.5 / 105.9 / 262.8 ms, session 4).
-6. Levers (only with --levers compile,bf16): train.fit's cached To = 16 step, as it is vs with
-   torch.compile(model) vs under bf16 autocast, the variants alternating round by round in this process
-   (synthetic cache, default head and batch); each variant's first call (compilation) is timed apart.
+6. Levers (only with --levers compile,bf16,loops): train.fit's cached To = 16 step, as it is vs with
+   torch.compile(model) vs under bf16 autocast vs AdamW + EMA as Python loops over the weight tensors, the
+   variants alternating round by round in this process (synthetic cache, default head and batch); each variant's first call (compilation) is timed apart.
 """
 from __future__ import annotations
 
@@ -100,7 +102,8 @@ CANDIDATES = (1, 5, 10)           # B: verification samples per query
 A = P = 8                         # lh_aloha: [x, y, z, grip] per arm, two arms (actions and proprio)
 EPISODE_LEN = 70                  # synthetic demos: about lh_aloha's mean episode length (7,090 frames / 100)
 SYN_TASK = "synthetic"            # the task name of the synthetic runs folder
-LEVERS = ("compile", "bf16")      # --levers: torch.compile (inductor), bf16 autocast
+LEVERS = ("compile", "bf16", "loops")  # --levers: torch.compile (inductor), bf16 autocast, and AdamW + EMA as
+                                      # Python loops over the weight tensors (train.fit before session 19)
 
 
 @dataclass
@@ -508,7 +511,8 @@ def levers(cfg: Config) -> dict:
 
         def run():
             with contextlib.redirect_stdout(io.StringIO()), contextlib.redirect_stderr(io.StringIO()):  # tqdm
-                _, curve, _ = train.fit(fit_cfg, model, sched, loss_fn, lambda oi: feats[oi], actions, win)
+                _, curve, _ = train.fit(fit_cfg, model, sched, loss_fn, lambda oi: feats[oi], actions, win,
+                                        foreach=lever != "loops")
             return np.diff([sec for _, _, sec in curve])
         return run
 

@@ -1161,6 +1161,29 @@ def test_head_interrupt_then_resume_is_bit_identical(tmp_path, monkeypatch):
     assert_same_weights(straight["model"], state_of(f"{runs_c}/{task}/head_h4_ptp_s0.pt", "model"))
 
 
+def test_foreach_update_is_bit_identical_to_loops():
+    """train.fit updates AdamW and the EMA with foreach kernels (session 19); the Python loops over the weight
+    tensors it replaced must give the same weights bit for bit, or the README's tables would not re-run."""
+    g = torch.Generator().manual_seed(0)
+    To, H, E, A, N = 4, 8, 6, 3, 64
+    feats, actions = torch.randn(N, E, generator=g), torch.rand(N, A, generator=g) * 2 - 1
+    win = {"obs_idx": torch.randint(0, N, (N, To), generator=g), "act_idx": torch.randint(0, N, (N, H), generator=g),
+           "act_pad_before": torch.zeros(N, H, dtype=torch.bool)}
+    cfg = head.Config(steps=8, batch_size=16, warmup=2, log_every=2, save_every=0)
+    out = {}
+    for foreach in (True, False):
+        torch.manual_seed(0)
+        model = head.Denoiser(head.HeadConfig(E, A, To, H, 16, 1, 2, To - 1))
+        start = {k: v.clone() for k, v in model.state_dict().items()}
+        ema, curve, _ = train.fit(cfg, model, diffusion.DiffusionSchedule(), head.head_loss, lambda oi: feats[oi],
+                                  actions, win, foreach=foreach)
+        out[foreach] = (model.state_dict(), ema.state_dict(), [c[1] for c in curve])
+        assert not torch.equal(start["act_in.weight"], model.state_dict()["act_in.weight"])  # it did train
+    assert_same_weights(out[True][0], out[False][0])   # the raw weights (AdamW)
+    assert_same_weights(out[True][1], out[False][1])   # the EMA weights, the ones saved
+    assert out[True][2] == out[False][2]
+
+
 def test_encoder_interrupt_then_resume_is_bit_identical(tmp_path, monkeypatch):
     base = dict(steps=6, batch_size=4, emb_dim=8)   # fake_runs' 16-pixel frames: crops of 15, random in training
     runs_a, task = fake_runs(tmp_path / "a")

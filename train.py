@@ -35,7 +35,8 @@ def resume_path_of(model_path):
     return model_path[:-len(".pt")] + ".resume.pt"
 
 
-def fit(cfg, model, sched, loss_fn, obs_fn, actions, win, resume_path=None, run_config=None, generators=None):
+def fit(cfg, model, sched, loss_fn, obs_fn, actions, win, resume_path=None, run_config=None, generators=None,
+        foreach=True):
     """AdamW + warm-up/cosine lr + EMA, with the training fields of cfg (a head.Config: steps, batch_size, lr, ...).
     loss_fn(model, sched, obs, act, pad_before, generator) -> scalar loss (head.head_loss); obs_fn(obs_idx (B,To))
     -> (B,To,E+P); actions (N,A) in [-1,1]; win: data.window_indices as tensors.
@@ -46,15 +47,16 @@ def fit(cfg, model, sched, loss_fn, obs_fn, actions, win, resume_path=None, run_
     state is saved there every cfg.save_every steps and on Ctrl-C / SIGTERM, and cfg.resume restores it: model,
     EMA, AdamW, lr schedule, the batch RNG, the noise generator and `generators` (e.g. the encoder's crops),
     so a resumed run ends BIT-IDENTICAL to an uninterrupted one. run_config (default: cfg, plus whatever
-    the caller adds, e.g. input hashes) must equal the saved one for a resume."""
+    the caller adds, e.g. input hashes) must equal the saved one for a resume. foreach=False updates the weights
+    in Python loops over the tensors, as before session 19 (the same numbers; bench.py --levers loops times it)."""
     rng = np.random.default_rng(cfg.seed)  # which samples make each batch
     gen = torch.Generator(actions.device).manual_seed(cfg.seed)  # diffusion noise and steps
     gens = {"noise": gen, **(generators or {})}
     ema = copy.deepcopy(model).requires_grad_(False)
     # foreach: one call per update over all ~80 weight tensors instead of a Python loop over them. The same
-    # per-tensor arithmetic, so the weights come out bit-identical; measured: 7% off a head step on this CPU (session 19)
+    # per-tensor arithmetic, so the weights come out bit-identical (a test checks it)
     opt = torch.optim.AdamW(model.parameters(), lr=cfg.lr, betas=(0.9, 0.95), weight_decay=cfg.weight_decay,
-                            foreach=True)
+                            foreach=foreach)
     ema_params, params = list(ema.parameters()), list(model.parameters())
     warm = max(1, min(cfg.warmup, cfg.steps // 10))
     cosine = lambda s: 0.5 * (1 + math.cos(math.pi * (s - warm) / max(1, cfg.steps - warm)))
@@ -104,7 +106,11 @@ def fit(cfg, model, sched, loss_fn, obs_fn, actions, win, resume_path=None, run_
             lr_sched.step()
             with torch.no_grad():  # EMA with DP's warm-up: early on the average follows the raw weights closely
                 decay = min(1 - (1 + step) ** -cfg.ema_power, 0.9999)
-                torch._foreach_lerp_(ema_params, params, 1 - decay)  # p_ema += (1 - decay) * (p - p_ema), each tensor
+                if foreach:  # p_ema += (1 - decay) * (p - p_ema), for each tensor
+                    torch._foreach_lerp_(ema_params, params, 1 - decay)
+                else:
+                    for p_ema, p in zip(ema_params, params):
+                        p_ema.lerp_(p, 1 - decay)
             running += loss_value
             bar.set_postfix(loss=f"{loss_value:.4f}", refresh=False)
             if (step + 1) % cfg.log_every == 0 or step + 1 == cfg.steps:
