@@ -69,7 +69,8 @@ busy 2-core machine: shares are indicative, absolute times are not)
   (104.5 / 105.9 / 262.8 ms, session 4).
 6. Levers (only with --levers compile,bf16,loops): train.fit's cached To = 16 step, as it is vs with
    torch.compile(model) vs under bf16 autocast vs AdamW + EMA as Python loops over the weight tensors, the
-   variants alternating round by round in this process (synthetic cache, default head and batch); each variant's first call (compilation) is timed apart.
+   variants alternating round by round in this process (synthetic cache, default head and batch); each
+   variant's first call (compilation) is timed apart.
 """
 from __future__ import annotations
 
