@@ -4,7 +4,7 @@
                                # (430 s with --levers on a slow day)
     python bench.py --quick    # fewer repeats: a smoke run, rough numbers; 42 s niced on a busy 2-core box
     python bench.py --levers compile,bf16   # + section 6: the training step with each of these levers
-    python bench.py --quick --levers loops --lever-steps 12 --rounds 6   # foreach AdamW + EMA vs loops, ~4 min
+    python bench.py --quick --levers loops --rounds 6   # foreach AdamW + EMA vs loops (4 steps a round), ~4 min
 
 Prints ONE table and writes it, with the raw numbers, to --out (atomically). Machines are noisy, so
 every number is a median over repeats, the compared variants ALTERNATE within one run (A B B A ...,
@@ -134,12 +134,18 @@ QUICK = dict(rounds=1, cached_steps=8, uncached_steps=3, frames=1400, queries=12
              env_rounds=2, env_steps=40, lever_steps=4)
 
 
-def resolve(cfg: Config) -> Config:
-    """--quick: the knobs still at their defaults take QUICK's values (an explicit flag wins)."""
+def resolve(cfg: Config, given=()) -> Config:
+    """--quick: the knobs not set on the command line (given: their field names) and still at their defaults
+    take QUICK's values. An explicit flag wins, even one that repeats the default (--quick --lever-steps 12)."""
     if not cfg.quick:
         return cfg
     defaults = {f.name: f.default for f in fields(Config)}
-    return replace(cfg, **{k: v for k, v in QUICK.items() if getattr(cfg, k) == defaults[k]})
+    return replace(cfg, **{k: v for k, v in QUICK.items() if getattr(cfg, k) == defaults[k] and k not in given})
+
+
+def flags_given(argv) -> set:
+    """The Config fields named on a command line: ['--lever-steps', '12', '--quick'] -> {'lever_steps', 'quick'}."""
+    return {a[2:].split("=")[0].replace("-", "_") for a in argv if a.startswith("--")}
 
 
 def check_config(cfg: Config) -> tuple:
@@ -600,8 +606,8 @@ def format_table(rows) -> str:
     return "\n".join([line(head_row), "-" * (sum(w) + 6 + 20)] + [line(r) for r in rows])
 
 
-def main(cfg: Config) -> dict:
-    cfg = resolve(cfg)
+def main(cfg: Config, given=()) -> dict:
+    cfg = resolve(cfg, given)
     hs = check_config(cfg)
     cli.check_task(cfg.task)
     out_dir = os.path.dirname(os.path.abspath(cfg.out))
@@ -635,4 +641,5 @@ def main(cfg: Config) -> dict:
 
 
 if __name__ == "__main__":
-    cli.run_main(main, cli.parse_config(Config, description=__doc__.split("\n")[0]))
+    cli.run_main(lambda cfg: main(cfg, flags_given(sys.argv[1:])),
+                 cli.parse_config(Config, description=__doc__.split("\n")[0]))

@@ -1384,6 +1384,17 @@ def test_bench_quick_writes_every_section(tmp_path):
                for s in ("demos", "encoder", "cache", "head", "eval"))  # no runs folder: nothing to read
 
 
+def test_bench_quick_keeps_the_flags_given_on_the_command_line():
+    """--quick replaces the knobs left at their defaults, never one given explicitly, even at its default value
+    (session 19: `--quick --lever-steps 12` ran 4 steps, as 12 is the default)."""
+    given = bench.flags_given(["--quick", "--lever-steps", "12", "--rounds=6"])
+    assert given == {"quick", "lever_steps", "rounds"}
+    cfg = bench.resolve(bench.Config(quick=True, lever_steps=12, rounds=6), given)
+    assert (cfg.lever_steps, cfg.rounds, cfg.queries) == (12, 6, bench.QUICK["queries"])
+    assert bench.resolve(bench.Config(quick=True)).lever_steps == bench.QUICK["lever_steps"] != 12
+    assert bench.resolve(bench.Config(lever_steps=12), given).lever_steps == 12   # no --quick: nothing changes
+
+
 def test_bench_levers_time_the_real_training_step():
     """--levers: each variant runs train.fit's cached step in this process; the baseline is 1.0x by definition,
     and its rows reach the table. (compile is left out here: inductor's compilation alone takes ~20-40 s.)"""
