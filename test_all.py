@@ -1975,7 +1975,6 @@ def test_readme_file_tree_lists_every_source_file():
 def test_plot_legend_names_are_never_cut_off(tmp_path):
     """A legend name longer than the right margin widens the canvas instead of running off its edge
     (session 18: "closed loop, DDPM, random" lost its last letters)."""
-    import numpy as np
     from PIL import Image
     import plots
     for names in (["ptp", "random"], ["closed loop, DDPM, random", "an even longer legend name than that one, x"]):
