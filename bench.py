@@ -21,7 +21,7 @@ The table's last column says whether a target is met (PASS / MISS), whatever the
    too. Step times come from the checkpoint's own curve (one log line per step), the first steps
    dropped as warm-up. Targets: cached >= 20x uncached at To = 16; the cached run's own peak memory
    nearly flat in To (To 16 <= 1.5x To 2) while the uncached one grows.
-2. Verification overhead. One policy query as infer.py times it (head.sample_actions + verify_select)
+2. Verification overhead. One policy query as infer.py times it (policy.sample_actions + verify_select)
    for ONE environment, B = 1, 5, 10 candidates, DDIM 10 steps and DDPM 100 steps (infer.py's default),
    with a randomly initialised head of the default size (width 64, 3 layers, To 16, H 32): latency does
    not depend on the weights. Then DDIM for infer.py's batch of 50 environments, where B costs nearly
@@ -95,6 +95,7 @@ import encoder
 import envs
 import head
 import infer
+import policy
 import train
 
 HERE = os.path.dirname(os.path.abspath(__file__))
@@ -253,11 +254,11 @@ def warm_up_runtime():
     """One tiny training (2 steps) and one encoder pass, thrown away. PITFALL: torch's one-time costs (the
     optimiser's lazy imports, kernel caches, thread pools: ~100 MB here) would otherwise count as the variant's
     memory, the same for every variant, hiding how the variant's own memory grows with To."""
-    tiny = head.Denoiser(head.HeadConfig(4, 2, 2, 4, 8, 1, 2, 1))
+    tiny = policy.Denoiser(policy.DenoiserConfig(4, 2, 2, 4, 8, 1, 2, 1))
     win = {k: torch.from_numpy(v) for k, v in data.window_indices([8], 2, 1, 2).items()}
     feats, act = torch.zeros(8, 4), torch.zeros(8, 2)  # (N, E+P), (N, A)
     with contextlib.redirect_stdout(io.StringIO()), contextlib.redirect_stderr(io.StringIO()):
-        train.fit(head.Config(steps=2, batch_size=4, log_every=1), tiny, diffusion.DiffusionSchedule(), head.head_loss,
+        train.fit(head.Config(steps=2, batch_size=4, log_every=1), tiny, diffusion.DiffusionSchedule(), policy.ptp_loss,
                   lambda oi: feats[oi], act, win)
     with torch.no_grad():
         encoder.Encoder(encoder.EncoderModelConfig()).eval()(torch.zeros(2, 64, 64, 3, dtype=torch.uint8))
@@ -330,7 +331,7 @@ def default_head():
     H = To + data.FUTURE_TOKENS[To]
     E = encoder.EncoderModelConfig().emb_dim
     torch.manual_seed(0)
-    model = head.Denoiser(head.HeadConfig(E + P, A, To, H, hc.width, hc.layers, hc.heads, To - 1))
+    model = policy.Denoiser(policy.DenoiserConfig(E + P, A, To, H, hc.width, hc.layers, hc.heads, To - 1))
     return model.eval(), diffusion.DiffusionSchedule(), To, H
 
 
@@ -349,8 +350,8 @@ def verification(cfg: Config) -> dict:
 
     def query(method, steps, B, n):  # the block infer.py times as "policy query"
         tokens, valid, executed = inputs[n]
-        cand = head.sample_actions(model, sched, tokens, B, g, method, steps, past_valid=valid)  # (n, B, H, A)
-        head.verify_select(cand, executed, valid)  # (n,)
+        cand = policy.sample_actions(model, sched, tokens, B, g, method, steps, past_valid=valid)  # (n, B, H, A)
+        infer.verify_select(cand, executed, valid)  # (n,)
 
     # DDIM-10 at both sizes, DDPM-100 for one environment only (at 50 a B = 10 query takes seconds)
     kinds = (("ddim", 10, 1), ("ddpm", sched.T, 1), ("ddim", 10, EVAL_ENVS))
@@ -509,12 +510,12 @@ def levers(cfg: Config) -> dict:
 
     def variant(lever):  # -> () -> per-step seconds of one fit call, the first step (lazy init) dropped
         torch.manual_seed(0)
-        model = head.Denoiser(head.HeadConfig(E + P, A, To, H, hc.width, hc.layers, hc.heads, To - 1))
+        model = policy.Denoiser(policy.DenoiserConfig(E + P, A, To, H, hc.width, hc.layers, hc.heads, To - 1))
         net = torch.compile(model) if lever == "compile" else model  # shares model's parameters
 
         def loss_fn(_, *args):
             with torch.autocast("cpu", dtype=torch.bfloat16, enabled=lever == "bf16"):
-                return head.head_loss(net, *args)
+                return policy.ptp_loss(net, *args)
 
         def run():
             with contextlib.redirect_stdout(io.StringIO()), contextlib.redirect_stderr(io.StringIO()):  # tqdm

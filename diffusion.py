@@ -1,6 +1,6 @@
 """The diffusion process both training stages and the evaluation share: DDPM training, DDPM/DDIM sampling.
 
-Idea: the denoiser (head.py) never sees a clean action sequence. It is trained to predict the noise eps
+Idea: the denoiser (policy.py) never sees a clean action sequence. It is trained to predict the noise eps
 added to one, at a random noise level t of T = 100 (add_noise), and sampling runs the process backwards
 from pure noise (sample): DDPM's 100 stochastic steps (infer.py's default, as in the paper's code), or DDIM's
 few deterministic ones (10x fewer network calls per policy query at 10 steps).
@@ -15,6 +15,9 @@ Shapes: B batch (or N*B candidates), H action tokens, A action dim; t (B,) long 
 import math
 
 import torch
+
+SAMPLER = "ddpm"   # infer.py's default, as in the paper's code: all T stochastic steps
+DDIM_STEPS = 10    # DDIM's steps when asked for it (--method ddim): 10x fewer network calls than DDPM
 
 
 class DiffusionSchedule:
@@ -63,7 +66,7 @@ class DiffusionSchedule:
         eps = (x - a ** 0.5 * x0) / (1 - a) ** 0.5  # eq. 4 solved for the noise, given the clipped x0
         return a_prev ** 0.5 * x0 + (1 - a_prev) ** 0.5 * eps
 
-    def sample(self, denoise_fn, shape, generator, method="ddim", steps=10, noise=None):
+    def sample(self, denoise_fn, shape, generator, method=SAMPLER, steps=DDIM_STEPS, noise=None):
         """Reverse process from x_T ~ N(0, I). denoise_fn(x (B,...), t (B,)) -> eps. The generator (or the list
         of generators, see randn) lives on the model's device and draws every random number (the start noise
         unless `noise` is given)."""

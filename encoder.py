@@ -21,8 +21,10 @@ Notable choices
 - Spatial softmax: each feature map becomes the expected (x, y) of its activation - a keypoint.
   Positions are what a manipulation policy needs, and a keypoint is translation-equivariant.
 - Random crop (train) / centre crop (eval) of CROP of the S-pixel frame: a few pixels of shift.
-- The short-context policy is head.py's own Denoiser and head_loss, fitted by train.py's loop: one
-  implementation of the diffusion policy, used at both context lengths.
+- The short-context policy is policy.py's Denoiser and ptp_loss, fitted by train.py's loop: one
+  implementation of the diffusion policy, used at both context lengths. With To = 2 its observation mask
+  only hides the current frame from the past token, so the past action is predicted from the frame at
+  its own time, not read off the next frame's proprio.
 """
 from __future__ import annotations
 
@@ -36,6 +38,7 @@ import torch.nn.functional as Fn
 import cli
 import data
 import diffusion
+import policy
 import train
 
 
@@ -151,7 +154,7 @@ class Config:
 
 
 class ShortContextPolicy(nn.Module):
-    """Encoder + head.py's Denoiser behind the Denoiser's interface, so train.fit can fit both."""
+    """Encoder + policy.py's Denoiser behind the Denoiser's interface, so train.fit can fit both."""
 
     def __init__(self, enc: Encoder, denoiser):
         super().__init__()
@@ -164,12 +167,14 @@ class ShortContextPolicy(nn.Module):
     def encode_obs(self, obs):
         return self.denoiser.encode_obs(obs)
 
+    def fed_tokens(self, valid):
+        return self.denoiser.fed_tokens(valid)
+
     def forward(self, noisy, t, memory):
         return self.denoiser(noisy, t, memory)
 
 
 def main(cfg: Config):
-    import head  # here, not at the top: head.py imports this file (load_encoder, for --no-cache)
     To = 2
     F = data.FUTURE_TOKENS[To]                     # horizon 16 = 1 past + current + 14 future
     for flag, value in [("--subsample", cfg.subsample), ("--steps", cfg.steps), ("--batch-size", cfg.batch_size),
@@ -190,17 +195,13 @@ def main(cfg: Config):
     S = images.shape[1]                            # crop S - S/16 pixels: 60 of 64, and any --image-size works
     mcfg = EncoderModelConfig(image_size=S, crop=S - S // 16, emb_dim=cfg.emb_dim)
     enc = Encoder(mcfg).to(device)
-    hcfg = head.Config(task=cfg.task, runs=cfg.runs, history=To, subsample=cfg.subsample, future=F,
-                       steps=cfg.steps, batch_size=cfg.batch_size, lr=cfg.lr, seed=cfg.seed,
-                       save_every=cfg.save_every, resume=cfg.resume)
-    den = head.Denoiser(head.HeadConfig(obs_dim=cfg.emb_dim + proprio.shape[1], action_dim=actions.shape[1],
-                                        n_obs=To, horizon=To + F, width=hcfg.width, layers=hcfg.layers,
-                                        heads=hcfg.heads, past_tokens=0 if cfg.no_ptp else To - 1))
-    policy = ShortContextPolicy(enc, den).to(device)
+    den = policy.Denoiser(policy.DenoiserConfig(obs_dim=cfg.emb_dim + proprio.shape[1], action_dim=actions.shape[1],
+                                                n_obs=To, horizon=To + F, past_tokens=0 if cfg.no_ptp else To - 1))
+    model = ShortContextPolicy(enc, den).to(device)
     crop_gen = torch.Generator(device).manual_seed(cfg.seed + 1)
 
     def obs_fn(oi):                                                   # oi (B, To) frame indices
-        emb = policy.encoder(images[oi.flatten().cpu()].to(device), crop_gen)   # (B*To, E), random crops
+        emb = model.encoder(images[oi.flatten().cpu()].to(device), crop_gen)   # (B*To, E), random crops
         return torch.cat([emb.view(*oi.shape, -1), proprio[oi]], dim=-1)       # (B, To, E+P)
 
     n_params = sum(p.numel() for p in enc.parameters())
@@ -209,7 +210,9 @@ def main(cfg: Config):
     path = os.path.join(data.task_dir(cfg.runs, cfg.task), "encoder.pt")
     resume_path = train.resume_path_of(path)
     # the crop generator is part of the training state: a resumed run must draw the same crops
-    ema, curve, seconds = train.fit(hcfg, policy, diffusion.DiffusionSchedule(), head.head_loss, obs_fn, actions,
+    recipe = train.Recipe(steps=cfg.steps, batch_size=cfg.batch_size, lr=cfg.lr, seed=cfg.seed,
+                          save_every=cfg.save_every, resume=cfg.resume)
+    ema, curve, seconds = train.fit(recipe, model, diffusion.DiffusionSchedule(), policy.ptp_loss, obs_fn, actions,
                                     win, resume_path, run_config={**asdict(cfg), "demos_hash": demos["hash"]},
                                     generators={"crop": crop_gen})
     train.save_final({"config": asdict(cfg), "model_config": asdict(mcfg), "encoder": ema.encoder.state_dict(),

@@ -143,7 +143,7 @@ def head_file(runs, task, name):
 
 
 def head_args(task, history, steps, seed=0, past_tokens=-1, regression=False, no_cache=False, past_actions=False,
-              name="", lr=head.Config.lr, batch=head.Config.batch_size):
+              name="", lr=head.Config.lr, batch=head.Config.batch_size, no_obs_mask=False, zero_unsupervised=False):
     argv = ["head.py", "--task", task, "--history", str(history)]
     argv += ["--past-tokens", str(past_tokens)] if past_tokens >= 0 else []
     argv += ["--regression"] if regression else []
@@ -153,9 +153,12 @@ def head_args(task, history, steps, seed=0, past_tokens=-1, regression=False, no
     argv += ["--batch-size", str(batch)] if batch != head.Config.batch_size else []
     argv += ["--no-cache"] if no_cache else []
     argv += ["--past-actions"] if past_actions else []
+    argv += ["--no-obs-mask"] if no_obs_mask else []
+    argv += ["--zero-unsupervised"] if zero_unsupervised else []
     argv += ["--name", name] if name else []
     cfg = head.Config(task=task, history=history, seed=seed, past_tokens=past_tokens, regression=regression,
-                      steps=steps, no_cache=no_cache, past_actions=past_actions, lr=lr, batch_size=batch)
+                      steps=steps, no_cache=no_cache, past_actions=past_actions, lr=lr, batch_size=batch,
+                      no_obs_mask=no_obs_mask, zero_unsupervised=zero_unsupervised)
     c = history - 1 if past_tokens < 0 else past_tokens
     resolved = replace(cfg, past_tokens=c, future=data.FUTURE_TOKENS[history])
     return argv, name or head.variant_name(resolved), resolved
@@ -278,6 +281,7 @@ MAIN = [  # (label, head kwargs): the paper's Table 1 rows
     ("Diffusion PTP", dict(history=16)),
     ("Diffusion no-PTP", dict(history=16, past_tokens=0)),
     ("Diffusion no-history", dict(history=2)),
+    ("Diffusion no-PTP, zeroed inputs", dict(history=16, past_tokens=0, zero_unsupervised=True)),  # our variant
     ("Regression PTP", dict(history=16, regression=True)),
     ("Regression no-PTP", dict(history=16, past_tokens=0, regression=True)),
     ("Regression no-history", dict(history=2, regression=True)),
@@ -336,7 +340,7 @@ def build_plan(cfg: Config, experiments, tasks) -> Plan:
                 for c in (-1, 0):                                                  # A.3: + past actions
                     p.eval(task, exp, p.head(task, exp, 16, past_tokens=c, past_actions=True))
             elif exp == "budget":  # each diffusion row at the main recipe (shared with main) and at each of BUDGETS
-                for _, kw in MAIN[:3]:
+                for _, kw in MAIN[:3]:  # the paper's diffusion rows
                     for seed in range(cfg.seeds):  # --seeds as in main; a row's seeds run one after another
                         for i, (lr, steps) in enumerate(budget_recipes(cfg.head_steps)):
                             name = budget_name(task, kw, seed, lr, steps, cfg.head_steps) if i else ""  # 0: main's

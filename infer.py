@@ -50,6 +50,7 @@ import diffusion
 import encoder as encoder_lib
 import envs
 import head
+import policy
 
 
 @dataclass
@@ -65,11 +66,11 @@ class Config:
                                                   "choices": ["ptp", "random"]})
     chunk: int = field(default=8, metadata={"help": "actions executed per query (1 = closed loop)"})
     episodes: int = field(default=50, metadata={"help": "held-out episodes (seeds EVAL_SEED_BASE + i)"})
-    method: str = field(default="ddpm", metadata={
+    method: str = field(default=diffusion.SAMPLER, metadata={
         "help": "sampler: ddpm (all 100 stochastic steps, as the paper's code) or ddim (--denoise-steps "
                 "deterministic steps: 10x cheaper at 10, but it mistimes grasps: README, implementation detail 7)",
         "choices": ["ddpm", "ddim"]})
-    denoise_steps: int = field(default=10, metadata={"help": "DDIM steps (DDPM always uses all 100)"})
+    denoise_steps: int = field(default=diffusion.DDIM_STEPS, metadata={"help": "DDIM steps (DDPM always uses all 100)"})
     corrupt_history: str = field(default="none", metadata={
         "help": "diagnostic: shuffle the past frames, or truncate them to the last two (the older slots as at an episode start)",
         "choices": ["none", "shuffle", "truncate"]})
@@ -117,6 +118,20 @@ def check_config(cfg: Config):
     cli.check_range("--gif-size", cfg.gif_size, 16, 1024)
     cli.check_range("--chunk", cfg.chunk, 1)  # the upper bound, F + 1, comes with the head
     cli.check_range("--seed", cfg.seed, 0)
+
+
+# ------------------------------------------------------------------ ALGO LOGIC: SELF-VERIFICATION
+def verify_select(candidates, executed_past, past_valid):
+    """PTP self-verification (paper eq. 3): argmin over B of sum over valid past positions of
+    ||a_hat_tau - a_tau||^2 (normalised actions). candidates (N,B,H,A), executed_past (N,To-1,A) at the
+    subsampled past times, past_valid (N,To-1) bool (False before the episode start) -> index (N,).
+    NaN candidate tokens (never trained: no-PTP) are skipped too, so no-PTP always keeps candidate 0."""
+    k = executed_past.shape[1]  # To-1 past tokens
+    past = candidates[:, :, :k]  # (N, B, To-1, A)
+    valid = past_valid[:, None] & past.isfinite().all(-1)  # (N, B, To-1)
+    err = ((past - executed_past[:, None]) ** 2).sum(-1)  # (N, B, To-1)
+    err = torch.where(valid, err, torch.zeros_like(err))  # where, not *: padding may hold NaN
+    return err.sum(-1).argmin(dim=1)  # (N,); no valid past -> all ties -> candidate 0 (argmin takes the first)
 
 
 def load_policy(cfg: Config, device):
@@ -226,10 +241,10 @@ def evaluate(cfg: Config, quiet: bool = False) -> dict:
                 tokens = head.with_past_actions(tokens, done_act[ti[:, None], seen[:, :-1]], valid)
             q0 = time.perf_counter()
             gens = [noise_gen[i] for i in idx]                                 # one per live episode
-            cand = head.sample_actions(model, sched, tokens, cfg.samples, gens, cfg.method,
+            cand = policy.sample_actions(model, sched, tokens, cfg.samples, gens, cfg.method,
                                        cfg.denoise_steps, past_valid=valid)                 # (n, B, H, A)
             if cfg.select == "ptp":
-                pick = head.verify_select(cand, done_act[ti][:, ct[:-1]], valid)             # (n,)
+                pick = verify_select(cand, done_act[ti][:, ct[:-1]], valid)             # (n,)
             else:
                 pick = torch.cat([torch.randint(0, cfg.samples, (1,), generator=pick_gen[i], device=device)
                                   for i in idx])

@@ -242,7 +242,7 @@ def write(cfg, plan, ledger_path) -> str:
         row = [label]
         for task in TASKS:
             res = main_res[label, task]
-            row += [seeds_cell(res), PAPER[label][task]]
+            row += [seeds_cell(res), PAPER.get(label, {}).get(task, "—")]
             rates = [r["success_rate"] for r in res if r]
             groups[TASK_TITLE[task]][label] = float(np.mean(rates)) if rates else None
         rows.append(row)
@@ -454,7 +454,7 @@ def write(cfg, plan, ledger_path) -> str:
               f"shared the cores with another job, or ran on a slow day, shows more.\n")
     for task in BUDGET_TASKS:
         rows, got = [], {}
-        for label, kw in MAIN[:3]:
+        for label, kw in MAIN[:3]:  # the paper's diffusion rows
             for r in recipes:
                 evals, secs = [], []
                 for s in range(plan.cfg.seeds):

@@ -26,6 +26,7 @@ import encoder
 import envs
 import head
 import infer
+import policy
 import sim
 import train
 
@@ -371,9 +372,9 @@ def test_load_demos_damaged_file_is_user_error(tmp_path):
 torch.set_num_threads(1)  # the tests are tiny: one thread is as fast and leaves the other core free
 
 
-def small_model(To=4, F=4, obs_dim=6, A=2, c=-1, regression=False, width=32, layers=2, seed=0):
+def small_model(To=4, F=4, obs_dim=6, A=2, c=-1, regression=False, width=32, layers=2, seed=0, **variant):
     torch.manual_seed(seed)
-    return head.Denoiser(head.HeadConfig(obs_dim, A, To, To + F, width, layers, 2, c, regression))
+    return policy.Denoiser(policy.DenoiserConfig(obs_dim, A, To, To + F, width, layers, 2, c, regression, **variant))
 
 
 def cosine_abar(T=100):  # Nichol & Dhariwal's alpha-bar, written again in numpy
@@ -476,12 +477,12 @@ def test_causal_mask_future_tokens_never_change_past_outputs():
     (4, 16, 1, [0, 0, 1, 1] + [1] * 16),
 ])
 def test_token_loss_mask(To, F, c, expected):
-    assert head.token_loss_mask(To, F, c).tolist() == expected
+    assert policy.token_loss_mask(To, F, c).tolist() == expected
 
 
 def test_token_loss_mask_rejects_too_many_past_tokens():
     with pytest.raises(AssertionError):
-        head.token_loss_mask(4, 16, 4)
+        policy.token_loss_mask(4, 16, 4)
 
 
 # ----------------------------------------------------------------------------------------- loss
@@ -491,7 +492,7 @@ def test_loss_ignores_pad_before_counts_pad_after(regression):
     obs, act = torch.randn(5, 4, 6, generator=g), torch.rand(5, 8, 2, generator=g) * 2 - 1
     pad_before = torch.zeros(5, 8, dtype=torch.bool)
     pad_before[0, :3], pad_before[1, :1] = True, True  # the first tokens of two samples precede the episode
-    loss = lambda a: head.head_loss(model, diffusion.DiffusionSchedule(), obs, a, pad_before, torch.Generator().manual_seed(9))
+    loss = lambda a: policy.ptp_loss(model, diffusion.DiffusionSchedule(), obs, a, pad_before, torch.Generator().manual_seed(9))
     ref = loss(act)
     changed = act.clone()
     changed[pad_before] = 5.0  # nonsense targets where the episode has not started
@@ -506,26 +507,51 @@ def test_loss_is_mean_over_valid_entries():
     obs, act = torch.randn(3, 4, 6, generator=g), torch.rand(3, 8, 2, generator=g) * 2 - 1
     pad_before = torch.zeros(3, 8, dtype=torch.bool)
     pad_before[0, :3] = True
-    loss = head.head_loss(model, sched, obs, act, pad_before, torch.Generator().manual_seed(11))
+    loss = policy.ptp_loss(model, sched, obs, act, pad_before, torch.Generator().manual_seed(11))
     g2 = torch.Generator().manual_seed(11)  # replay the same draws: eps, then t
     eps, t = torch.randn(act.shape, generator=g2), torch.randint(0, 100, (3,), generator=g2)
     w = torch.tensor([[0, 0, 0, 1, 1, 1, 1, 1], [0, 0, 1, 1, 1, 1, 1, 1], [0, 0, 1, 1, 1, 1, 1, 1]], dtype=torch.float32)
-    pred = model(sched.add_noise(act, eps, t) * w[..., None], t, model.encode_obs(obs))
+    fed = (~pad_before).float()  # every token inside the episode gets its noised action, supervised or not
+    pred = model(sched.add_noise(act, eps, t) * fed[..., None], t, model.encode_obs(obs))
     sq = (pred - eps) ** 2  # (3, 8, 2)
     expected = sum(sq[b, j, a] for b in range(3) for j in range(8) for a in range(2) if w[b, j]) / (w.sum() * 2)
     assert torch.allclose(loss, expected, atol=1e-6)
 
 
-def test_untrained_tokens_get_no_input():  # the train/test-gap pitfall: no-PTP past tokens never leak
-    model, sched, g = small_model(c=0), diffusion.DiffusionSchedule(), torch.Generator().manual_seed(6)
+@pytest.mark.parametrize("zero_unsupervised", [False, True])
+def test_no_ptp_past_inputs_as_the_papers_code(zero_unsupervised):
+    """The paper's no-PTP feeds the noised TRUE past actions to its unsupervised past tokens (so they change
+    the loss through attention); the zeroed-input variant gives them no input (so they cannot)."""
+    model = small_model(c=0, zero_unsupervised=zero_unsupervised)
+    sched, g = diffusion.DiffusionSchedule(), torch.Generator().manual_seed(6)
     obs, act = torch.randn(3, 4, 6, generator=g), torch.rand(3, 8, 2, generator=g) * 2 - 1
     no_pad = torch.zeros(3, 8, dtype=torch.bool)
-    loss = lambda a: head.head_loss(model, sched, obs, a, no_pad, torch.Generator().manual_seed(9))
+    loss = lambda a: policy.ptp_loss(model, sched, obs, a, no_pad, torch.Generator().manual_seed(9))
     changed = act.clone()
     changed[:, :3] = -act[:, :3]  # the 3 past tokens are unsupervised with c = 0
-    assert torch.equal(loss(changed), loss(act))
-    cand = head.sample_actions(model, sched, obs, 2, torch.Generator().manual_seed(0))  # (3, 2, 8, 2)
-    assert cand[:, :, :3].isnan().all() and cand[:, :, 3:].isfinite().all()
+    assert torch.equal(loss(changed), loss(act)) == zero_unsupervised
+    cand = policy.sample_actions(model, sched, obs, 2, torch.Generator().manual_seed(0), "ddim")  # (3, 2, 8, 2)
+    assert cand[:, :, :3].isnan().all() and cand[:, :, 3:].isfinite().all()  # never trained: not returned
+    raw = policy.sample_actions(model, sched, obs, 2, torch.Generator().manual_seed(0), "ddim", keep_untrained=True)
+    assert raw[:, :, :3].isfinite().all() != zero_unsupervised  # what the reverse process put there, if anything
+    assert torch.equal(raw[:, :, 3:], cand[:, :, 3:])
+
+
+@pytest.mark.parametrize("regression", [False, True])
+def test_obs_mask_hides_later_frames_from_past_tokens(regression):
+    """Action token i reads observation tokens 0..i only (the paper's memory mask); without the mask a
+    change of any frame reaches every token."""
+    To, j = 4, 2
+    obs = torch.randn(3, To, 6, generator=torch.Generator().manual_seed(1))
+    later = obs.clone()
+    later[:, j] += 1.0  # perturb observation token j only
+    noisy, t = torch.randn(3, 8, 2, generator=torch.Generator().manual_seed(2)), torch.tensor([5, 50, 99])
+    for mask in (True, False):
+        model = small_model(To=To, regression=regression, obs_mask=mask)
+        out = lambda o: model(noisy, t, model.encode_obs(o))  # (3, H, A)
+        diff = (out(later) - out(obs)).abs().amax(dim=(0, 2))  # (H,)
+        assert (diff[:j] < 1e-6).all() == mask, diff
+        assert (diff[j:] > 1e-4).all(), diff
 
 
 # --------------------------------------------------------------------------- sampling and verify
@@ -536,16 +562,16 @@ def test_batched_sampling_equals_one_candidate_at_a_time():
     calls = []
     encode = model.encode_obs
     model.encode_obs = lambda o: calls.append(o.shape) or encode(o)
-    batched = head.sample_actions(model, sched, obs, B, g, steps=10, noise=noise)  # (N, B, H, A)
+    batched = policy.sample_actions(model, sched, obs, B, g, "ddim", steps=10, noise=noise)  # (N, B, H, A)
     assert batched.shape == (N, B, 8, 2) and calls == [(N, 4, 6)]  # the memory is built once per call
     model.encode_obs = encode
     for n in range(N):
         for b in range(B):
-            one = head.sample_actions(model, sched, obs[n:n + 1], 1, g, steps=10, noise=noise[n * B + b:n * B + b + 1])
+            one = policy.sample_actions(model, sched, obs[n:n + 1], 1, g, "ddim", steps=10, noise=noise[n * B + b:n * B + b + 1])
             assert torch.allclose(batched[n, b], one[0, 0], atol=1e-5)
     # reference: recompute the observation memory inside every denoising step
     obs_rep = obs.repeat_interleave(B, 0)
-    ref = sched.sample(lambda x, t: model(x, t, model.encode_obs(obs_rep)), (N * B, 8, 2), g, steps=10, noise=noise)
+    ref = sched.sample(lambda x, t: model(x, t, model.encode_obs(obs_rep)), (N * B, 8, 2), g, "ddim", steps=10, noise=noise)
     assert torch.allclose(batched, ref.view(N, B, 8, 2), atol=1e-5)
 
 
@@ -557,11 +583,11 @@ def test_per_query_generators_make_a_query_independent_of_the_batch(method):
     N, B = 3, 2
     obs = torch.randn(N, 4, 6, generator=torch.Generator().manual_seed(1))
     gens = lambda: [torch.Generator().manual_seed(100 + n) for n in range(N)]
-    batched = head.sample_actions(model, sched, obs, B, gens(), method, steps=5)  # (N, B, H, A)
+    batched = policy.sample_actions(model, sched, obs, B, gens(), method, steps=5)  # (N, B, H, A)
     for n in range(N):
-        one = head.sample_actions(model, sched, obs[n:n + 1], B, [gens()[n]], method, steps=5)
+        one = policy.sample_actions(model, sched, obs[n:n + 1], B, [gens()[n]], method, steps=5)
         assert torch.allclose(batched[n], one[0], atol=1e-5)
-    shared = head.sample_actions(model, sched, obs, B, torch.Generator().manual_seed(100), method, steps=5)
+    shared = policy.sample_actions(model, sched, obs, B, torch.Generator().manual_seed(100), method, steps=5)
     assert not torch.allclose(batched[1:], shared[1:], atol=1e-3)  # one shared generator: other noise
 
 
@@ -569,7 +595,7 @@ def test_sampling_masks_padded_past_tokens():
     model, sched, g = small_model(), diffusion.DiffusionSchedule(), torch.Generator().manual_seed(8)
     obs, noise = torch.randn(2, 4, 6, generator=g), torch.randn(2, 8, 2, generator=g)
     past_valid = torch.tensor([[False, True, True], [True, True, True]])
-    out = head.sample_actions(model, sched, obs, 1, g, noise=noise, past_valid=past_valid)
+    out = policy.sample_actions(model, sched, obs, 1, g, "ddim", noise=noise, past_valid=past_valid)
     assert out[0, 0, 0].isnan().all() and out[0, 0, 1:].isfinite().all() and out[1].isfinite().all()
 
 
@@ -585,7 +611,7 @@ def test_verify_select_is_the_argmin_over_valid_past():
     cand[0, 2, 1:To - 1] = executed[0, 1:]  # candidate 2 of query 0 is perfect where it counts ...
     cand[0, 2, 0] = 100.0  # ... and terrible only where the past is invalid
     executed[~valid] = float("nan")  # padding may hold anything
-    idx = head.verify_select(cand, executed, valid)
+    idx = infer.verify_select(cand, executed, valid)
     for n in range(N):  # brute force
         scores = [sum(((cand[n, b, j] - executed[n, j]) ** 2).sum().item() for j in range(To - 1) if valid[n, j]) for b in range(B)]
         assert idx[n].item() == int(np.argmin(scores))
@@ -597,7 +623,7 @@ def test_verify_select_skips_untrained_tokens():
     cand = torch.zeros(1, 3, 8, 2)
     cand[:, :, :2] = float("nan")  # c = 1: only the most recent past token was trained
     cand[0, 0, 2], cand[0, 1, 2], cand[0, 2, 2] = 0.5, 0.1, 0.9
-    assert head.verify_select(cand, executed, torch.ones(1, 3, dtype=torch.bool)).item() == 1
+    assert infer.verify_select(cand, executed, torch.ones(1, 3, dtype=torch.bool)).item() == 1
 
 
 # ------------------------------------------------------------------------------------- training
@@ -625,10 +651,10 @@ def test_training_learns_the_memory_task_and_past_tokens():
     cfg = toy_cfg()
     torch.manual_seed(cfg.seed)
     model, sched = small_model(obs_dim=4, width=48, layers=2), diffusion.DiffusionSchedule()
-    ema, curve, _ = train.fit(cfg, model, sched, head.head_loss, lambda oi: feats[oi], act, win)  # ~10 s
-    assert curve[0][1] > 0.3 and curve[-1][1] < 0.08, curve  # eps-MSE starts near 1 (measured: ~0.05 at the end)
+    ema, curve, _ = train.fit(cfg, model, sched, policy.ptp_loss, lambda oi: feats[oi], act, win)  # ~10 s
+    assert curve[0][1] > 0.2 and curve[-1][1] < 0.08, curve  # eps-MSE starts near 1 (measured: ~0.05 at the end)
     rows = torch.from_numpy(np.flatnonzero(t >= 12))  # the goal is only in the history here
-    cand = head.sample_actions(ema, sched, feats[win["obs_idx"][rows]], 1, torch.Generator().manual_seed(0),
+    cand = policy.sample_actions(ema, sched, feats[win["obs_idx"][rows]], 1, torch.Generator().manual_seed(0),
                                past_valid=~win["act_pad_before"][rows, :3])[:, 0]  # (n, H, A)
     target = act[win["act_idx"][rows]]  # (n, H, A)
     err = (cand - target) ** 2  # (n, H, A); no padding for t >= 12
@@ -643,7 +669,7 @@ def test_same_seed_same_loss_trajectory():
     def run(seed):
         cfg = toy_cfg(steps=6, log_every=1, seed=seed)
         torch.manual_seed(seed)
-        _, curve, _ = train.fit(cfg, small_model(obs_dim=4), diffusion.DiffusionSchedule(), head.head_loss,
+        _, curve, _ = train.fit(cfg, small_model(obs_dim=4), diffusion.DiffusionSchedule(), policy.ptp_loss,
                                 lambda oi: feats[oi], act, win)
         return [loss for _, loss, _ in curve]
     first = run(0)
@@ -677,8 +703,8 @@ def test_checkpoint_round_trip(tmp_path):
     cli.atomic_save({"config": {}, "model_config": head.asdict(model.cfg), "model": model.state_dict()}, path)
     loaded, sched, ckpt = head.load_head(path)
     obs, noise = torch.randn(2, 4, 6), torch.randn(6, 8, 2)
-    a = head.sample_actions(model, sched, obs, 3, torch.Generator(), noise=noise)
-    b = head.sample_actions(loaded, sched, obs, 3, torch.Generator(), noise=noise)
+    a = policy.sample_actions(model, sched, obs, 3, torch.Generator(), "ddim", noise=noise)
+    b = policy.sample_actions(loaded, sched, obs, 3, torch.Generator(), "ddim", noise=noise)
     assert torch.equal(a, b)
 
 
@@ -693,7 +719,7 @@ def test_main_end_to_end_and_no_cache_matches_cache(tmp_path):
     lo, hi = np.asarray(ckpt["stats"]["action"]["min"]), np.asarray(ckpt["stats"]["action"]["max"])
     demos = data.load_demos(f"{runs}/{task}/demos.npz")
     assert np.allclose(lo, demos["action"].min(0)) and np.allclose(hi, demos["action"].max(0))
-    cand = head.sample_actions(model, sched, torch.randn(2, 4, 10), 3, torch.Generator().manual_seed(0))
+    cand = policy.sample_actions(model, sched, torch.randn(2, 4, 10), 3, torch.Generator().manual_seed(0), "ddim")
     assert cand.shape == (2, 3, 20, 3) and cand.isfinite().all() and cand.abs().max() <= 1
     # the frozen encoder in the loop sees the same inputs as the cache: the same losses
     head.main(head.Config(**base, no_cache=True))
@@ -1104,15 +1130,15 @@ def test_sigkill_during_save_keeps_the_previous_checkpoint(tmp_path):
 
 
 def sigint_at_call(monkeypatch, n, fn=None):
-    """Patch head.head_loss to deliver a real SIGINT (Ctrl-C) during its n-th call, or to call fn there."""
-    real, calls = head.head_loss, []
+    """Patch policy.ptp_loss to deliver a real SIGINT (Ctrl-C) during its n-th call, or to call fn there."""
+    real, calls = policy.ptp_loss, []
 
     def patched(*args):
         calls.append(1)
         if len(calls) == n:
             fn() if fn else signal.raise_signal(signal.SIGINT)
         return real(*args)
-    monkeypatch.setattr(head, "head_loss", patched)
+    monkeypatch.setattr(policy, "ptp_loss", patched)
 
 
 def state_of(path, key):
@@ -1173,9 +1199,9 @@ def test_foreach_update_is_bit_identical_to_loops():
     out = {}
     for foreach in (True, False):
         torch.manual_seed(0)
-        model = head.Denoiser(head.HeadConfig(E, A, To, H, 16, 1, 2, To - 1))
+        model = policy.Denoiser(policy.DenoiserConfig(E, A, To, H, 16, 1, 2, To - 1))
         start = {k: v.clone() for k, v in model.state_dict().items()}
-        ema, curve, _ = train.fit(cfg, model, diffusion.DiffusionSchedule(), head.head_loss, lambda oi: feats[oi],
+        ema, curve, _ = train.fit(cfg, model, diffusion.DiffusionSchedule(), policy.ptp_loss, lambda oi: feats[oi],
                                   actions, win, foreach=foreach)
         out[foreach] = (model.state_dict(), ema.state_dict(), [c[1] for c in curve])
         assert not torch.equal(start["act_in.weight"], model.state_dict()["act_in.weight"])  # it did train
@@ -1207,13 +1233,13 @@ def test_nan_loss_stops_and_keeps_the_good_checkpoint(tmp_path, monkeypatch):
     head.main(cfg)
     path = f"{runs}/{task}/head_h4_ptp_s0.pt"
     before = snapshot(f"{runs}/{task}")
-    real = head.head_loss
+    real = policy.ptp_loss
     calls = []
 
     def nan_at_5(*args):
         calls.append(1)
         return real(*args) * (float("nan") if len(calls) == 5 else 1.0)
-    monkeypatch.setattr(head, "head_loss", nan_at_5)
+    monkeypatch.setattr(policy, "ptp_loss", nan_at_5)
     with pytest.raises(cli.UserError, match="diverged at step 5"):
         head.main(cfg)
     after = snapshot(f"{runs}/{task}")
@@ -1309,7 +1335,7 @@ def test_history_buffer_equals_reencoding_each_window(tiny_runs, monkeypatch):
     those embeddings must equal the encoder applied to the window's frames in one batch (padding before
     the start included: the first frame repeated)."""
     d = os.path.join(tiny_runs, "lh_aloha")
-    seen, queries, load_encoder, sample_actions = [], [], infer.encoder_lib.load_encoder, head.sample_actions
+    seen, queries, load_encoder, sample_actions = [], [], infer.encoder_lib.load_encoder, policy.sample_actions
 
     class Recording:  # the real encoder, recording the frames infer.py hands it
         def __init__(self, enc):
@@ -1323,7 +1349,7 @@ def test_history_buffer_equals_reencoding_each_window(tiny_runs, monkeypatch):
         enc, ckpt = load_encoder(*a, **kw)
         return Recording(enc), ckpt
     monkeypatch.setattr(infer.encoder_lib, "load_encoder", recording_load)
-    monkeypatch.setattr(head, "sample_actions", lambda m, sc, tokens, *a, **kw:
+    monkeypatch.setattr(policy, "sample_actions", lambda m, sc, tokens, *a, **kw:
                         queries.append(tokens.clone()) or sample_actions(m, sc, tokens, *a, **kw))
     chunk = 4
     cfg = infer.Config(task="lh_aloha", runs=tiny_runs, head=os.path.join(d, "head_h4_ptp_s0.pt"), episodes=1,

@@ -10,7 +10,7 @@ gets saved and evaluated), plus what a long run on a shared 2-core machine needs
   to an uninterrupted run (load_resume refuses a state made with other flags or inputs);
 - the final checkpoint replaces the resumable state only once it is safely on disk (save_final).
 
-Each stage passes its own loss (head.head_loss) and its own obs_fn: cached embeddings for the head,
+Each stage passes its own loss (policy.ptp_loss) and its own obs_fn: cached embeddings for the head,
 the encoder applied to freshly cropped frames for stage 1. Shapes: B batch, To observation steps,
 H action tokens, A action dim, E+P features of one observation step.
 """
@@ -20,7 +20,7 @@ import os
 import signal
 import threading
 import time
-from dataclasses import asdict
+from dataclasses import asdict, dataclass
 
 import numpy as np
 import torch
@@ -30,6 +30,22 @@ from tqdm import tqdm
 import cli
 
 
+@dataclass
+class Recipe:
+    """The training fields fit reads; head.Config carries the same names as flags, encoder.py builds one."""
+    steps: int = 4000
+    batch_size: int = 96
+    lr: float = 3e-3
+    weight_decay: float = 1e-6
+    warmup: int = 200         # linear warm-up steps before the cosine decay
+    ema_power: float = 0.75   # EMA decay = 1 - (1+step)^-power, as DP's EMAModel
+    grad_clip: float = 1.0    # gradient-norm clip: guards a high lr against spikes
+    seed: int = 0
+    log_every: int = 250
+    save_every: int = 1000
+    resume: bool = False
+
+
 def resume_path_of(model_path):
     """runs/<task>/head_<name>.pt -> runs/<task>/head_<name>.resume.pt: where fit keeps an interrupted run."""
     return model_path[:-len(".pt")] + ".resume.pt"
@@ -37,8 +53,8 @@ def resume_path_of(model_path):
 
 def fit(cfg, model, sched, loss_fn, obs_fn, actions, win, resume_path=None, run_config=None, generators=None,
         foreach=True):
-    """AdamW + warm-up/cosine lr + EMA, with the training fields of cfg (a head.Config: steps, batch_size, lr, ...).
-    loss_fn(model, sched, obs, act, pad_before, generator) -> scalar loss (head.head_loss); obs_fn(obs_idx (B,To))
+    """AdamW + warm-up/cosine lr + EMA, with the training fields of cfg (a Recipe, or a head.Config: steps, batch_size, lr, ...).
+    loss_fn(model, sched, obs, act, pad_before, generator) -> scalar loss (policy.ptp_loss); obs_fn(obs_idx (B,To))
     -> (B,To,E+P); actions (N,A) in [-1,1]; win: data.window_indices as tensors.
     Returns (ema model, curve [(step, mean loss, seconds)], seconds).
 
