@@ -7,8 +7,7 @@ multistage recipe). The head then trains on (N, E) floats instead of (N, S, S, 3
 Reads   runs/<task>/encoder.pt, runs/<task>/demos.npz
 Writes  runs/<task>/cache.npz = {emb (N, E) float32, encoder_hash, demos_hash}
 
-    python cache.py --task lh_aloha       # 2.6 s for 7,090 frames on 2 idle cores; head.py also builds it
-                                          # on the way when it is missing or stale
+    python cache.py --task lh_aloha       # head.py also builds it on the way when it is missing or stale
 
 PITFALL: the cache must come from the encoder in eval mode (centre crop, no augmentation) - the
 same function infer.py applies to live frames. A cache built from another encoder, or from other
@@ -27,13 +26,15 @@ import cli
 import data
 import encoder as encoder_lib
 
+BATCH_SIZE = 512  # frames per encoder call: large for speed, small enough to bound the memory
+
 
 @dataclass
 class Config:
     """Stage 2: embed every demo frame with the frozen encoder."""
     task: str = field(default="lh_aloha", metadata={"help": "task: lh_aloha, lh_square or square"})
     runs: str = field(default="runs", metadata={"help": "root folder of all artefacts"})
-    batch_size: int = field(default=512, metadata={"help": "frames per encoder call"})
+    batch_size: int = field(default=BATCH_SIZE, metadata={"help": "frames per encoder call"})
     device: str = field(default="cpu", metadata={"help": "cpu or cuda"})
 
 
@@ -42,7 +43,7 @@ def cache_path(runs: str, task: str) -> str:
 
 
 @torch.no_grad()
-def embed_frames(enc, images, batch_size: int = 512, device="cpu") -> np.ndarray:
+def embed_frames(enc, images, batch_size: int = BATCH_SIZE, device="cpu") -> np.ndarray:
     """(N, S, S, 3) uint8 numpy -> (N, E) float32 numpy, encoder in eval mode."""
     enc.eval()
     out = [enc(torch.from_numpy(images[i:i + batch_size]).to(device)).cpu()
@@ -50,7 +51,7 @@ def embed_frames(enc, images, batch_size: int = 512, device="cpu") -> np.ndarray
     return torch.cat(out).numpy().astype(np.float32)
 
 
-def build_cache(runs: str, task: str, device="cpu", batch_size: int = 512) -> str:
+def build_cache(runs: str, task: str, device="cpu", batch_size: int = BATCH_SIZE) -> str:
     enc_path = os.path.join(runs, task, "encoder.pt")
     demos = data.load_demos(data.demos_path(runs, task), images=True, task=task)
     enc, ckpt = encoder_lib.load_encoder(enc_path, device, task, demos_hash=demos["hash"])

@@ -8,7 +8,7 @@ Reads   nothing
 Writes  runs/<task>/demos.npz = {image (N, S, S, 3) uint8, proprio (N, P), action (N, A), episode_ends (E,),
         seeds (E,), task, settings}, byte-identical for the same settings; runs/<task>/demo.gif
 
-    python data.py --task lh_aloha --episodes 100      # 12.1 s on 2 idle cores (encoder.py runs it when missing)
+    python data.py --task lh_aloha --episodes 100      # encoder.py runs it when demos.npz is missing
 
 The window of one sample at time t (history To, subsample s, F future tokens, H = To + F):
 
@@ -237,7 +237,7 @@ def collect(cfg: DataConfig, quiet: bool = False) -> str:
     return path
 
 
-def ensure_demos(runs: str, task: str, episodes: int = 100) -> str:
+def ensure_demos(runs: str, task: str, episodes: int = DataConfig.episodes) -> str:
     """Demos are cheap and deterministic: build them when missing (with the default settings)."""
     path = demos_path(runs, task)
     if not os.path.exists(path):

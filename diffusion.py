@@ -1,23 +1,22 @@
 """The diffusion process both training stages and the evaluation share: DDPM training, DDPM/DDIM sampling.
 
 Idea: the denoiser (policy.py) never sees a clean action sequence. It is trained to predict the noise eps
-added to one, at a random noise level t of T = 100 (add_noise), and sampling runs the process backwards
-from pure noise (sample): DDPM's 100 stochastic steps (infer.py's default, as in the paper's code), or DDIM's
-few deterministic ones (10x fewer network calls per policy query at 10 steps).
-PITFALL: on lh_square, DDIM mistimed the grasp (the gripper closed ~2 cm above the handle) and lost 6 points
-of success against DDPM with the same heads (505 against 540 of 600 episodes); more DDIM steps did not
-help (README, implementation detail 7).
+added to one, at a random noise level t of T (add_noise), and sampling runs the process backwards
+from pure noise (sample): DDPM's T stochastic steps (SAMPLER, the default, as in the paper's code), or
+DDIM's few deterministic ones (DDIM_STEPS: fewer network calls per policy query).
+PITFALL: DDIM can mistime a grasp (the gripper closes above the handle), and more DDIM steps do not fix it:
+that is why DDPM is the default.
 
 Written by hand from the papers' equations (Ho et al. 2020 "DDPM", Song et al. 2021 "DDIM", Nichol &
-Dhariwal 2021 for the cosine schedule) rather than imported: about 50 lines, each step citing its equation.
+Dhariwal 2021 for the cosine schedule) rather than imported, so each step can cite its equation.
 Shapes: B batch (or N*B candidates), H action tokens, A action dim; t (B,) long diffusion steps.
 """
 import math
 
 import torch
 
-SAMPLER = "ddpm"   # infer.py's default, as in the paper's code: all T stochastic steps
-DDIM_STEPS = 10    # DDIM's steps when asked for it (--method ddim): 10x fewer network calls than DDPM
+SAMPLER = "ddpm"   # the default sampler (infer.py --method), as in the paper's code: all T stochastic steps
+DDIM_STEPS = 10    # DDIM's steps when asked for it (infer.py --method ddim --denoise-steps)
 
 
 class DiffusionSchedule:
@@ -58,9 +57,7 @@ class DiffusionSchedule:
         """DDIM eq. 12 with sigma = 0: x_prev = sqrt(abar_prev) x0_hat + sqrt(1 - abar_prev) eps_hat, where eps_hat
         is the noise that the CLIPPED x0_hat implies (diffusers' use_clipped_model_output=True).
         PITFALL: with the raw eps instead (diffusers' default), every step where the clip bites (the gripper
-        dimension sits at +-1) pushes x off the path of its own x0_hat. On lh_square's PTP head that cost more
-        the more steps DDIM took: 158, 156, 121 of 200 at 10, 30, 100 steps, against 161 and 162 at 10 and 100
-        steps with eps_hat (same head, same episodes and noise)."""
+        dimension sits at +-1) pushes x off the path of its own x0_hat, so more steps do more harm."""
         a, a_prev = float(self.abar[t]), float(self.abar[t_prev]) if t_prev >= 0 else 1.0
         x0 = self.predict_x0(x, eps, t)
         eps = (x - a ** 0.5 * x0) / (1 - a) ** 0.5  # eq. 4 solved for the noise, given the clipped x0

@@ -9,8 +9,7 @@ Reads   runs/<task>/demos.npz (made on the way by data.py's defaults when missin
 Writes  runs/<task>/encoder.pt = {config, model_config, encoder (EMA weights), stats, demos_hash, curve}
         runs/<task>/encoder.resume.pt while training (every --save-every steps and on Ctrl-C; removed at the end)
 
-    python encoder.py --task lh_aloha          # 6.6-9.6 min on 2 cores (5000 steps, batch 32; sessions 10, 12),
-                                               # after 13-25 s collecting the 100 demos when they are missing
+    python encoder.py --task lh_aloha          # collects the demos first when they are missing
     python encoder.py --task lh_aloha --resume # continue an interrupted run, bit-identically
 
 Shapes: B batch, To = 2 observation steps, S image side, C crop side, E embedding dim.
@@ -46,7 +45,7 @@ import train
 class EncoderModelConfig:
     image_size: int = 64          # S: frames as stored in demos.npz
     crop: int = 60                # C: random crop in training, centre crop in eval
-    channels: tuple = (16, 32, 32)   # measured: ~1400 train img/s at 60 px on 2 cores (64 last: ~1300)
+    channels: tuple = (16, 32, 32)   # per stage: narrow, so that training on a CPU stays fast
     emb_dim: int = 64             # E
 
 
@@ -149,7 +148,8 @@ class Config:
     no_ptp: bool = field(default=False, metadata={"help": "ablation (paper A.1): train without the past token"})
     seed: int = field(default=0, metadata={"help": "seed for init, batches, crops and noise"})
     device: str = field(default="cpu", metadata={"help": "cpu or cuda"})
-    save_every: int = field(default=1000, metadata={"help": "save a resumable state every N steps (0: only on Ctrl-C)"})
+    save_every: int = field(default=train.Recipe.save_every, metadata={
+        "help": "save a resumable state every N steps (0: only on Ctrl-C)"})
     resume: bool = field(default=False, metadata={"help": "continue the interrupted run from encoder.resume.pt"})
 
 

@@ -147,7 +147,7 @@ def nut_xml(pos, rgba: str) -> str:
 
     Light (36 g) with a third of the mass in the handle, where it is grasped. The handle has a high
     torsional friction (only the finger pads' contacts, condim 4, use it): the nut hangs 7 cm beside
-    the fingers, and with the default it slowly pitched down ~10 degrees in the grasp.
+    the fingers, and with the default friction it slowly pitches down in the grasp.
     """
     w, h, t, o = NUT_WALL, NUT_HOLE, NUT_THICK, NUT_OUT
     ring = f'type="box" mass="0.006" friction="0.6 0.005 0.0001" rgba="{rgba}"'
@@ -258,8 +258,8 @@ class Square(Env):
 
     def _place(self, p, rng, peg, along):
         """Carry the nut over `peg`, slide it down, release, go up. Closing turns the handle parallel
-        to the fingers (nut yaw ~ 0, measured within 0.2 degrees), so the nut's centre hangs `along`
-        metres from the TCP in -x. The hole leaves 6.75 mm per side around the peg."""
+        to the fingers (nut yaw ~ 0), so the nut's centre hangs `along` metres from the TCP in -x. The
+        hole leaves 6.75 mm per side around the peg."""
         x, y = self.PEGS[peg] + np.array([along, 0.0]) + rng.uniform(-0.0015, 0.0015, 2)
         p.move(0, [x, y, CARRY_Z], 13 + int(rng.integers(0, 3)))
         p.move(0, [x, y, GRASP_Z + PEG_H + 0.01], 4)                       # nut just above the peg top

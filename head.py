@@ -36,8 +36,8 @@ start: padding (observations repeat the first frame; those tokens get no input, 
 verification). After the episode end: "hold the last action" targets, which DO count (as in DP).
 
 Notable choices
-- lr 3e-3 for 4000 steps, not DP's 1e-4: at this CPU scale the learning rate decides whether the head
-  learns within minutes (the README's "Why the defaults" has the command that re-measures it).
+- A high learning rate (train.Recipe), not DP's 1e-4: at this CPU scale the learning rate decides whether
+  the head learns within minutes.
 - Embeddings are used at the encoder's scale; actions and proprio are min-max scaled to [-1, 1] with
   dataset stats stored in the checkpoint (NEVER recompute them at inference).
 """
@@ -65,7 +65,8 @@ class Config:
     history: int = field(default=16, metadata={"help": "To: observation steps (paper: 2, 4, 8, 16)"})
     subsample: int = field(default=3, metadata={"help": "s: control steps between two observation steps"})
     future: int = field(default=-1, metadata={"help": "F: future tokens (-1: paper's table, 14 at To=2, else 16)"})
-    past_tokens: int = field(default=-1, metadata={"help": "c: supervise the c latest past tokens (-1 all, 0 no-PTP)"})
+    past_tokens: int = field(default=policy.DenoiserConfig.past_tokens, metadata={
+        "help": "c: supervise the c latest past tokens (-1 all, 0 no-PTP)"})
     regression: bool = field(default=False, metadata={"help": "regression baseline: MSE on actions, one pass"})
     no_cache: bool = field(default=False, metadata={"help": "run the frozen encoder on raw frames in the loop"})
     past_actions: bool = field(default=False, metadata={"help": "ablation (paper A.3): each past observation token "
@@ -75,10 +76,10 @@ class Config:
     zero_unsupervised: bool = field(default=False, metadata={"help": "our variant: tokens without a loss (no-PTP past "
                                                                       "tokens) get no input (the paper's code feeds them "
                                                                       "the noised true actions)"})
-    # ---- model: a compact one, sized to a 2-core CPU (bench.py measures the cost of each size)
-    width: int = field(default=64, metadata={"help": "D: transformer width"})
-    layers: int = field(default=3, metadata={"help": "transformer decoder blocks"})
-    heads: int = field(default=4, metadata={"help": "attention heads"})
+    # ---- model: a compact one, sized to a CPU; defaults in policy.DenoiserConfig
+    width: int = field(default=policy.DenoiserConfig.width, metadata={"help": "D: transformer width"})
+    layers: int = field(default=policy.DenoiserConfig.layers, metadata={"help": "transformer decoder blocks"})
+    heads: int = field(default=policy.DenoiserConfig.heads, metadata={"help": "attention heads"})
     # ---- optimisation: train.fit's loop, defaults in train.Recipe
     steps: int = field(default=train.Recipe.steps, metadata={"help": "optimiser steps"})
     batch_size: int = field(default=train.Recipe.batch_size, metadata={"help": "samples per step"})
@@ -88,7 +89,7 @@ class Config:
     ema_power: float = field(default=train.Recipe.ema_power, metadata={"help": "EMA decay = 1 - (1+step)^-power"})
     grad_clip: float = field(default=train.Recipe.grad_clip, metadata={"help": "gradient-norm clip"})
     # ---- misc
-    seed: int = field(default=0, metadata={"help": "seed for init, batches and diffusion noise"})
+    seed: int = field(default=train.Recipe.seed, metadata={"help": "seed for init, batches and diffusion noise"})
     device: str = field(default="cpu", metadata={"help": "cpu or cuda (falls back to cpu when absent)"})
     log_every: int = field(default=train.Recipe.log_every, metadata={"help": "print a plain log line every N steps"})
     name: str = field(default="", metadata={"help": "checkpoint name (default: from the variant, e.g. h16_ptp_s0)"})

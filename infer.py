@@ -15,9 +15,8 @@ Writes  runs/<task>/eval_<name>_<B>.json  (config, the hashes of head and encode
     python infer.py --samples 1 --head runs/lh_aloha/head_h2_ptp_s0.pt     # or: --history 2
     python infer.py --samples 1 --corrupt-history shuffle                  # the history diagnostic
 
-50 lh_aloha episodes take 67 s at B = 5 and chunk 8 on 2 idle cores with DDPM (the default), ~30 s with
-DDIM in 10 steps. Closed loop (--chunk 1) queries 8x as often: with DDIM, 1.5-2 min at B = 3 and 6.5 min
-at B = 10 on one thread beside other jobs (not timed idle); DDPM's query costs ~10x DDIM's (not timed here).
+The cost is the policy queries: DDPM (the default, diffusion.SAMPLER) calls the network T times per query,
+DDIM --denoise-steps times; closed loop (--chunk 1) queries at every control step.
 
 One query at time t (To = 4, s = 3 drawn), then `chunk` actions are executed open loop:
 
@@ -67,10 +66,10 @@ class Config:
     chunk: int = field(default=8, metadata={"help": "actions executed per query (1 = closed loop)"})
     episodes: int = field(default=50, metadata={"help": "held-out episodes (seeds EVAL_SEED_BASE + i)"})
     method: str = field(default=diffusion.SAMPLER, metadata={
-        "help": "sampler: ddpm (all 100 stochastic steps, as the paper's code) or ddim (--denoise-steps "
-                "deterministic steps: 10x cheaper at 10, but it mistimes grasps: README, implementation detail 7)",
+        "help": "sampler: ddpm (all T stochastic steps, as the paper's code) or ddim (--denoise-steps "
+                "deterministic steps: cheaper, but it can mistime grasps; see diffusion.py)",
         "choices": ["ddpm", "ddim"]})
-    denoise_steps: int = field(default=diffusion.DDIM_STEPS, metadata={"help": "DDIM steps (DDPM always uses all 100)"})
+    denoise_steps: int = field(default=diffusion.DDIM_STEPS, metadata={"help": "DDIM steps (DDPM always uses all T)"})
     corrupt_history: str = field(default="none", metadata={
         "help": "diagnostic: shuffle the past frames, or truncate them to the last two (the older slots as at an episode start)",
         "choices": ["none", "shuffle", "truncate"]})
@@ -96,13 +95,13 @@ def sampler_name(method: str, denoise_steps: int) -> str:
 
 
 def output_stem(cfg: Config, head_name: str) -> str:
-    extra = "" if cfg.select == "ptp" else f"_{cfg.select}"
-    extra += "" if cfg.chunk == 8 else f"_chunk{cfg.chunk}"
+    extra = "" if cfg.select == Config.select else f"_{cfg.select}"
+    extra += "" if cfg.chunk == Config.chunk else f"_chunk{cfg.chunk}"
     sampler = sampler_name(cfg.method, cfg.denoise_steps)
     extra += "" if sampler == sampler_name(Config.method, Config.denoise_steps) else f"_{sampler}"
-    extra += "" if cfg.corrupt_history == "none" else f"_{cfg.corrupt_history}"
-    extra += "" if cfg.seed == 0 else f"_seed{cfg.seed}"
-    extra += "" if cfg.episodes == Config.episodes else f"_n{cfg.episodes}"  # never overwrite the 50-episode eval
+    extra += "" if cfg.corrupt_history == Config.corrupt_history else f"_{cfg.corrupt_history}"
+    extra += "" if cfg.seed == Config.seed else f"_seed{cfg.seed}"
+    extra += "" if cfg.episodes == Config.episodes else f"_n{cfg.episodes}"  # never overwrite the default-size eval
     return os.path.join(cfg.runs, cfg.task, f"eval_{head_name}_{cfg.samples}{extra}")
 
 
@@ -136,9 +135,10 @@ def verify_select(candidates, executed_past, past_valid):
 
 def load_policy(cfg: Config, device):
     """Head + the encoder it was trained with; refuses a head of another task, history or encoder."""
-    path = cfg.head or os.path.join(cfg.runs, cfg.task, f"head_h{cfg.history or 16}_ptp_s0.pt")
+    history = cfg.history or head.Config.history  # of the default head
+    path = cfg.head or os.path.join(cfg.runs, cfg.task, f"head_h{history}_ptp_s0.pt")
     make = f"python head.py --task {cfg.task} " + ("(with the flags it was trained with)" if cfg.head else
-                                                    f"--history {cfg.history or 16}")
+                                                    f"--history {history}")
     model, sched, ckpt = head.load_head(path, device, make)
     hc = ckpt["config"]
     if hc["task"] != cfg.task:
@@ -189,26 +189,43 @@ def head_name_of(path: str) -> str:  # runs/x/head_h16_ptp_s0.pt -> h16_ptp_s0; 
 
 @torch.no_grad()
 def evaluate(cfg: Config, quiet: bool = False) -> dict:
+    """Roll the head out on cfg.episodes held-out seeds, write the rollouts, GIFs and summary -> the summary."""
     check_config(cfg)
     device = cli.pick_device(cfg.device)
     path, model, sched, ckpt, enc = load_policy(cfg, device)
-    hc, stats, head_hash = ckpt["config"], ckpt["stats"], cli.file_hash(path)
-    To, s, F = hc["history"], hc["subsample"], hc["future"]
+    head_hash, F = cli.file_hash(path), ckpt["config"]["future"]
     if not 1 <= cfg.chunk <= F + 1:
         raise cli.UserError(f"--chunk must be between 1 and {F + 1} (the current + {F} future tokens), got {cfg.chunk}")
     cli.check_writable(os.path.join(cfg.runs, cfg.task))  # now, not after the rollouts
-    N = cfg.episodes
-    pool = [envs.make(cfg.task, image_size=enc.cfg.image_size) for _ in range(N)]
-    seeds = [data.EVAL_SEED_BASE + i for i in range(N)]
-    # Every random number of episode i comes from ITS OWN two generators, seeded by (--seed, the episode's
-    # seed): the diffusion noise from noise_gen[i], random picks and shuffles from pick_gen[i]. So an
-    # episode's rollout does not depend on the other episodes in the batch: a 200-episode evaluation starts
-    # with the same 50 episodes as a 50-episode one, and --select ptp/random draw the same candidates.
-    # PITFALL: with ONE generator for the whole batch, the noise an episode gets depends on how many
-    # episodes are still running, i.e. on N and on every other episode's outcome.
+    pool = [envs.make(cfg.task, image_size=enc.cfg.image_size) for _ in range(cfg.episodes)]
+    seeds = [data.EVAL_SEED_BASE + i for i in range(cfg.episodes)]
+    run = rollout(cfg, pool, seeds, model, sched, enc, ckpt, device, desc=f"eval {os.path.basename(path)}", quiet=quiet)
+    for env in pool:
+        env.close()
+    return save_results(cfg, path, head_hash, ckpt, run, quiet)
+
+
+def episode_generators(seed: int, seeds, device):
+    """-> (noise_gen, pick_gen): two torch.Generators per episode, seeded by (--seed, the episode's seed).
+
+    Every random number of episode i comes from ITS OWN two generators: the diffusion noise from noise_gen[i],
+    random picks and shuffles from pick_gen[i]. So an episode's rollout does not depend on the other episodes
+    in the batch: a 200-episode evaluation starts with the same 50 episodes as a 50-episode one, and
+    --select ptp/random draw the same candidates.
+    PITFALL: with ONE generator for the whole batch, the noise an episode gets depends on how many
+    episodes are still running, i.e. on N and on every other episode's outcome."""
     episode_gen = lambda sd, k: torch.Generator(device).manual_seed(
-        int(np.random.SeedSequence([cfg.seed, sd, k]).generate_state(1)[0]))  # k: 0 noise, 1 picks
-    noise_gen, pick_gen = [episode_gen(sd, 0) for sd in seeds], [episode_gen(sd, 1) for sd in seeds]
+        int(np.random.SeedSequence([seed, sd, k]).generate_state(1)[0]))  # k: 0 noise, 1 picks
+    return [episode_gen(sd, 0) for sd in seeds], [episode_gen(sd, 1) for sd in seeds]
+
+
+def rollout(cfg: Config, pool, seeds, model, sched, enc, ckpt, device, desc="eval", quiet=False):
+    """All episodes in lockstep, one policy query for every live episode each cfg.chunk steps (see the
+    timeline above). Each step encodes only the newest frame of each live episode into the history buffer.
+    -> SimpleNamespace(result (per episode), done_act (N, T, A) normalised, frames (GIFs), query timings)."""
+    hc, stats, N = ckpt["config"], ckpt["stats"], len(pool)
+    To, s = hc["history"], hc["subsample"]
+    noise_gen, pick_gen = episode_generators(cfg.seed, seeds, device)
     obs = [env.reset(seed=sd)[0] for env, sd in zip(pool, seeds)]
     T = pool[0].max_steps
     E, P, A = enc.cfg.emb_dim, len(obs[0]["proprio"]), model.cfg.action_dim
@@ -220,8 +237,9 @@ def evaluate(cfg: Config, quiet: bool = False) -> dict:
     result = [None] * N
     frames = {i: [pool[i].render(cfg.gif_size)] for i in range(min(cfg.gifs, N))}
     offsets = torch.arange(To, device=device) * s - (To - 1) * s      # (To,) -(To-1)s ... 0
-    query_s, n_queries, episode_queries = 0.0, 0, 0
-    bar = tqdm(range(T), desc=f"eval {os.path.basename(path)} B={cfg.samples}", disable=quiet, mininterval=1.0)
+    run = SimpleNamespace(result=result, done_act=done_act, frames=frames, query_s=0.0, n_queries=0,
+                          episode_queries=0)
+    bar = tqdm(range(T), desc=f"{desc} B={cfg.samples}", disable=quiet, mininterval=1.0)
     for t in bar:
         idx = np.flatnonzero(live)
         if len(idx) == 0:
@@ -240,17 +258,11 @@ def evaluate(cfg: Config, quiet: bool = False) -> dict:
             if hc.get("past_actions"):                                  # paper A.3: + the executed actions
                 tokens = head.with_past_actions(tokens, done_act[ti[:, None], seen[:, :-1]], valid)
             q0 = time.perf_counter()
-            gens = [noise_gen[i] for i in idx]                                 # one per live episode
-            cand = policy.sample_actions(model, sched, tokens, cfg.samples, gens, cfg.method,
-                                       cfg.denoise_steps, past_valid=valid)                 # (n, B, H, A)
-            if cfg.select == "ptp":
-                pick = verify_select(cand, done_act[ti][:, ct[:-1]], valid)             # (n,)
-            else:
-                pick = torch.cat([torch.randint(0, cfg.samples, (1,), generator=pick_gen[i], device=device)
-                                  for i in idx])
-            query_s += time.perf_counter() - q0
-            n_queries += 1
-            episode_queries += len(idx)
+            cand, pick = query_policy(cfg, model, sched, tokens, valid, done_act[ti][:, ct[:-1]],
+                                      [noise_gen[i] for i in idx], [pick_gen[i] for i in idx])
+            run.query_s += time.perf_counter() - q0
+            run.n_queries += 1
+            run.episode_queries += len(idx)
             chosen[ti] = cand[torch.arange(len(idx), device=device), pick, To - 1:To - 1 + cfg.chunk]
         a_norm = chosen[ti, t % cfg.chunk]                                                   # (n, A)
         done_act[ti, t] = a_norm
@@ -267,9 +279,22 @@ def evaluate(cfg: Config, quiet: bool = False) -> dict:
         bar.set_postfix(success=f"{k}/{sum(r is not None for r in result)}", live=int(live.sum()))
     for i in np.flatnonzero(live):                                      # the time limit ends the rest
         result[i] = {"seed": seeds[i], "success": bool(pool[i].success), "steps": T, "outcome": pool[i].outcome()}
-    for env in pool:
-        env.close()
+    return run
 
+
+def query_policy(cfg: Config, model, sched, tokens, valid, executed_past, noise_gens, pick_gens):
+    """One batched policy query: B candidates per live episode, then the one to run.
+    tokens (n, To, E+P), valid (n, To-1), executed_past (n, To-1, A) -> candidates (n, B, H, A), pick (n,)."""
+    cand = policy.sample_actions(model, sched, tokens, cfg.samples, noise_gens, cfg.method,
+                                 cfg.denoise_steps, past_valid=valid)                    # (n, B, H, A)
+    if cfg.select == "ptp":
+        return cand, verify_select(cand, executed_past, valid)                            # (n,)
+    return cand, torch.cat([torch.randint(0, cfg.samples, (1,), generator=g, device=g.device) for g in pick_gens])
+
+
+def save_results(cfg: Config, path, head_hash, ckpt, run, quiet=False) -> dict:
+    """The rollouts (.npz), the first GIFs and the summary (.json) under output_stem -> the summary."""
+    result, N, stats = run.result, len(run.result), ckpt["stats"]
     k = sum(r["success"] for r in result)
     lo, hi = wilson(k, N)
     head_name = head_name_of(path)
@@ -278,15 +303,15 @@ def evaluate(cfg: Config, quiet: bool = False) -> dict:
     # leaves a new summary beside old rollouts
     ends = np.cumsum([r["steps"] for r in result])
     cli.atomic_savez(stem + ".npz", action=np.concatenate(
-        [data.unnormalize(done_act[i, :r["steps"]], stats["action"]).cpu().numpy() for i, r in enumerate(result)]),
+        [data.unnormalize(run.done_act[i, :r["steps"]], stats["action"]).cpu().numpy() for i, r in enumerate(result)]),
         episode_ends=ends, success=np.array([r["success"] for r in result]))
-    for i, fr in frames.items():
+    for i, fr in run.frames.items():
         data.write_gif(f"{stem}_ep{i}_{'success' if result[i]['success'] else 'fail'}.gif", fr)
     summary = {"config": asdict(cfg), "head": path, "head_hash": head_hash, "encoder_hash": ckpt["encoder_hash"],
-               "rollouts_hash": cli.file_hash(stem + ".npz"), "head_config": hc, "success_rate": k / N,
+               "rollouts_hash": cli.file_hash(stem + ".npz"), "head_config": ckpt["config"], "success_rate": k / N,
                "ci95": [lo, hi], "episodes": result,
-               "query_ms_batched": 1000 * query_s / max(1, n_queries),
-               "query_ms_per_episode": 1000 * query_s / max(1, episode_queries)}
+               "query_ms_batched": 1000 * run.query_s / max(1, run.n_queries),
+               "query_ms_per_episode": 1000 * run.query_s / max(1, run.episode_queries)}
     cli.atomic_write_bytes(stem + ".json", json.dumps(summary, indent=1).encode())
     if not quiet:
         print(f"{cfg.task} {head_name} B={cfg.samples} select={cfg.select} chunk={cfg.chunk}: success "

@@ -3,7 +3,7 @@
 Idea: how well does the current action follow from the previous ones alone? Train a 2-layer MLP to
 predict a_t from the K previous actions a_{t-K..t-1} (K = 1 in the paper's main text, K = 15 in its
 appendix) on some episodes of a set of rollouts, and measure its mean-squared error eps on the held-out
-episodes (5-fold cross-validation by episode, median over folds). Do the same on the expert demos. The ratio
+episodes (cross-validation by episode, --folds folds, median over them). Do the same on the expert demos. The ratio
 
     ratio = eps_expert / eps_policy      > 1: the policy is MORE predictable than the expert (a copycat)
                                          < 1: its actions depend on its past less than the expert's do
@@ -13,13 +13,12 @@ is what the paper plots (no-PTP diffusion policies: 10x-100x below 1; full PTP: 
     one training pair, K = 3          a[t-3] a[t-2] a[t-1]  ->  a[t]      (inside one episode only)
 
 Reads   runs/<task>/demos.npz (the expert), runs/<task>/eval_<name>_<B>.npz (executed actions, infer.py)
-Writes  the table on stdout; with --out, a JSON with each file's hash (experiments.py uses it)
+Writes  the table on stdout; with --out, a JSON with each file's hash (for the experiment scripts)
 
     python predictability.py --task lh_aloha --rollouts runs/lh_aloha/eval_h16_ptp_s0_1.npz,runs/lh_aloha/eval_h16_noptp_s0_1.npz
 
-About 10-20 s per (file, K) on one CPU core with 5 folds: 5.6 min for a task's 8 files x 2 windows,
-beside other jobs. Actions are scaled to [-1, 1] with the EXPERT's min/max for every file, so the
-errors of all policies are in the same units.
+Actions are scaled to [-1, 1] with the EXPERT's min/max for every file, so the errors of all policies
+are in the same units.
 PITFALL: split by episode, never by step: neighbouring steps of one episode are nearly the same pair,
 and a step-wise split measures memorisation instead of predictability.
 """
@@ -65,13 +64,13 @@ def pairs(actions, episode_ends, K):
     return np.concatenate(X), np.concatenate(Y), np.concatenate(ep)
 
 
-def holdout_error(actions, episode_ends, K, steps=1500, seed=0, folds=5, hidden=256, batch=256):
+def holdout_error(actions, episode_ends, K, steps=Config.steps, seed=Config.seed, folds=Config.folds, hidden=256,
+                  batch=256):
     """Cross-validated by episode: split the episodes into `folds` groups; for each, train a 2-layer MLP
     a[t-K..t-1] -> a[t] on the others and take its MSE (mean over dims) on that group. -> the MEDIAN over
     folds. actions (N, A) float, already in the units to compare.
-    PITFALL: one split is not enough. On 50 rollouts a single 80/20 split once gave a K=15 error 10x that
-    of two other splits of the same file (one MLP extrapolating badly on an unusual held-out episode); the
-    median over 5 folds is robust to such a fold, and every episode is held out once."""
+    PITFALL: one split is not enough: an unusual held-out episode can make its MLP extrapolate badly and
+    the error jump; the median over folds is robust to such a fold, and every episode is held out once."""
     X, Y, ep = pairs(np.asarray(actions, np.float32), np.asarray(episode_ends), K)
     episodes = np.random.default_rng(seed).permutation(np.unique(ep))
     if len(episodes) < folds:

@@ -76,7 +76,7 @@ def hand_extras(name: str) -> str:
 
 
 def scene_xml(body: str, extras: str, size: int = 256) -> str:
-    # Shadows and multisampling dominate software-rendering cost: both off (0.4 ms instead of 30 ms).
+    # Shadows and multisampling dominate software-rendering cost: both off.
     return f"""
 <mujoco>
   <option timestep="{PHYSICS_DT}" integrator="implicitfast" cone="elliptic" impratio="10"/>

@@ -2,7 +2,7 @@
 
 Idea: nothing here is specific to PTP. It is Diffusion Policy's recipe, AdamW with betas (0.9, 0.95),
 linear warm-up then a cosine learning rate, gradient clipping and an EMA of the weights (the EMA is what
-gets saved and evaluated), plus what a long run on a shared 2-core machine needs:
+gets saved and evaluated), plus what a long run on a shared CPU needs:
 
 - a NaN or infinite loss stops training BEFORE the bad step is applied, and nothing is saved;
 - Ctrl-C / SIGTERM finish the current step, save a resumable state and exit (deferred_interrupt);
@@ -64,69 +64,29 @@ def fit(cfg, model, sched, loss_fn, obs_fn, actions, win, resume_path=None, run_
     EMA, AdamW, lr schedule, the batch RNG, the noise generator and `generators` (e.g. the encoder's crops),
     so a resumed run ends BIT-IDENTICAL to an uninterrupted one. run_config (default: cfg, plus whatever
     the caller adds, e.g. input hashes) must equal the saved one for a resume. foreach=False updates the weights
-    in Python loops over the tensors, as before session 19 (the same numbers; bench.py --levers loops times it)."""
+    in a Python loop over the tensors: the same numbers, kept as the reference for the foreach update."""
     rng = np.random.default_rng(cfg.seed)  # which samples make each batch
     gen = torch.Generator(actions.device).manual_seed(cfg.seed)  # diffusion noise and steps
     gens = {"noise": gen, **(generators or {})}
     ema = copy.deepcopy(model).requires_grad_(False)
-    # foreach: one call per update over all ~80 weight tensors instead of a Python loop over them. The same
-    # per-tensor arithmetic, so the weights come out bit-identical (a test checks it)
-    opt = torch.optim.AdamW(model.parameters(), lr=cfg.lr, betas=(0.9, 0.95), weight_decay=cfg.weight_decay,
-                            foreach=foreach)
-    ema_params, params = list(ema.parameters()), list(model.parameters())
-    warm = max(1, min(cfg.warmup, cfg.steps // 10))
-    cosine = lambda s: 0.5 * (1 + math.cos(math.pi * (s - warm) / max(1, cfg.steps - warm)))
-    lr_sched = torch.optim.lr_scheduler.LambdaLR(opt, lambda s: (s + 1) / warm if s < warm else cosine(s))
+    opt, lr_sched = make_optimizer(cfg, model, foreach)
+    parts = {"model": model, "ema": ema, "opt": opt, "lr_sched": lr_sched}  # the state_dicts a resume restores
     run_config = run_config or asdict(cfg)
-    n, start, curve, running, spent = win["obs_idx"].shape[0], 0, [], 0.0, 0.0
-    if resume_path and cfg.resume:
-        st = load_resume(resume_path, run_config)
-        for obj, key in ((model, "model"), (ema, "ema"), (opt, "opt"), (lr_sched, "lr_sched")):
-            obj.load_state_dict(st[key])
-        rng.bit_generator.state = st["batch_rng"]
-        for k, g in gens.items():
-            g.set_state(st["generators"][k])
-        start, curve, running, spent = st["step"], [tuple(c) for c in st["curve"]], st["running"], st["seconds"]
-        print(f"resuming at step {start} of {cfg.steps} from {resume_path}")
-    elif resume_path and os.path.exists(resume_path):  # never silently overwrite an interrupted run's progress
-        raise cli.UserError(f"{resume_path} holds an interrupted run: add --resume to continue it, or delete it "
-                            f"to start over")
-
-    def save_resume(done):  # the state after `done` complete steps: all a resume needs to continue identically
-        cli.atomic_save({"config": run_config, "step": done, "model": model.state_dict(), "ema": ema.state_dict(),
-                         "opt": opt.state_dict(), "lr_sched": lr_sched.state_dict(),
-                         "batch_rng": rng.bit_generator.state, "curve": curve, "running": running,
-                         "generators": {k: g.get_state() for k, g in gens.items()},
-                         "seconds": time.time() - t0}, resume_path)
-
+    start, curve, running, spent = start_or_resume(cfg, resume_path, run_config, parts, rng, gens)
+    ema_params, params = list(ema.parameters()), list(model.parameters())
     t0 = time.time() - spent
     bar = tqdm(range(start, cfg.steps), initial=start, total=cfg.steps, desc=f"head To={model.cfg.n_obs}",
                mininterval=1.0)
     with deferred_interrupt(enabled=resume_path is not None) as stop:
         for step in bar:
-            idx = torch.from_numpy(rng.integers(0, n, cfg.batch_size)).to(actions.device)  # (B,)
-            obs = obs_fn(win["obs_idx"][idx])  # (B, To, E+P)
-            act = actions[win["act_idx"][idx]]  # (B, H, A)
-            loss = loss_fn(model, sched, obs, act, win["act_pad_before"][idx], gen)
             opt.zero_grad(set_to_none=True)
-            loss.backward()
-            loss_value, grad_norm = loss.item(), float(nn.utils.clip_grad_norm_(model.parameters(), cfg.grad_clip))
+            loss_value, grad_norm = forward_backward(cfg, model, sched, loss_fn, obs_fn, actions, win, rng, gen)
             if not math.isfinite(loss_value + grad_norm):  # checked before opt.step: the weights are still good
                 bar.close()
-                kept = f" (then delete {resume_path}, the state at an earlier step)" \
-                    if resume_path and os.path.exists(resume_path) else ""
-                raise cli.UserError(f"training diverged at step {step + 1} (loss {loss_value}, gradient norm "
-                                    f"{grad_norm}); stopped without saving, earlier checkpoints are untouched; "
-                                    f"try a lower --lr{kept}")
+                raise diverged(step, loss_value, grad_norm, resume_path)
             opt.step()
             lr_sched.step()
-            with torch.no_grad():  # EMA with DP's warm-up: early on the average follows the raw weights closely
-                decay = min(1 - (1 + step) ** -cfg.ema_power, 0.9999)
-                if foreach:  # p_ema += (1 - decay) * (p - p_ema), for each tensor
-                    torch._foreach_lerp_(ema_params, params, 1 - decay)
-                else:
-                    for p_ema, p in zip(ema_params, params):
-                        p_ema.lerp_(p, 1 - decay)
+            ema_update(ema_params, params, step, cfg.ema_power, foreach)
             running += loss_value
             bar.set_postfix(loss=f"{loss_value:.4f}", refresh=False)
             if (step + 1) % cfg.log_every == 0 or step + 1 == cfg.steps:
@@ -136,12 +96,81 @@ def fit(cfg, model, sched, loss_fn, obs_fn, actions, win, resume_path=None, run_
                            f"| {curve[-1][2]:.0f} s")
                 running = 0.0
             if stop or (resume_path and cfg.save_every and (step + 1) % cfg.save_every == 0 and step + 1 < cfg.steps):
-                save_resume(step + 1)  # periodic: a SIGKILL loses at most save_every steps
+                # periodic: a SIGKILL loses at most save_every steps
+                save_resume(resume_path, run_config, step + 1, parts, rng, gens, curve, running, time.time() - t0)
             if stop:
                 bar.close()
                 raise cli.Interrupted(f"interrupted at step {step + 1} of {cfg.steps}; the training state is in "
                                       f"{resume_path}: rerun the same command with --resume to continue")
     return ema, curve, time.time() - t0
+
+
+def make_optimizer(cfg, model, foreach=True):
+    """AdamW with DP's betas, and its lr schedule: linear warm-up, then cosine decay to 0 at cfg.steps."""
+    # foreach: one call per update over all the weight tensors instead of a Python loop over them. The same
+    # per-tensor arithmetic, so the weights come out bit-identical (a test checks it)
+    opt = torch.optim.AdamW(model.parameters(), lr=cfg.lr, betas=(0.9, 0.95), weight_decay=cfg.weight_decay,
+                            foreach=foreach)
+    warm = max(1, min(cfg.warmup, cfg.steps // 10))
+    cosine = lambda s: 0.5 * (1 + math.cos(math.pi * (s - warm) / max(1, cfg.steps - warm)))
+    lr_sched = torch.optim.lr_scheduler.LambdaLR(opt, lambda s: (s + 1) / warm if s < warm else cosine(s))
+    return opt, lr_sched
+
+
+def start_or_resume(cfg, resume_path, run_config, parts, rng, gens):
+    """-> (first step, curve, running loss sum, seconds spent): from scratch, or restored from resume_path."""
+    if resume_path and cfg.resume:
+        st = load_resume(resume_path, run_config)
+        for key, obj in parts.items():
+            obj.load_state_dict(st[key])
+        rng.bit_generator.state = st["batch_rng"]
+        for k, g in gens.items():
+            g.set_state(st["generators"][k])
+        print(f"resuming at step {st['step']} of {cfg.steps} from {resume_path}")
+        return st["step"], [tuple(c) for c in st["curve"]], st["running"], st["seconds"]
+    if resume_path and os.path.exists(resume_path):  # never silently overwrite an interrupted run's progress
+        raise cli.UserError(f"{resume_path} holds an interrupted run: add --resume to continue it, or delete it "
+                            f"to start over")
+    return 0, [], 0.0, 0.0
+
+
+def forward_backward(cfg, model, sched, loss_fn, obs_fn, actions, win, rng, gen):
+    """One batch: draw it, compute its loss, backpropagate, clip -> (loss, gradient norm before the clip).
+    The random draws come in a fixed order: batch indices (rng), then obs_fn's (crops), then the loss's noise."""
+    idx = torch.from_numpy(rng.integers(0, win["obs_idx"].shape[0], cfg.batch_size)).to(actions.device)  # (B,)
+    obs = obs_fn(win["obs_idx"][idx])  # (B, To, E+P)
+    act = actions[win["act_idx"][idx]]  # (B, H, A)
+    loss = loss_fn(model, sched, obs, act, win["act_pad_before"][idx], gen)
+    loss.backward()
+    return loss.item(), float(nn.utils.clip_grad_norm_(model.parameters(), cfg.grad_clip))
+
+
+def diverged(step, loss_value, grad_norm, resume_path):
+    """The error for a NaN/inf loss or gradient: nothing was saved, and the last good state is named."""
+    kept = f" (then delete {resume_path}, the state at an earlier step)" \
+        if resume_path and os.path.exists(resume_path) else ""
+    return cli.UserError(f"training diverged at step {step + 1} (loss {loss_value}, gradient norm "
+                         f"{grad_norm}); stopped without saving, earlier checkpoints are untouched; "
+                         f"try a lower --lr{kept}")
+
+
+@torch.no_grad()
+def ema_update(ema_params, params, step, power, foreach=True):
+    """EMA with DP's warm-up: early on the average follows the raw weights closely."""
+    decay = min(1 - (1 + step) ** -power, 0.9999)
+    if foreach:  # p_ema += (1 - decay) * (p - p_ema), for each tensor
+        torch._foreach_lerp_(ema_params, params, 1 - decay)
+    else:
+        for p_ema, p in zip(ema_params, params):
+            p_ema.lerp_(p, 1 - decay)
+
+
+def save_resume(path, run_config, done, parts, rng, gens, curve, running, seconds):
+    """The state after `done` complete steps: all a resume needs to continue identically."""
+    cli.atomic_save({"config": run_config, "step": done, **{k: obj.state_dict() for k, obj in parts.items()},
+                     "batch_rng": rng.bit_generator.state, "curve": curve, "running": running,
+                     "generators": {k: g.get_state() for k, g in gens.items()},
+                     "seconds": seconds}, path)
 
 
 class deferred_interrupt:
