@@ -192,7 +192,7 @@ class Square(Env):
                                                   # 6.75 mm around the peg, the handle is 2 cm tall
 
     def xml(self):
-        # slow fingers (damping 8: ~50 ms to close): at 2 a pad sometimes rode over the 2 cm handle
+        # slow fingers (damping 8: ~50 ms to close): with fast ones a pad can ride over the 2 cm handle
         body = (hand_xml("a", self.HOME, "0.25 0.45 0.85 1", finger_damping=8.0)
                 + nut_xml((-0.1, 0, NUT_THICK), NUT_RGBA)
                 + "".join(peg_xml(f"peg{i}", x, y, PEG_RGBA) for i, (x, y) in enumerate(self.PEGS)))
@@ -304,7 +304,7 @@ class LhSquare(Square):
         # staging: a fixed point plus goal-independent noise, so that the frames held there do not
         # tell where the nut came from. The nut arrives from above: the sideways move from the start
         # leaves a tiny side-dependent transient (finger opening, ~10 um) that a linear probe on
-        # proprio read at the first held frame; the vertical last leg lets it die out first.
+        # proprio can read at the first held frame; the vertical last leg lets it die out first.
         stage = self.STAGE + rng.uniform(-self.STAGE_NOISE, self.STAGE_NOISE, 3)
         x, y, z = stage[0] + along, stage[1], CARRY_Z + stage[2]
         p.move(0, [x, y, z + self.STAGE_DROP], 10 + int(rng.integers(0, 3)))
