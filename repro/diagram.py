@@ -1,32 +1,35 @@
 """Draw assets/pipeline.png: the three training stages, the evaluation, and the files between them.
 
-Idea: the README's picture of the pipeline is generated, not hand-drawn, so that it is redrawn when the
-pipeline changes: test_all.py checks that every file it names is one a real (tiny) run writes, that every
-file such a run writes is in it, that its times are the README's, and that the committed PNG is what this
-script draws.
+The README's picture of the pipeline is generated, not hand-drawn, so that it is redrawn when the
+pipeline changes: repro/test_repro.py checks that every file it names is one a real (tiny) run writes,
+that every file such a run writes is in it, and that the committed PNG is what this module draws. It
+shows no timings: those change with the machine, and the README's tables say them.
 
 Reads   nothing (Pillow and its bundled font only)
-Writes  assets/pipeline.png
+Writes  assets/pipeline.png of the repository (--out: elsewhere)
 
-    python diagram.py            # 0.4 s
+    python -m repro.diagram      # from the repository root
 """
 from __future__ import annotations
 
 import io
 import math
+import os
+import sys
 from dataclasses import dataclass, field
 
 from PIL import Image, ImageDraw, ImageFont
 
 import cli
 
-# (script, role, two lines on what it does, its measured time on 2 idle cores: README's Quickstart table, session 12)
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))  # the repository: assets/ lives there
+# (script, role, two lines on what it does)
 STAGES = [
-    ("data.py", "demos", ("noisy scripted expert,", "100 successful episodes"), "25.2 s"),
-    ("encoder.py", "stage 1", ("compact ResNet trained", "inside a 2-frame policy"), "9.6 min"),
-    ("cache.py", "stage 2", ("frozen encoder embeds", "every demo frame once"), "5.0 s"),
-    ("head.py", "stage 3", ("16-frame PTP head", "trained on the cache"), "6.5 min"),
-    ("infer.py", "test time", ("B candidates per query,", "PTP self-verification"), "67 s"),
+    ("data.py", "demos", ("noisy scripted expert,", "100 successful episodes")),
+    ("encoder.py", "stage 1", ("compact ResNet trained", "inside a 2-frame policy")),
+    ("cache.py", "stage 2", ("frozen encoder embeds", "every demo frame once")),
+    ("head.py", "stage 3", ("16-frame PTP head", "trained on the cache")),
+    ("infer.py", "test time", ("B candidates per query,", "PTP self-verification")),
 ]
 # What stage i writes under runs/<task>/: (file names, <...> standing for a part that varies; the box's text)
 ARTEFACTS = [
@@ -45,7 +48,7 @@ FILE_COLOURS = ("#f1f1f1", "#8a8a8a")
 INK, LINE = "#222222", "#555555"
 W, H = 1560, 520                           # canvas (px)
 LEFT, BOX_W, GAP = 30, 226, 62             # stage boxes: left margin, width, gap between two
-STAGE_Y, STAGE_H = 70, 140                 # top and height of the stage row
+STAGE_Y, STAGE_H = 70, 126                 # top and height of the stage row
 FILE_Y, FILE_H, FILE_W = 284, 50, 212      # the artefact row, each box centred on a gap between two stages
 DEMOS_LANE, ENCODER_LANE = 392, 436        # y of the two lanes that carry the side inputs
 
@@ -53,7 +56,8 @@ DEMOS_LANE, ENCODER_LANE = 392, 436        # y of the two lanes that carry the s
 @dataclass
 class Config:
     """Draw the pipeline diagram."""
-    out: str = field(default="assets/pipeline.png", metadata={"help": "where to write the PNG"})
+    out: str = field(default="", metadata={"help": "where to write the PNG (default: the repository's "
+                                                   "assets/pipeline.png)"})
 
 
 def font(size: int):
@@ -101,7 +105,7 @@ def draw() -> Image.Image:
         if i + 1 < len(STAGES):
             arrow(d, [(file_x[i] + 40, FILE_Y), (file_x[i] + 40, bottom)])
 
-    for x, (script, role, what, seconds) in zip(left, STAGES):
+    for x, (script, role, what) in zip(left, STAGES):
         fill, edge = STAGE_COLOURS.get(role, TRAIN_COLOURS)
         d.rounded_rectangle([x, STAGE_Y, x + BOX_W, bottom], radius=14, fill=fill, outline=edge, width=3)
         cx = x + BOX_W // 2
@@ -109,23 +113,24 @@ def draw() -> Image.Image:
         d.text((cx, STAGE_Y + 52), role, font=font(19), fill=edge, anchor="mm", stroke_width=1, stroke_fill=edge)
         for j, line in enumerate(what):
             d.text((cx, STAGE_Y + 80 + 21 * j), line, font=font(17), fill=INK, anchor="mm")
-        d.text((cx, bottom - 15), seconds, font=font(17), fill=edge, anchor="mm")
     for cx, (_, label) in zip(file_x, ARTEFACTS):
         fill, edge = FILE_COLOURS
         d.rectangle([cx - FILE_W // 2, FILE_Y, cx + FILE_W // 2, file_bottom], fill=fill, outline=edge, width=2)
         d.text((cx, FILE_Y + FILE_H // 2), label, font=font(18), fill=INK, anchor="mm")
 
-    d.text((LEFT, H - 34), "Rounded boxes: the scripts, with their measured time on 2 idle CPU cores. Grey boxes: "
-           "the files they write; each records the hash of what it was built from.", font=font(17), fill=LINE)
+    d.text((LEFT, H - 34), "Rounded boxes: the scripts. Grey boxes: the files they write; each records the hash "
+           "of what it was built from.", font=font(17), fill=LINE)
     return im
 
 
 def main(cfg: Config):
+    out = cfg.out or os.path.join(ROOT, "assets", "pipeline.png")
     buf = io.BytesIO()
     draw().save(buf, format="PNG", optimize=True)
-    cli.atomic_write_bytes(cfg.out, buf.getvalue())
-    print(f"wrote {cfg.out}")
+    cli.atomic_write_bytes(out, buf.getvalue())
+    print(f"wrote {os.path.relpath(out)}")
 
 
 if __name__ == "__main__":
+    sys.argv[0] = "python -m repro.diagram"  # argparse names the command in --help as it is typed
     cli.run_main(main, cli.parse_config(Config))

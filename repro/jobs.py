@@ -1,75 +1,41 @@
-"""Reproduce the paper's experiments at CPU scale: one command trains what is missing, evaluates, and reports.
+"""The experiments as jobs: what each one trains and evaluates, and when a job counts as done.
 
-Every experiment is a list of jobs, and every job is one command of a stage (encoder.py, cache.py,
-head.py, infer.py, predictability.py): the report can show the exact command behind each number, and
-you can rerun any of them by hand. A job is skipped when its artefact already exists and is linked to
-its inputs by hash (a head trained on the current encoder with the same flags; an evaluation of the
-current head file with the same flags), so a killed run resumes where it stopped and a rerun only
-rewrites the report. A training job killed mid-run continues from its resumable state (`--resume`).
-
-    experiment      what it trains / evaluates (per task)                           paper
-    main            diffusion & regression x {PTP, no-PTP, no-history}, B=1, chunk 8  Table 1
-    history         PTP heads at history 2, 4, 8, 16                                  Fig. 6
-    diagnostic      h16 heads (PTP, no-PTP) with the history shuffled / truncated     (ours)
-    verify          B = 1, 3, 5, 10, PTP pick vs random pick: closed loop (chunk 1,   Fig. 7
-                    DDIM-10 for its cost; B = 1, 3, 5 also with DDPM) and an under-trained
-                    (1,000-step) head
-    predictability  eps_expert / eps_policy, K = 1 and 15, for c = none/half/full     Fig. 2, 5
-    caching         success vs training minutes, cached vs uncached (--no-cache)      Fig. 8
-    ablations       encoder- vs decoder-PTP (A.1), chunk 1 vs 8 (A.2), past actions   App. A
-                    as inputs with and without PTP (A.3)
-    budget          the diffusion rows of the main table at lr 1e-3 x 6000 steps (the    (ours)
-                    old default) and x 12000 steps, on the two history tasks
-
-    python experiments.py --only main                   # the main table, one training seed, 3 tasks (83-116 min)
-    python experiments.py --only main --head-batch 64 --runs runs_b64   # the same at batch 64 (73 min, session 18)
-    python experiments.py --only main --task lh_square  # one task
-    python experiments.py --only main --seeds 3 --family diffusion   # + seeds 1, 2 of the diffusion rows
-    python experiments.py                               # everything (see README for the times)
-    python experiments.py --report                      # only rewrite runs/results.md and the figures
-    python experiments.py --dry-run                     # list the jobs still to run, run nothing
-
-Writes  runs/results.md, runs/fig_*.png, runs/experiments.json (every job: command, seconds, exit code),
-        runs/logs/<job>.log (each job's own output)
-Jobs run --jobs at a time, each with cores/jobs threads: two 1-thread jobs side by side were measured at
-1.23x the throughput of one 2-thread job on this 2-core machine (8.8 vs 14.3 head steps/s each).
+Every job is one command of a top-level stage (encoder.py, cache.py, head.py, infer.py,
+predictability.py), so the report can show the exact command behind each number. A job's check passes
+when its artefact exists and is linked to its inputs by hash (a head trained on the current encoder
+with the same flags; an evaluation of the current head file with the same flags). experiments.py runs
+the plan, report.py reads it; both import these definitions, so they live apart from either.
 """
 from __future__ import annotations
 
 import json
 import math
 import os
-import signal
-import subprocess
-import sys
-import time
-from dataclasses import asdict, dataclass, field, fields, replace
+from dataclasses import dataclass, field, fields, replace
 
-import numpy as np
 import torch
 
+import cache
 import cli
 import data
 import encoder
 import head
 import infer
 import predictability
-import report
-import train
 
-UNCACHED_STEP_COST = 15  # an h16 --no-cache step against a cached one: 15x in session 17's caching run (6.7-7.0
-#                          against 0.4-0.5 steps/s, each beside one other job), 13-18x in bench.py. Without it
-#                          start_order ran the 300-step uncached head, the longest job, after the cached ones.
+UNCACHED_STEP_COST = 15  # an h16 --no-cache step costs about 15 cached ones (bench.py measures it): so start_order
+#                          starts the long uncached heads first, not last beside an idle core
 EXPERIMENTS = ("main", "history", "diagnostic", "verify", "predictability", "caching", "ablations", "budget")
 TASKS = ("lh_aloha", "lh_square", "square")
 SAMPLES = (1, 3, 5, 10)              # verification budgets
 UNDER_TRAINED_STEPS = 1000           # the "under-trained checkpoint" of the verification experiment
 DEFAULT_SAMPLER = (infer.Config.method, infer.Config.denoise_steps)   # infer.py's: DDPM in all 100 steps
 CLOSED_LOOP_SAMPLER = ("ddim", 10)   # verify's closed-loop evals sample with DDIM in 10 steps instead: chunk 1
-                                     # queries the policy 8x as often and B = 10 denoises 10 candidates a query;
-                                     # session 16, lh_square, B = 1: 58 s with DDIM-10, 432 s with DDPM; B = 10 ~5x
-DEFAULT_CLOSED_LOOP_SAMPLES = (1, 3, 5)  # ... and the closed loop with the default sampler up to the paper's B = 5:
-                                     # a B = 5 DDPM closed-loop eval took 10-19 min on one thread (sessions 17-18)
+                                     # queries the policy 8x as often and B = 10 denoises 10 candidates a query,
+                                     # which DDPM's 100 steps make about 7x slower
+DEFAULT_CLOSED_LOOP_SAMPLES = (1, 3, 5)  # ... and the closed loop with the default sampler up to the paper's B = 5
+                                     # only: at chunk 1 a DDPM eval's cost grows about B-fold, and B = 5 is the
+                                     # plan's slowest eval already
 VERIFY_SETTINGS = (  # verify's evals, in the report's order: (under-trained head?, chunk, sampler, budgets B)
     (False, 1, CLOSED_LOOP_SAMPLER, SAMPLES), (False, 1, DEFAULT_SAMPLER, DEFAULT_CLOSED_LOOP_SAMPLES),
     (True, 8, DEFAULT_SAMPLER, SAMPLES))
@@ -77,14 +43,14 @@ CACHED_STEPS = (1000, 2000, 3000)    # caching curve: shorter cached runs (+ the
 UNCACHED_STEPS = (150, 300)          # ... against uncached runs of comparable wall-clock time
 REPORT_SEEDS = 3                     # the main table shows every training seed 0..2 that exists (paper: 3)
 ABLATION_RUNS = "ablation_encoder_noptp"  # runs/<this>/<task>/: an encoder trained WITHOUT PTP, and its heads
-BUDGETS = ((1e-3, 6000), (1e-3, 12000))  # budget: other (lr, steps) recipes for each diffusion row: head.py's
-                                     # default until session 7, and the same lr at twice the steps
+BUDGETS = ((1e-3, 6000), (1e-3, 12000))  # budget: other (lr, steps) recipes for each diffusion row: a lower lr
+                                     # at more steps, to see whether longer training changes the ranking
 BUDGET_TASKS = ("lh_aloha", "lh_square")  # where the 0.90 bar applies
 
 
 @dataclass
 class Config:
-    """Train what is missing, evaluate, and write runs/results.md with figures."""
+    """Train what is missing, evaluate, and write docs/results.md with figures."""
     only: str = field(default="", metadata={"help": f"comma-separated experiments (default all): {', '.join(EXPERIMENTS)}"})
     task: str = field(default="", metadata={"help": f"comma-separated tasks (default all): {', '.join(TASKS)}"})
     seeds: int = field(default=1, metadata={"help": "training seeds of the main table's heads (paper: 3)"})
@@ -97,6 +63,8 @@ class Config:
     head_steps: int = field(default=head.Config.steps, metadata={"help": "optimiser steps of every full-length head (head.py's default)"})
     head_batch: int = field(default=head.Config.batch_size, metadata={"help": "samples per step of every head (head.py's default)"})
     encoder_steps: int = field(default=encoder.Config.steps, metadata={"help": "optimiser steps of every encoder (encoder.py's default)"})
+    docs: str = field(default="", metadata={"help": "folder of results.md and its figures (default: the "
+                                                    "repository's docs/)"})
     report: bool = field(default=False, metadata={"help": "only write the report from what exists"})
     dry_run: bool = field(default=False, metadata={"help": "print the jobs still to run, run nothing"})
 
@@ -116,6 +84,15 @@ class Job:
     @property
     def command(self):
         return "python " + " ".join(self.argv)
+
+
+def read_json(path):
+    """The JSON at path, or None when it is missing or unreadable (a job not run yet, or killed mid-write)."""
+    try:
+        with open(path) as fh:
+            return json.load(fh)
+    except (OSError, ValueError):
+        return None
 
 
 def _load(path):
@@ -203,7 +180,6 @@ class Plan:
         return self.add(Job(f"{runs}/{task} encoder", argv, exp, [], check, path))
 
     def cache(self, task, exp, runs=None):
-        import cache
         runs = runs or self.cfg.runs
         enc = self.encoder(task, exp, runs)
         return self.add(Job(f"{runs}/{task} cache", ["cache.py", "--task", task, "--runs", runs], exp, [enc],
@@ -244,7 +220,7 @@ class Plan:
         argv += ["--episodes", str(self.cfg.episodes), "--gifs", "8", "--runs", runs]
 
         def check():
-            res = report.read_json(stem + ".json")
+            res = read_json(stem + ".json")
             if not res or not os.path.exists(icfg.head) or res.get("head_hash") != cli.file_hash(icfg.head):
                 return False
             got = lambda k: res["config"].get(k, getattr(infer.Config, k))
@@ -264,7 +240,7 @@ class Plan:
         out = os.path.join(self.cfg.runs, task, "predictability.json")
 
         def check():  # the rollouts by file name: their stored paths are spelled as on the command line that ran
-            res = report.read_json(out)
+            res = read_json(out)
             got = {os.path.basename(f): r for f, r in (res or {}).get("rollouts", {}).items()}
             names = {os.path.basename(f) for f in files}
             if not res or res.get("folds") != predictability.Config.folds or set(got) != names:
@@ -348,274 +324,18 @@ def build_plan(cfg: Config, experiments, tasks) -> Plan:
     return p
 
 
-# ------------------------------------------------------------------------------------------- RUNNING
-def job_argv(job: Job) -> list:
-    """The stage command to run. A training job killed mid-run (Ctrl-C, SIGTERM) left its resumable state
-    beside its artefact: continue from it (bit-identical to an uninterrupted run) instead of failing on it.
-    A state made with other flags still fails, with train.load_resume's message saying what to delete."""
-    if job.artefact and os.path.exists(train.resume_path_of(job.artefact)):
-        return job.argv + ["--resume"]
-    return job.argv
-
-
-LOCK = "experiments.lock"  # runs/<this>: the pid of the experiments.py running jobs there
-
-
-def _is_experiments(pid: int) -> bool:
-    """Is `pid` a live experiments.py? (A dead pid, or one reused by another program, holds no lock.)"""
-    try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
-        return False
-    except PermissionError:
-        pass  # alive, another user's
-    try:
-        return b"experiments.py" in open(f"/proc/{pid}/cmdline", "rb").read()
-    except OSError:
-        return True  # no /proc: trust the pid
-
-
-def _age(path):
-    """Seconds since path was last written (0 when it vanished meanwhile)."""
-    try:
-        return time.time() - os.path.getmtime(path)
-    except FileNotFoundError:
-        return 0.0
-
-
-class run_lock:
-    """One experiments.py runs jobs in a runs/ folder at a time. Two would both find the same heads missing and
-    train each twice, overwriting one another's resumable state (it happened, in session 9). The lock file is
-    made with O_EXCL (atomic); one left by a killed run whose pid is gone is taken over. --report and
-    --dry-run write no artefact but the report, so they need no lock."""
-
-    def __init__(self, runs):
-        self.path = os.path.join(runs, LOCK)
-
-    def __enter__(self):
-        for _ in range(2):
-            try:
-                fd = os.open(self.path, os.O_CREAT | os.O_EXCL | os.O_WRONLY)
-            except FileExistsError:
-                try:
-                    pid = int(open(self.path).read().strip() or 0)
-                except (OSError, ValueError):
-                    pid = 0
-                if pid and _is_experiments(pid):
-                    raise cli.UserError(f"another experiments.py (pid {pid}) is running jobs in "
-                                        f"{os.path.dirname(self.path)}; wait for it, or stop it with `kill {pid}` "
-                                        f"(its training jobs save their progress and resume on the next run)")
-                if not pid and _age(self.path) < 10:  # no pid yet: its owner made it an instant ago, and writes now
-                    raise cli.UserError(f"another experiments.py is starting in {os.path.dirname(self.path)} "
-                                        f"({self.path} was just made); wait for it")
-                try:
-                    os.remove(self.path)  # stale: its owner is gone
-                except FileNotFoundError:
-                    pass  # another run removed the same stale lock first; O_EXCL decides which of us gets it
-                continue
-            with os.fdopen(fd, "w") as f:
-                f.write(f"{os.getpid()}\n")
-            return self
-        raise cli.UserError(f"could not take the lock {self.path}; delete it if no experiments.py is running")
-
-    def __exit__(self, *exc):
-        try:
-            os.remove(self.path)
-        except FileNotFoundError:
-            pass
-
-
-def stop_jobs(running):
-    """Pass a Ctrl-C / SIGTERM on to the running jobs and wait for them: a training job finishes its step and
-    saves its resumable state (train.deferred_interrupt). Without this, killing experiments.py left its jobs
-    training on as orphans, beside whatever ran next."""
-    for proc, *_ in running.values():
-        if proc.poll() is None:
-            proc.send_signal(signal.SIGTERM)
-    for k, (proc, t0, fh, log) in running.items():
-        try:
-            proc.wait(timeout=120)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-            proc.wait()
-        fh.close()
-        print(f"[{time.strftime('%H:%M:%S')}] stopped {k} (exit {proc.returncode}; log {log})", flush=True)
-
-
-def _raise_interrupt(signum, frame):
-    raise KeyboardInterrupt
-
-
-def log_path(runs, key):
-    """runs/logs/<job key, with / and spaces as _>.log: where a job's own output goes."""
-    return os.path.join(runs, "logs", key.replace("/", "_").replace(" ", "_") + ".log")
-
-
-def run_jobs(cfg: Config, plan: Plan, ledger_path: str) -> list:
-    """Run the pending jobs, cfg.jobs at a time, in plan order as their dependencies finish. -> failed keys.
-    Ctrl-C or SIGTERM stops the running jobs too (each saves its progress) before experiments.py exits."""
-    pending = [k for k, j in plan.jobs.items() if not j.check()]
-    print(f"{len(plan.jobs)} jobs planned, {len(plan.jobs) - len(pending)} already done, {len(pending)} to run")
-    below = {k: dependents(plan, k) for k in plan.jobs}  # every job downstream of k
-    downstream = set().union(*(below[k] for k in pending)) - set(pending)
-    if downstream:
-        print(f"  {len(downstream)} of the done jobs take an input that is redone: each is checked again after it")
-    if cfg.dry_run:
-        for k in pending:
-            print(f"  [{plan.jobs[k].experiment}] {plan.jobs[k].command}")
-        return []
-    threads = cfg.threads or max(1, (os.cpu_count() or 2) // cfg.jobs)
-    env = {**os.environ, "OMP_NUM_THREADS": str(threads), "LP_NUM_THREADS": str(threads),
-           "MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl")}
-    running, failed, done_keys, t_start = {}, [], set(plan.jobs) - set(pending), time.time()
-    waiting = {k: len(below[k]) for k in plan.jobs}
-    os.makedirs(os.path.join(cfg.runs, "logs"), exist_ok=True)
-    n_done = 0
-    old_term = signal.signal(signal.SIGTERM, _raise_interrupt)  # SIGTERM as Ctrl-C: both reach stop_jobs
-    try:
-        while pending or running:
-            for k in [k for k in pending if any(d in failed for d in plan.jobs[k].deps)]:
-                pending.remove(k)
-                failed.append(k)
-                print(f"skip {k}: an input failed")
-            ready = start_order(plan, [k for k in pending if all(d in done_keys for d in plan.jobs[k].deps)], waiting)
-            while ready and len(running) < cfg.jobs:
-                k = ready.pop(0)
-                pending.remove(k)
-                job = plan.jobs[k]
-                log = log_path(cfg.runs, k)
-                fh = open(log, "w")
-                argv = job_argv(job)
-                # a session of its own: a terminal's Ctrl-C reaches experiments.py alone, which passes ONE SIGTERM on
-                # (stop_jobs); a second signal would make a training job quit without saving its last steps
-                proc = subprocess.Popen([sys.executable, *argv], stdout=fh, stderr=subprocess.STDOUT, env=env,
-                                        start_new_session=True)
-                running[k] = (proc, time.time(), fh, log)
-                how = "resume" if argv != job.argv else "start "
-                print(f"[{time.strftime('%H:%M:%S')}] {how} {job.command}  (log {log})", flush=True)
-            time.sleep(0.5)
-            for k, (proc, t0, fh, log) in list(running.items()):
-                if proc.poll() is None:
-                    continue
-                fh.close()
-                del running[k]
-                seconds, job = time.time() - t0, plan.jobs[k]
-                ok = proc.returncode == 0 and job.check()
-                (done_keys.add if ok else failed.append)(k)
-                redo = redo_after(plan, k, done_keys) if ok else []  # its new artefact may make a done job stale
-                if redo:
-                    queued = set(pending) | set(redo)
-                    pending = [j for j in plan.jobs if j in queued]  # back in the queue, in plan order
-                n_done += 1
-                record(ledger_path, "jobs", {k: {"command": job.command, "experiment": job.experiment,
-                                                 "seconds": round(seconds, 1), "returncode": proc.returncode,
-                                                 "threads": threads, "parallel_jobs": cfg.jobs,
-                                                 "finished": time.strftime("%Y-%m-%d %H:%M:%S")}})
-                left = len(pending) + len(running)
-                print(f"[{time.strftime('%H:%M:%S')}] {'done' if ok else 'FAILED'} {job.command} in {seconds:.0f} s "
-                      f"({n_done} finished, {left} left, {(time.time() - t_start) / 60:.1f} min so far)"
-                      + ("" if ok else f": see {log}"), flush=True)
-    except KeyboardInterrupt:
-        stop_jobs(running)
-        raise
-    finally:
-        signal.signal(signal.SIGTERM, old_term)
-    record(ledger_path, "sessions", [{"finished": time.strftime("%Y-%m-%d %H:%M:%S"),
-                                      "wall_seconds": round(time.time() - t_start, 1),
-                                      "experiments": sorted({plan.jobs[k].experiment for k in plan.jobs}),
-                                      "jobs_run": n_done, "failed": failed, "parallel_jobs": cfg.jobs,
-                                      "argv": sys.argv[1:]}])
-    return failed
-
-
-def record(ledger_path, section, entries):
-    """Add entries to runs/experiments.json, re-reading it first: another experiments.py may be writing too."""
-    ledger = report.read_json(ledger_path) or {"jobs": {}, "sessions": []}
-    if section == "jobs":
-        ledger["jobs"].update(entries)
-    else:
-        ledger["sessions"] += entries
-    cli.atomic_write_bytes(ledger_path, json.dumps(ledger, indent=1).encode())
-
-
-def start_order(plan, ready, waiting):
-    """Which ready job to start first. Jobs that train nothing (a cache, an evaluation: seconds) go before
-    any training job, so a number appears as soon as its head is trained and a killed run keeps it; the
-    training jobs then go by how many jobs wait for them (an encoder unblocks its task's every job), then
-    the costliest first (an h16 head before an h2 one: a run that saves its short jobs for last ends with
-    them side by side, not with one long job and an idle core), then in plan order. Without the first
-    rule `--seeds 3` would train every head before the first evaluation."""
-    return sorted(ready, key=lambda k: (bool(plan.jobs[k].artefact), -waiting[k], -plan.jobs[k].cost))  # stable
-
-
-def redo_after(plan, key, done_keys):
-    """After `key` made a new artefact: the jobs that take it as an input and counted as done, but whose check
-    now fails, leave done_keys. -> their keys. PITFALL: a check compares a job's artefact with its inputs as they
-    are on disk, so when a run starts, an evaluation of a head that is about to be retrained (at another
-    --head-steps, say) passes against the OLD head. Checked again once the head is new, it fails and reruns.
-    A rebuilt cache, deterministic, leaves the heads on it done."""
-    redo = [d for d in plan.jobs if key in plan.jobs[d].deps and d in done_keys and not plan.jobs[d].check()]
-    done_keys.difference_update(redo)
-    return redo
-
-
-def dependents(plan, key):
-    """Every job that waits, directly or not, for `key`."""
-    out, todo = set(), [key]
-    while todo:
-        k = todo.pop()
-        for other, job in plan.jobs.items():
-            if k in job.deps and other not in out:
-                out.add(other)
-                todo.append(other)
-    return out
-
-
-def parse_list(value, allowed, flag):
-    items = [v for v in value.split(",") if v] or list(allowed)
-    for v in items:
-        if v not in allowed:
-            raise cli.UserError(f"{flag}: unknown {v!r}; choose from {', '.join(allowed)}")
-    return items
-
-
 def canonical_runs(folder):
     """One spelling per folder (`runs`, `./runs/` and its absolute path -> `runs`), relative when it lies under the
     working directory. Job keys start with it and the ledger is keyed by them, so a report run with another
-    spelling of the same --runs still finds each job's wall time (it did not, before session 16)."""
+    spelling of the same --runs still finds each job's wall time."""
     rel = os.path.relpath(folder)
     return os.path.abspath(folder) if rel == ".." or rel.startswith(".." + os.sep) else rel
 
 
-def main(cfg: Config):
-    cfg = replace(cfg, runs=canonical_runs(cfg.runs))
-    experiments, tasks = parse_list(cfg.only, EXPERIMENTS, "--only"), parse_list(cfg.task, TASKS, "--task")
+def check_plan_flags(cfg):
+    """The flags that shape the plan, checked before anything is read or run (experiments.py and report.py)."""
     cli.check_range("--seeds", cfg.seeds, 1, 10)
-    if cfg.family not in ("", "diffusion", "regression"):
-        raise cli.UserError(f"--family: expected diffusion or regression, got {cfg.family!r}")
     cli.check_range("--episodes", cfg.episodes, 1, 10_000)
-    cli.check_range("--jobs", cfg.jobs, 1, 16)
-    cli.check_range("--threads", cfg.threads, 0, 64)
     cli.check_range("--head-steps", cfg.head_steps, 1)
     cli.check_range("--head-batch", cfg.head_batch, 1)
     cli.check_range("--encoder-steps", cfg.encoder_steps, 1)
-    cli.check_writable(cfg.runs)
-    ledger_path = os.path.join(cfg.runs, "experiments.json")
-    failed = []
-    if cfg.dry_run:
-        run_jobs(cfg, build_plan(cfg, experiments, tasks), ledger_path)
-        return
-    if not cfg.report:
-        with run_lock(cfg.runs):
-            failed = run_jobs(cfg, build_plan(cfg, experiments, tasks), ledger_path)
-    # the report shows every experiment and at least the paper's 3 seeds: what is missing says so
-    full = build_plan(replace(cfg, seeds=max(cfg.seeds, REPORT_SEEDS), family=""), EXPERIMENTS, TASKS)
-    path = report.write(cfg, full, ledger_path)
-    print(f"report -> {path}")
-    if failed:
-        raise cli.UserError(f"{len(failed)} job(s) failed: {', '.join(failed)}; their logs are in "
-                             f"{os.path.join(cfg.runs, 'logs')}")
-
-
-if __name__ == "__main__":
-    cli.run_main(main, cli.parse_config(Config))

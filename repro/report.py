@@ -1,22 +1,25 @@
-"""runs/results.md and its figures, from the artefacts experiments.py planned (nothing here trains or runs).
+"""docs/results.md and its figures, from the artefacts experiments.py planned (nothing here trains or runs).
 
 Each number is read from an artefact that is CURRENT (its job's hash check passes); anything missing
 or stale is shown as "—" with the command that makes it, so the report never mixes old and new runs.
+write() builds it one section at a time; python -m repro.experiments calls it after its jobs.
 
-Run on its own, it compares evaluations of the same held-out seeds episode by episode, the paired counts
-the README quotes beside its tables:
+With --pairs it compares any evaluations of the same held-out seeds episode by episode instead, the
+paired counts the README quotes beside its tables. From the repository root:
 
-    python report.py --pairs runs/lh_square/eval_h16_ptp_s0_1.json:runs/lh_square/eval_h16_noptp_s0_1.json
+    python -m repro.report                   # rewrite docs/results.md from what exists under runs/
+    python -m repro.report --runs runs_b64 --head-batch 64 --docs /tmp/docs_b64   # another run's report
+    python -m repro.report --pairs runs/lh_square/eval_h16_ptp_s0_1.json:runs/lh_square/eval_h16_noptp_s0_1.json
 """
 from __future__ import annotations
 
 import collections
-import json
 import math
 import os
 import platform
+import sys
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 import torch
@@ -24,7 +27,13 @@ import torch
 import cli
 import head
 import infer
-import plots
+from repro import jobs, plots
+from repro.jobs import (ABLATION_RUNS, BUDGET_TASKS, CACHED_STEPS, CLOSED_LOOP_SAMPLER, DEFAULT_CLOSED_LOOP_SAMPLES,
+                        DEFAULT_SAMPLER, EXPERIMENTS, MAIN, REPORT_SEEDS, SAMPLES, TASKS, UNCACHED_STEPS,
+                        UNDER_TRAINED_STEPS, VERIFY_SETTINGS, budget_name, budget_recipes, build_plan,
+                        canonical_runs, check_plan_flags, head_args, read_json)
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))  # the repository: docs/ lives there
 
 PAPER = {  # the paper's Table 1: success rate, mean ± std over 3 seeds (../shared/SPEC.md)
     "Diffusion PTP": {"square": "0.89 ± 0.01", "lh_square": "0.93 ± 0.02", "lh_aloha": "0.98 ± 0.01"},
@@ -35,14 +44,6 @@ PAPER = {  # the paper's Table 1: success rate, mean ± std over 3 seeds (../sha
     "Regression no-history": {"square": "0.19 ± 0.01", "lh_square": "0.00 ± 0.00", "lh_aloha": "0.43 ± 0.03"},
 }
 TASK_TITLE = {"lh_aloha": "LH ALOHA", "lh_square": "LH Square", "square": "Square"}
-
-
-def read_json(path):
-    try:
-        with open(path) as fh:
-            return json.load(fh)
-    except (OSError, ValueError):
-        return None
 
 
 class Results:
@@ -198,8 +199,8 @@ def table(header, rows):
 
 def experiment_time(R, ledger, exp, task):
     """Minutes of this experiment's own jobs on this task that are done (a job not run yet, or whose artefact
-    is stale, counts nowhere): the ledger's wall time of each job, else (a model trained by hand or before the
-    ledger) the training time its checkpoint records. -> (seconds, done, untimed)."""
+    is stale, counts nowhere): the ledger's wall time of each job, else (a model trained by hand, outside
+    experiments.py) the training time its checkpoint records. -> (seconds, done, untimed)."""
     total, done, untimed = 0.0, 0, 0
     for k, job in R.plan.jobs.items():
         if job.experiment != exp or f"/{task} " not in k or not R.current(k):  # the check the tables made, cached
@@ -217,26 +218,79 @@ def experiment_time(R, ledger, exp, task):
     return total, done, untimed
 
 
-def write(cfg, plan, ledger_path) -> str:
-    from experiments import (MAIN, SAMPLES, CACHED_STEPS, UNCACHED_STEPS, UNDER_TRAINED_STEPS, DEFAULT_SAMPLER,
-                             CLOSED_LOOP_SAMPLER, DEFAULT_CLOSED_LOOP_SAMPLES, VERIFY_SETTINGS, TASKS, EXPERIMENTS,
-                             BUDGET_TASKS, budget_name, budget_recipes)
-    R, out_dir, ledger = Results(plan), cfg.runs, read_json(ledger_path) or {"jobs": {}, "sessions": []}
-    fig = lambda name: os.path.join(out_dir, f"fig_{name}.png")
-    md = [f"# Results\n\nWritten by `python experiments.py` on {time.strftime('%Y-%m-%d %H:%M')} "
-          f"({platform.machine()}, {os.cpu_count()} cores, torch {torch.__version__}). Every number below is "
-          f"read from a current artefact under `{out_dir}/`; `—` means not run yet (`python experiments.py "
-          f"--dry-run` lists what is missing). Success rates are over {cfg.episodes} held-out episodes, seeds "
-          f"1,000,000 + i, the SAME seeds for every policy of a task (paired); CI = 95% Wilson interval.\n"]
+@dataclass
+class Doc:
+    """What every section reads: the plan's current results, the artefacts' folder and where the figures go."""
+    R: Results
+    plan: object
+    out: str   # the folder of results.md and its figures
 
-    # ---- 1. main table
+    @property
+    def cfg(self):
+        return self.plan.cfg
+
+    def fig(self, name):
+        return os.path.join(self.out, f"fig_{name}.png")
+
+
+def docs_dir(cfg) -> str:
+    """--docs, or the repository's docs/ (wherever the command runs from): the results document has one home."""
+    return cfg.docs or os.path.join(ROOT, "docs")
+
+
+def check_docs_writable(cfg):
+    try:
+        cli.check_writable(docs_dir(cfg))
+    except cli.UserError:
+        raise cli.UserError(f"cannot write to {docs_dir(cfg)}; pass a writable --docs folder")
+
+
+def write_all(cfg) -> str:
+    """The report of every experiment and task, at least the paper's REPORT_SEEDS head seeds (what is missing
+    says so), from what exists under cfg.runs -> the path of results.md."""
+    full = build_plan(replace(cfg, seeds=max(cfg.seeds, REPORT_SEEDS), family=""), EXPERIMENTS, TASKS)
+    return write(cfg, full, os.path.join(cfg.runs, "experiments.json"))
+
+
+def write(cfg, plan, ledger_path) -> str:
+    """Write results.md and its figures into docs_dir(cfg), one section after another -> the file's path."""
+    doc = Doc(Results(plan), plan, docs_dir(cfg))
+    ledger = read_json(ledger_path) or {}
+    md = header(doc)
+    for section in (main_table, predictability_section, history_section, verification_section, caching_section,
+                    ablations_section, diagnostic_section, budget_section):
+        md += section(doc)
+    md += wall_times(doc, ledger)
+    md.append("\n## Every command\n\n```\n" + "\n".join(j.command for j in plan.jobs.values()) + "\n```\n")
+    path = os.path.join(doc.out, "results.md")
+    cli.atomic_write_bytes(path, "\n".join(md).encode())
+    return path
+
+
+def header(doc) -> list:
+    cfg = doc.cfg
+    return [f"# Results\n\nWritten by `python -m repro.report` on {time.strftime('%Y-%m-%d %H:%M')} "
+            f"({platform.machine()}, {os.cpu_count()} cores, torch {torch.__version__}). Every number below is "
+            f"read from a current artefact under `{cfg.runs}/`; `—` means not run yet (`python -m repro.experiments "
+            f"--dry-run` lists what is missing). Success rates are over {cfg.episodes} held-out episodes, seeds "
+            f"1,000,000 + i, the SAME seeds for every policy of a task (paired); CI = 95% Wilson interval.\n"]
+
+
+def main_results(doc) -> dict:
+    """{(row label, task): [eval JSON or None for each head seed]} of the main table."""
+    R, cfg = doc.R, doc.cfg
+    return {(label, task): [R.get(task=task, exp="main", name=plan_name(doc.plan, task, "main", kw, s), samples=1,
+                                  chunk=8) for s in range(cfg.seeds)]
+            for label, kw in MAIN for task in TASKS}
+
+
+def main_table(doc) -> list:
+    """Section 1: the paper's Table 1, ours beside the paper's, with the PTP / no-PTP pairs and a figure."""
+    cfg, main_res = doc.cfg, main_results(doc)
     sampler = infer.sampler_name(*DEFAULT_SAMPLER).upper()
-    md.append(f"## 1. Main table (paper Table 1): history 16, chunk 8, one sample per query ({sampler} sampling "
-              f"for the diffusion heads), heads trained "
-              f"{plan.cfg.head_steps} steps at lr {head.Config.lr:g}, batch {plan.cfg.head_batch}\n")
-    main_res = {(label, task): [R.get(task=task, exp="main", name=plan_name(plan, task, "main", kw, s), samples=1,
-                                      chunk=8) for s in range(plan.cfg.seeds)]  # one eval (or None) per head seed
-                for label, kw in MAIN for task in TASKS}
+    md = [f"## 1. Main table (paper Table 1): history 16, chunk 8, one sample per query ({sampler} sampling "
+          f"for the diffusion heads), heads trained {cfg.head_steps} steps at lr {head.Config.lr:g}, batch "
+          f"{cfg.head_batch}\n"]
     rows, groups = [], {TASK_TITLE[t]: {} for t in TASKS}
     for label, _ in MAIN:
         row = [label]
@@ -248,7 +302,7 @@ def write(cfg, plan, ledger_path) -> str:
         rows.append(row)
     md.append(table(["method"] + [f"{TASK_TITLE[t]} {w}" for t in TASKS for w in ("(ours)", "(paper)")], rows))
     refs = {TASK_TITLE[t]: {m: float(PAPER[m][t].split(" ± ")[0]) for m in PAPER} for t in TASKS}
-    plots.bars(fig("main"), "Main table: success rate (bars: ours; black ticks: the paper)", groups, refs=refs)
+    plots.bars(doc.fig("main"), "Main table: success rate (bars: ours; black ticks: the paper)", groups, refs=refs)
     md.append("\nPTP against no-PTP, each training seed's two heads paired by held-out seed (the episodes only "
               "one of them solves decide a sign test):\n")
     for family in ("Diffusion", "Regression"):
@@ -256,12 +310,10 @@ def write(cfg, plan, ledger_path) -> str:
             pairs = zip(main_res[f"{family} PTP", task], main_res[f"{family} no-PTP", task])
             md.append(f"- {family}, {TASK_TITLE[task]}: {paired_line(pairs)}")
     md.append(f"\n![main table](fig_main.png)\n\nTraining seeds: a cell with ± is the mean ± std (numpy's, over "
-              f"seeds) of the head seeds that exist, 0 to {plan.cfg.seeds - 1}; a cell without is one seed (the paper: "
+              f"seeds) of the head seeds that exist, 0 to {cfg.seeds - 1}; a cell without is one seed (the paper: "
               f"3 seeds). One encoder per task (seed 0) is shared by all heads. How each policy succeeds and fails "
               f"(first episodes of its eval):\n")
-    rows = []
-    for label, _ in MAIN:
-        rows.append([label] + [gif_links(main_res[label, t][0], out_dir) for t in TASKS])  # seed 0's GIFs
+    rows = [[label] + [gif_links(main_res[label, t][0], doc.out) for t in TASKS] for label, _ in MAIN]  # seed 0's
     md.append(table(["method"] + [TASK_TITLE[t] for t in TASKS], rows))
     md.append("\nHow the episodes ended, every head seed pooled (`outcome` in envs.py, read at the end of each "
               "episode). The memory failures are the cube put down on the WRONG side and the nut at the WRONG peg; "
@@ -269,23 +321,27 @@ def write(cfg, plan, ledger_path) -> str:
     for task in TASKS:
         md.append(f"**{TASK_TITLE[task]}**:\n\n" + outcome_table({label: main_res[label, task] for label, _ in MAIN})
                   + "\n")
+    return md
 
-    # ---- 2. predictability
-    md.append("\n## 2. Action predictability (paper Fig. 2 / 5): eps_expert / eps_policy\n\nA 2-layer MLP predicts "
-              "a_t from the K previous actions (predictability.py); error on held-out episodes. Ratio > 1: more "
-              "predictable than the expert (copycat); < 1: weaker temporal dependency. Paper: no-PTP 10-100x "
-              "below the expert, full PTP about 1.\n")
+
+def predictability_section(doc) -> list:
+    """Section 2: eps_expert / eps_policy of every main-table head and the half-PTP one, from predictability.json."""
+    R, runs = doc.R, doc.cfg.runs
+    md = ["\n## 2. Action predictability (paper Fig. 2 / 5): eps_expert / eps_policy\n\nA 2-layer MLP predicts "
+          "a_t from the K previous actions (predictability.py); error on held-out episodes. Ratio > 1: more "
+          "predictable than the expert (copycat); < 1: weaker temporal dependency. Paper: no-PTP 10-100x "
+          "below the expert, full PTP about 1.\n"]
     groups = {}
     for task in TASKS:
-        pj = read_json(os.path.join(out_dir, task, "predictability.json"))
-        key = f"{cfg.runs}/{task} predictability"
-        if not pj or key not in plan.jobs or not R.current(key):
-            md.append(f"- {TASK_TITLE[task]}: — (`python experiments.py --only predictability --task {task}`)")
+        pj = read_json(os.path.join(runs, task, "predictability.json"))
+        key = f"{runs}/{task} predictability"
+        if not pj or key not in doc.plan.jobs or not R.current(key):
+            md.append(f"- {TASK_TITLE[task]}: — (`python -m repro.experiments --only predictability --task {task}`)")
             continue
         rows = [["expert demos", "—"] + [f"{pj['expert']['eps'][str(k)]:.5f} / 1.00" for k in pj["windows"]]]
         groups[TASK_TITLE[task]] = {}
         for f, r in pj["rollouts"].items():
-            res = read_json(os.path.join(out_dir, task, os.path.basename(f))[:-len(".npz")] + ".json")  # f: as run
+            res = read_json(os.path.join(runs, task, os.path.basename(f))[:-len(".npz")] + ".json")  # f: as run
             name = os.path.basename(f)[len("eval_"):-len(".npz")]
             rows.append([name, f"{res['success_rate']:.2f}" if res else "?"] +
                         [f"{r['eps'][str(k)]:.5f} / {r['ratio'][str(k)]:.2f}" for k in pj["windows"]])
@@ -294,79 +350,98 @@ def write(cfg, plan, ledger_path) -> str:
         md.append(table(["actions", "success"] + [f"K={k}" for k in pj["windows"]], rows) + "\n")
     if groups:
         ymax = max([v for g in groups.values() for v in g.values()] + [1.0]) * 1.15
-        plots.bars(fig("predictability"), "Predictability ratio eps_expert/eps_policy (K=15; dashed: the expert)",
+        plots.bars(doc.fig("predictability"), "Predictability ratio eps_expert/eps_policy (K=15; dashed: the expert)",
                    groups, ylabel="ratio", ymax=ymax, hline=1.0)
         md.append("![predictability](fig_predictability.png)\n")
+    return md
 
-    # ---- 3. history length
-    md.append("\n## 3. History length (paper Fig. 6): PTP heads, B = 1, chunk 8\n")
-    series, rows = {}, []
+
+def history_section(doc) -> list:
+    """Section 3: success of the PTP heads against their history length."""
+    md, series, rows = ["\n## 3. History length (paper Fig. 6): PTP heads, B = 1, chunk 8\n"], {}, []
     for task in TASKS:
-        pts = [(h, R.rate(task=task, exp="history", name=f"h{h}_ptp_s0", samples=1, chunk=8)) for h in (2, 4, 8, 16)]
+        pts = [(h, doc.R.rate(task=task, exp="history", name=f"h{h}_ptp_s0", samples=1, chunk=8))
+               for h in (2, 4, 8, 16)]
         series[TASK_TITLE[task]] = pts
         rows.append([TASK_TITLE[task]] + ["—" if y is None else f"{y:.2f}" for _, y in pts])
     md.append(table(["task", "h2", "h4", "h8", "h16"], rows))
-    plots.lines(fig("history"), "Success vs history length (PTP)", series, "history To (frames)", log_x=True)
+    plots.lines(doc.fig("history"), "Success vs history length (PTP)", series, "history To (frames)", log_x=True)
     md.append("\n![history](fig_history.png)\n")
+    return md
 
-    # ---- 4. verification
-    closed_sampler, default_sampler = (infer.sampler_name(*sm) for sm in (CLOSED_LOOP_SAMPLER, DEFAULT_SAMPLER))
-    md.append(f"\n## 4. Verification budget (paper Fig. 7): B candidates, PTP pick vs random pick\n\nTwo settings "
-              f"where a pick can matter: the h16 PTP head run closed loop (chunk 1, sampled with "
-              f"{closed_sampler.upper()} to keep its cost in bounds, and at B = "
-              f"{', '.join(map(str, DEFAULT_CLOSED_LOOP_SAMPLES))} also with the default sampler, "
-              f"{default_sampler.upper()}), and an under-trained head ({UNDER_TRAINED_STEPS} steps instead of "
-              f"{plan.cfg.head_steps}) at chunk 8 with the default sampler. B = 1 is plain sampling; a blank cell "
-              f"is a budget not planned.\n")
-    settings = []  # (label, head name, chunk, sampler name, budgets B): experiments.py's VERIFY_SETTINGS
+
+def verify_settings() -> list:
+    """[(label, head name, chunk, sampler name, budgets B)]: jobs.VERIFY_SETTINGS as the report names them."""
+    settings = []
     for under, chunk, sm, budgets in VERIFY_SETTINGS:
         name = infer.sampler_name(*sm)
         settings.append(("under-trained", f"h16_ptp_s0_{UNDER_TRAINED_STEPS}steps", chunk, name, budgets) if under
                         else (f"closed loop, {name.upper()}", "h16_ptp_s0", chunk, name, budgets))
+    return settings
+
+
+def verification_section(doc) -> list:
+    """Section 4: B candidates, PTP pick vs random pick, per task and pooled over the tasks."""
+    closed_sampler, default_sampler = (infer.sampler_name(*sm) for sm in (CLOSED_LOOP_SAMPLER, DEFAULT_SAMPLER))
+    md = [f"\n## 4. Verification budget (paper Fig. 7): B candidates, PTP pick vs random pick\n\nTwo settings "
+          f"where a pick can matter: the h16 PTP head run closed loop (chunk 1, sampled with "
+          f"{closed_sampler.upper()} to keep its cost in bounds, and at B = "
+          f"{', '.join(map(str, DEFAULT_CLOSED_LOOP_SAMPLES))} also with the default sampler, "
+          f"{default_sampler.upper()}), and an under-trained head ({UNDER_TRAINED_STEPS} steps instead of "
+          f"{doc.cfg.head_steps}) at chunk 8 with the default sampler. B = 1 is plain sampling; a blank cell "
+          f"is a budget not planned.\n"]
     pooled = {c: [] for c in VERIFY_COMPARISONS}
     for task in TASKS:
-        rows, series, outcomes, pairs = [], {}, {}, {c: [] for c in VERIFY_COMPARISONS}
-        for setting, name, chunk, sampler, budgets in settings:
-            got = {sel: [R.get(task=task, exp="verify", name=name, chunk=chunk, samples=b, sampler=sampler,
-                               select="ptp" if b == 1 else sel) for b in budgets] for sel in ("ptp", "random")}
-            for c, pair in verify_pairs(got, budgets).items():
-                pairs[c] += pair
-            outcomes[f"{setting}, B=1"] = got["ptp"][:1]   # which failures a pick removes: memory or manipulation
-            outcomes.update({f"{setting}, {sel} pick, B = {', '.join(map(str, budgets[1:]))}": got[sel][1:]
-                             for sel in ("ptp", "random")})
-            for sel, res in got.items():
-                pts = [(b, None if r is None else r["success_rate"]) for b, r in zip(budgets, res)]
-                series[f"{setting}, {sel}"] = pts
-                rate = dict(pts)
-                rows.append([setting, sel] + ["" if b not in rate else "—" if rate[b] is None else f"{rate[b]:.2f}"
-                                              for b in SAMPLES])
-        md.append(f"**{TASK_TITLE[task]}**\n")
-        md.append(table(["setting", "pick"] + [f"B={b}" for b in SAMPLES], rows) + "\n")
-        md.append("Paired by seed:\n\n" + "".join(f"- {c}: {paired_line(pairs[c])}\n" for c in VERIFY_COMPARISONS))
+        lines, pairs = verification_task(doc, task)
+        md += lines
         for c in VERIFY_COMPARISONS:
             pooled[c] += pairs[c]
-        if any(r for rs in outcomes.values() for r in rs):
-            md.append("\nHow the episodes ended, each pick's B > 1 pooled (does a pick remove the memory failures, "
-                      "WRONG ..., or the manipulation ones?):\n\n" + outcome_table(outcomes, first="setting") + "\n")
-        if any(y is not None for pts in series.values() for _, y in pts):
-            plots.lines(fig(f"verify_{task}"), f"Verification budget: {TASK_TITLE[task]}", series, "samples B")
-            md.append(f"![verify {task}](fig_verify_{task}.png)\n")
-
     md.append("All tasks pooled (this treats the same held-out seeds at several B as independent episodes, which "
               "they are not quite: read it as a summary, not an exact test):\n\n"
               + "".join(f"- {c}: {paired_line(pooled[c])}\n" for c in VERIFY_COMPARISONS))
+    return md
 
-    # ---- 5. caching
-    md.append("\n## 5. Caching (paper Fig. 8): success vs training wall-clock, cached vs uncached\n\n"
-              "Minutes are each run's own wall clock. A cached h16 head alone on 2 idle cores ran ~11-14 steps/s "
-              "on a fast day (sessions 1-6) and ~5.3 on a slow one (sessions 7-9); a far lower steps/s means the "
-              "run shared the cores with other jobs, so its minutes overstate the recipe's cost. The figure "
-              "therefore puts each run at its steps divided by the FASTEST steps/s its recipe reached on this "
-              "task: the minutes the run needs uncontended.\n")
+
+def verification_task(doc, task):
+    """One task's verification table, pairs, outcomes and figure -> (markdown lines, {comparison: pairs})."""
+    rows, series, outcomes, pairs = [], {}, {}, {c: [] for c in VERIFY_COMPARISONS}
+    for setting, name, chunk, sampler, budgets in verify_settings():
+        got = {sel: [doc.R.get(task=task, exp="verify", name=name, chunk=chunk, samples=b, sampler=sampler,
+                               select="ptp" if b == 1 else sel) for b in budgets] for sel in ("ptp", "random")}
+        for c, pair in verify_pairs(got, budgets).items():
+            pairs[c] += pair
+        outcomes[f"{setting}, B=1"] = got["ptp"][:1]   # which failures a pick removes: memory or manipulation
+        outcomes.update({f"{setting}, {sel} pick, B = {', '.join(map(str, budgets[1:]))}": got[sel][1:]
+                         for sel in ("ptp", "random")})
+        for sel, res in got.items():
+            pts = [(b, None if r is None else r["success_rate"]) for b, r in zip(budgets, res)]
+            series[f"{setting}, {sel}"] = pts
+            rate = dict(pts)
+            rows.append([setting, sel] + ["" if b not in rate else "—" if rate[b] is None else f"{rate[b]:.2f}"
+                                          for b in SAMPLES])
+    md = [f"**{TASK_TITLE[task]}**\n", table(["setting", "pick"] + [f"B={b}" for b in SAMPLES], rows) + "\n",
+          "Paired by seed:\n\n" + "".join(f"- {c}: {paired_line(pairs[c])}\n" for c in VERIFY_COMPARISONS)]
+    if any(r for rs in outcomes.values() for r in rs):
+        md.append("\nHow the episodes ended, each pick's B > 1 pooled (does a pick remove the memory failures, "
+                  "WRONG ..., or the manipulation ones?):\n\n" + outcome_table(outcomes, first="setting") + "\n")
+    if any(y is not None for pts in series.values() for _, y in pts):
+        plots.lines(doc.fig(f"verify_{task}"), f"Verification budget: {TASK_TITLE[task]}", series, "samples B")
+        md.append(f"![verify {task}](fig_verify_{task}.png)\n")
+    return md, pairs
+
+
+def caching_section(doc) -> list:
+    """Section 5: success against training wall clock, cached heads against uncached ones."""
+    R = doc.R
+    md = ["\n## 5. Caching (paper Fig. 8): success vs training wall-clock, cached vs uncached\n\n"
+          "Minutes are each run's own wall clock: a run that shared the cores with other jobs shows a lower "
+          "steps/s, and its minutes overstate the recipe's cost. The figure therefore puts each run at its steps "
+          "divided by the FASTEST steps/s its recipe reached on this task: the minutes the run needs "
+          "uncontended.\n"]
     for task in TASKS:
         rows, done = [], {"cached": [], "uncached (--no-cache)": []}  # recipe -> [(steps, steps/s, success)]
         for steps, name, recipe in ([(s, f"h16_ptp_s0_{s}steps", "cached") for s in CACHED_STEPS] +
-                                    [(plan.cfg.head_steps, "h16_ptp_s0", "cached")] +
+                                    [(doc.cfg.head_steps, "h16_ptp_s0", "cached")] +
                                     [(s, f"h16_ptp_s0_nocache_{s}steps", "uncached (--no-cache)") for s in UNCACHED_STEPS]):
             e = R.find(task=task, exp="caching", name=name)
             res = R.get(task=task, exp="caching", name=name)
@@ -380,23 +455,27 @@ def write(cfg, plan, ledger_path) -> str:
         if any(done.values()):  # x: a run's steps at its recipe's fastest steps/s here, its minutes uncontended
             series = {r: [(n / max(v for _, v, _ in pts) / 60, y) for n, _, y in pts] for r, pts in done.items()}
             top = max(x for pts in series.values() for x, _ in pts)
-            plots.lines(fig(f"caching_{task}"), f"Caching: {TASK_TITLE[task]}", series,
+            plots.lines(doc.fig(f"caching_{task}"), f"Caching: {TASK_TITLE[task]}", series,
                         "training minutes at the recipe's uncontended speed", ticks=range(0, math.ceil(top) + 1, 2))
             md.append(f"![caching {task}](fig_caching_{task}.png)\n")
+    return md
 
-    # ---- 6. ablations
-    md.append("\n## 6. Ablations (paper App. A)\n\nEncoder- vs decoder-PTP (A.1): encoder-PTP = the stage-1 "
-              "encoder trained with PTP, head without; decoder-PTP = encoder trained WITHOUT PTP "
-              "(`encoder.py --no-ptp`, in runs/ablation_encoder_noptp/), head with PTP. Chunk 1 vs 8 (A.2), and the "
-              "2-frame head in closed loop (the paper's short-context short-chunk policy). "
-              "Past actions as inputs (A.3, `head.py --past-actions`): every past observation token also "
-              "carries the action executed at its time, with and without PTP. B = 1 and "
-              f"{infer.sampler_name(*DEFAULT_SAMPLER).upper()} sampling throughout.\n")
-    from experiments import ABLATION_RUNS
-    abl = os.path.join(cfg.runs, ABLATION_RUNS)
+
+def ablations_section(doc) -> list:
+    """Section 6: the paper's App. A, one column per ablation, each question answered by a paired test."""
+    R, runs = doc.R, doc.cfg.runs
+    closed_sampler = infer.sampler_name(*CLOSED_LOOP_SAMPLER)
+    md = ["\n## 6. Ablations (paper App. A)\n\nEncoder- vs decoder-PTP (A.1): encoder-PTP = the stage-1 "
+          "encoder trained with PTP, head without; decoder-PTP = encoder trained WITHOUT PTP "
+          f"(`encoder.py --no-ptp`, in {runs}/{ABLATION_RUNS}/), head with PTP. Chunk 1 vs 8 (A.2), and the "
+          "2-frame head in closed loop (the paper's short-context short-chunk policy). "
+          "Past actions as inputs (A.3, `head.py --past-actions`): every past observation token also "
+          "carries the action executed at its time, with and without PTP. B = 1 and "
+          f"{infer.sampler_name(*DEFAULT_SAMPLER).upper()} sampling throughout.\n"]
+    abl = os.path.join(runs, ABLATION_RUNS)
     rows, paired = [], []
     for task in TASKS:
-        got = {c: R.get(task=task, exp="ablations", samples=1, runs=abl if own_encoder else cfg.runs, **kw)
+        got = {c: R.get(task=task, exp="ablations", samples=1, runs=abl if own_encoder else runs, **kw)
                for c, kw, own_encoder in ABLATION_COLUMNS}
         rows.append([TASK_TITLE[task]] + [cell(got[c]) for c, _, _ in ABLATION_COLUMNS])
         # two evals of other sections on the same episodes: section 4's closed loop (B = 1, CLOSED_LOOP_SAMPLER)
@@ -410,114 +489,148 @@ def write(cfg, plan, ledger_path) -> str:
                    for a, b, why in ABLATION_PAIRS + borrowed]
     md.append(table(["task"] + [c for c, _, _ in ABLATION_COLUMNS], rows))
     md.append("\nPaired by held-out seed (a against b: the episodes only one of the two solves decide a sign test):\n")
-    md += paired
+    return md + paired
 
-    # ---- 7. diagnostic
-    md.append("\n## 7. Does the policy use its history? (ours)\n\nThe h16 heads evaluated with their past frames "
-              "shuffled, or truncated to the last two (`infer.py --corrupt-history`), beside the no-history "
-              "head. A policy that relies on its memory should fall towards the no-history level.\n")
+
+DIAGNOSTIC_PAIRS = (  # which head loses more to a shuffle, and does a shuffled head still beat no history?
+    (("PTP h16", "shuffled"), ("no-PTP h16", "shuffled")), (("PTP h16", "intact"), ("PTP h16", "shuffled")),
+    (("no-PTP h16", "intact"), ("no-PTP h16", "shuffled")),
+    (("PTP h16", "shuffled"), ("no-history", "")), (("no-PTP h16", "shuffled"), ("no-history", "")))
+
+
+def diagnostic_section(doc) -> list:
+    """Section 7: the h16 heads with their history intact, shuffled or truncated, beside the no-history head."""
+    md = ["\n## 7. Does the policy use its history? (ours)\n\nThe h16 heads evaluated with their past frames "
+          "shuffled, or truncated to the last two (`infer.py --corrupt-history`), beside the no-history "
+          "head. A policy that relies on its memory should fall towards the no-history level.\n"]
     rows, groups, paired = [], {}, []
     modes = (("none", "intact"), ("shuffle", "shuffled"), ("truncate", "truncated"))
     for task in TASKS:
         row, groups[TASK_TITLE[task]], got = [TASK_TITLE[task]], {}, {}
         for name, label in (("h16_ptp_s0", "PTP h16"), ("h16_noptp_s0", "no-PTP h16")):
             for mode, how in modes:
-                got[label, how] = v = R.get(task=task, exp="diagnostic", name=name, corrupt=mode, samples=1, chunk=8)
+                got[label, how] = v = doc.R.get(task=task, exp="diagnostic", name=name, corrupt=mode, samples=1,
+                                                chunk=8)
                 row.append(cell(v))
                 groups[TASK_TITLE[task]][f"{label} {how}"] = v["success_rate"] if v else None
-        got["no-history", ""] = v = R.get(task=task, exp="diagnostic", name="h2_ptp_s0", samples=1, chunk=8)
+        got["no-history", ""] = v = doc.R.get(task=task, exp="diagnostic", name="h2_ptp_s0", samples=1, chunk=8)
         rows.append(row + [cell(v)])
         groups[TASK_TITLE[task]]["no-history h2"] = v["success_rate"] if v else None
-        # which head loses more to a shuffle, and does a shuffled head still beat no history? (paired by seed)
-        for a, b in ((("PTP h16", "shuffled"), ("no-PTP h16", "shuffled")), (("PTP h16", "intact"), ("PTP h16", "shuffled")),
-                     (("no-PTP h16", "intact"), ("no-PTP h16", "shuffled")),
-                     (("PTP h16", "shuffled"), ("no-history", "")), (("no-PTP h16", "shuffled"), ("no-history", ""))):
-            paired.append(f"- {TASK_TITLE[task]}, {' '.join(a)} against {' '.join(b).strip()}: "
-                          f"{paired_line([(got[a], got[b])])}")
+        paired += [f"- {TASK_TITLE[task]}, {' '.join(a)} against {' '.join(b).strip()}: "
+                   f"{paired_line([(got[a], got[b])])}" for a, b in DIAGNOSTIC_PAIRS]  # paired by seed
     md.append(table(["task"] + [f"{label} {how}" for label in ("PTP h16", "no-PTP h16") for _, how in modes]
                     + ["no-history (h2)"], rows))
     md.append("\nPaired by held-out seed (the episodes only one of the two solves decide a sign test):\n")
     md += paired
-    plots.bars(fig("diagnostic"), "History diagnostic (B=1, chunk 8)", groups)
+    plots.bars(doc.fig("diagnostic"), "History diagnostic (B=1, chunk 8)", groups)
     md.append("\n![diagnostic](fig_diagnostic.png)\n")
+    return md
 
-    # ---- 8. training budget
-    recipes = budget_recipes(plan.cfg.head_steps)  # [(lr, steps)]: the main table's first
-    main_r, others = recipes[0], recipes[1:]
+
+def budget_section(doc) -> list:
+    """Section 8: the diffusion rows of the main table at each training budget of jobs.BUDGETS."""
+    recipes = budget_recipes(doc.cfg.head_steps)  # [(lr, steps)]: the main table's first
     show = lambda r: f"lr {r[0]:g} x {r[1]} steps"
-    md.append(f"\n## 8. Training budget (ours): the diffusion rows at {', '.join(map(show, recipes))}\n\n"
-              f"Every diffusion row of the main table ({show(main_r)}) trained again with other budgets, the "
-              f"cosine schedule stretched or shrunk to the new length; the baselines get the same budget as PTP. "
-              f"The main recipe's higher lr was chosen in session 7 to reach in fewer steps what lr 1e-3 needed "
-              f"twice the steps for; do the others get there, and does a baseline overtake PTP with more "
-              f"training? Minutes are each run's own wall clock, the mean over its seeds: a run that "
-              f"shared the cores with another job, or ran on a slow day, shows more.\n")
+    md = [f"\n## 8. Training budget (ours): the diffusion rows at {', '.join(map(show, recipes))}\n\n"
+          f"Every diffusion row of the main table ({show(recipes[0])}) trained again with other budgets, the "
+          f"cosine schedule stretched or shrunk to the new length; the baselines get the same budget as PTP. "
+          f"Does a lower lr get as far with more steps, and does a baseline overtake PTP with more training? "
+          f"Minutes are each run's own wall clock, the mean over its seeds: a run that shared the cores with "
+          f"another job shows more.\n"]
     for task in BUDGET_TASKS:
-        rows, got = [], {}
-        for label, kw in MAIN[:3]:  # the paper's diffusion rows
-            for r in recipes:
-                evals, secs = [], []
-                for s in range(plan.cfg.seeds):
-                    name = budget_name(task, kw, s, *r, plan.cfg.head_steps)
-                    e, res = R.find(task=task, exp="budget", name=name), R.get(task=task, exp="budget", name=name)
-                    sec = R.head_seconds(e["head_key"]) if e else None
-                    evals.append(res)
-                    secs += [sec] if sec is not None and res else []
-                got[label, r] = evals
-                rows.append([label, f"{r[0]:g}", r[1], f"{np.mean(secs) / 60:.1f}" if secs else "—", seeds_cell(evals)])
-        md.append(f"**{TASK_TITLE[task]}**\n")
-        md.append(table(["method", "lr", "head steps", "training minutes", "success"], rows) + "\n")
-        pairs = [(row, r, row, main_r) for r in others for row in ("Diffusion PTP", "Diffusion no-PTP")]
-        pairs += [("Diffusion PTP", r, b, r) for r in others for b in ("Diffusion no-PTP", "Diffusion no-history")]
-        pairs += [("Diffusion PTP", r, "Diffusion PTP", q) for i, r in enumerate(others) for q in others[i + 1:]]
-        for a, ra, b, rb in pairs:
-            md.append(f"- {a} at {show(ra)} against {b} at {show(rb)}, seed by seed: "
-                      f"{paired_line(zip(got[a, ra], got[b, rb]))}")
-        md.append("")
+        md += budget_task(doc, task, recipes, show)
+    return md
 
-    # ---- times and commands
-    md.append("\n## Wall time of each experiment\n\nSummed from `experiments.json` (each job's own wall time; "
-              "jobs ran `parallel_jobs` at a time, so the elapsed time of a run is shorter than the sum). A model "
-              "trained by hand or before the ledger existed counts with the training time in its checkpoint; "
-              "evaluations made that way are counted as 'not timed'.\n")
+
+def budget_task(doc, task, recipes, show) -> list:
+    """One task's budget table and its paired comparisons: each recipe against the main one, PTP against the
+    baselines at each other recipe, and the other recipes against one another."""
+    R, cfg, rows, got = doc.R, doc.cfg, [], {}
+    main_r, others = recipes[0], recipes[1:]
+    for label, kw in MAIN[:3]:  # the paper's diffusion rows
+        for r in recipes:
+            evals, secs = [], []
+            for s in range(cfg.seeds):
+                name = budget_name(task, kw, s, *r, cfg.head_steps)
+                e, res = R.find(task=task, exp="budget", name=name), R.get(task=task, exp="budget", name=name)
+                sec = R.head_seconds(e["head_key"]) if e else None
+                evals.append(res)
+                secs += [sec] if sec is not None and res else []
+            got[label, r] = evals
+            rows.append([label, f"{r[0]:g}", r[1], f"{np.mean(secs) / 60:.1f}" if secs else "—", seeds_cell(evals)])
+    md = [f"**{TASK_TITLE[task]}**\n",
+          table(["method", "lr", "head steps", "training minutes", "success"], rows) + "\n"]
+    pairs = [(row, r, row, main_r) for r in others for row in ("Diffusion PTP", "Diffusion no-PTP")]
+    pairs += [("Diffusion PTP", r, b, r) for r in others for b in ("Diffusion no-PTP", "Diffusion no-history")]
+    pairs += [("Diffusion PTP", r, "Diffusion PTP", q) for i, r in enumerate(others) for q in others[i + 1:]]
+    for a, ra, b, rb in pairs:
+        md.append(f"- {a} at {show(ra)} against {b} at {show(rb)}, seed by seed: "
+                  f"{paired_line(zip(got[a, ra], got[b, rb]))}")
+    return md + [""]
+
+
+def wall_times(doc, ledger) -> list:
+    """The job time each experiment took per task, from the ledger, and each run of experiments.py."""
+    md = ["\n## Wall time of each experiment\n\nSummed from `experiments.json` (each job's own wall time; "
+          "jobs ran `parallel_jobs` at a time, so the elapsed time of a run is shorter than the sum). A model "
+          "trained by hand, outside experiments.py, counts with the training time in its checkpoint; "
+          "evaluations made that way are counted as 'not timed'.\n"]
     rows = []
     for exp in EXPERIMENTS:
         row = [exp]
         for task in TASKS:
-            sec, done, untimed = experiment_time(R, ledger, exp, task)
+            sec, done, untimed = experiment_time(doc.R, ledger, exp, task)
             row.append("—" if not done else f"{sec / 60:.1f} min" + (f" (+{untimed} jobs not timed)" if untimed else ""))
         rows.append(row)
     md.append(table(["experiment"] + [TASK_TITLE[t] for t in TASKS], rows))
-    if ledger["sessions"]:
-        md.append("\nRuns of `experiments.py` (elapsed wall time):\n")
-        md += [f"- `python experiments.py {' '.join(s['argv'])}`: {s['wall_seconds'] / 60:.1f} min, {s['jobs_run']} "
-               f"jobs, {s['parallel_jobs']} side by side, finished {s['finished']}"
-               + (f", FAILED: {', '.join(s['failed'])}" if s["failed"] else "") for s in ledger["sessions"]]
-    md.append("\n## Every command\n\n```\n" + "\n".join(j.command for j in plan.jobs.values()) + "\n```\n")
-    path = os.path.join(out_dir, "results.md")
-    cli.atomic_write_bytes(path, "\n".join(md).encode())
-    return path
+    if ledger.get("invocations"):
+        md.append("\nRuns of `python -m repro.experiments` (elapsed wall time):\n")
+        md += [f"- `python -m repro.experiments {' '.join(s['argv'])}`: {s['wall_seconds'] / 60:.1f} min, "
+               f"{s['jobs_run']} jobs, {s['parallel_jobs']} side by side, finished {s['finished']}"
+               + (f", FAILED: {', '.join(s['failed'])}" if s["failed"] else "") for s in ledger["invocations"]]
+    return md
 
 
 def plan_name(plan, task, exp, kw, seed):
     """The head name the plan gave a main-table row at this seed."""
-    from experiments import head_args
-    kw = dict(kw)
     return head_args(task, steps=plan.cfg.head_steps, seed=seed, **kw)[1]
 
 
 # ----------------------------------------------------------------------------------------------
-# python report.py --pairs A:B,...: paired comparisons of any evaluations, the same test as the report's
+# python -m repro.report: results.md from what exists; --pairs A:B,...: paired comparisons of any evaluations
 
 PAIRS_EXAMPLE = "runs/square/eval_h16_ptp_s0_1.json:runs/square/eval_h2_ptp_s0_1.json"
 
 
 @dataclass
 class Config:
-    """Compare evaluations of the same held-out seeds episode by episode (A against B): success counts,
-    discordant episodes and the sign test, for each pair and pooled over all of them."""
-    pairs: str = field(default="", metadata={"help": f"comma-separated A:B pairs of infer.py eval JSONs, e.g. "
-                                                     f"{PAIRS_EXAMPLE}"})
+    """Write docs/results.md and its figures from the current artefacts (the plan's flags must be the ones the
+    experiments ran with); or, with --pairs, compare evaluations of the same held-out seeds episode by episode
+    (A against B): success counts, discordant episodes and the sign test, each pair and pooled."""
+    runs: str = field(default="runs", metadata={"help": "root folder of all artefacts (read only)"})
+    docs: str = field(default="", metadata={"help": "folder of results.md and its figures (default: the "
+                                                    "repository's docs/)"})
+    seeds: int = field(default=REPORT_SEEDS, metadata={"help": "head seeds shown in the main table"})
+    episodes: int = field(default=jobs.Config.episodes, metadata={"help": "held-out episodes per evaluation"})
+    head_steps: int = field(default=jobs.Config.head_steps, metadata={"help": "optimiser steps of every "
+                                                                              "full-length head"})
+    head_batch: int = field(default=jobs.Config.head_batch, metadata={"help": "samples per step of every head"})
+    encoder_steps: int = field(default=jobs.Config.encoder_steps, metadata={"help": "optimiser steps of every "
+                                                                                    "encoder"})
+    pairs: str = field(default="", metadata={"help": f"comma-separated A:B pairs of infer.py eval JSONs to "
+                                                     f"compare instead, e.g. {PAIRS_EXAMPLE}"})
+
+
+def main(cfg: Config):
+    if cfg.pairs:
+        return compare(cfg)
+    plan_cfg = jobs.Config(runs=canonical_runs(cfg.runs), docs=cfg.docs, seeds=cfg.seeds, episodes=cfg.episodes,
+                           head_steps=cfg.head_steps, head_batch=cfg.head_batch, encoder_steps=cfg.encoder_steps)
+    check_plan_flags(plan_cfg)
+    check_docs_writable(plan_cfg)
+    path = write_all(plan_cfg)
+    print(f"report -> {os.path.relpath(path)}")
+    return path
 
 
 def load_eval(path):
@@ -552,4 +665,5 @@ def compare(cfg: Config) -> list:
 
 
 if __name__ == "__main__":
-    cli.run_main(compare, cli.parse_config(Config))
+    sys.argv[0] = "python -m repro.report"  # argparse names the command in --help as it is typed
+    cli.run_main(main, cli.parse_config(Config))

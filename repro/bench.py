@@ -1,10 +1,11 @@
 """Benchmark: what each speed-up of the pipeline buys on this CPU, every comparison measured side by side.
 
-    python bench.py            # the full benchmark -> runs/bench.json; 226-262 s measured on 2 idle cores
-                               # (430 s with --levers on a slow day)
-    python bench.py --quick    # fewer repeats: a smoke run, rough numbers; 42 s niced on a busy 2-core box
-    python bench.py --levers compile,bf16   # + section 6: the training step with each of these levers
-    python bench.py --quick --levers loops --rounds 6   # foreach AdamW + EMA vs loops (4 steps a round), ~4 min
+Run from the repository root:
+
+    python -m repro.bench            # the full benchmark -> runs/bench.json (a few minutes)
+    python -m repro.bench --quick    # fewer repeats: a smoke run, rough numbers (about a minute)
+    python -m repro.bench --levers compile,bf16   # + section 6: the training step with each of these levers
+    python -m repro.bench --quick --levers loops --rounds 6   # foreach AdamW + EMA vs Python loops
 
 Prints ONE table and writes it, with the raw numbers, to --out (atomically). Machines are noisy, so
 every number is a median over repeats, the compared variants ALTERNATE within one run (A B B A ...,
@@ -12,65 +13,27 @@ never all of A then all of B), and each comparison is quoted as a ratio measured
 The table's last column says whether a target is met (PASS / MISS), whatever the answer.
 
 1. Caching. Head-training throughput (samples/s, the default head and batch) on cached embeddings vs
-   the frozen encoder in the loop on raw frames (centre crop, eval mode), at history To = 2, 4, 8, 16.
-   Each variant runs head.main itself - exactly `python head.py --history To [--no-cache] --steps K` - in
-   a FRESH process, on synthetic demos (random 64-px frames, a random default-size encoder.pt and the
-   cache.npz cache.py builds from them). So the process's peak RSS above its baseline (taken after the
-   imports and a thrown-away tiny training that pays torch's one-time costs, ~100 MB) is the variant's
-   own memory, the raw frames the uncached run must hold included; the whole process's peak is given
-   too. Step times come from the checkpoint's own curve (one log line per step), the first steps
-   dropped as warm-up. Targets: cached >= 20x uncached at To = 16; the cached run's own peak memory
-   nearly flat in To (To 16 <= 1.5x To 2) while the uncached one grows.
-2. Verification overhead. One policy query as infer.py times it (policy.sample_actions + verify_select)
-   for ONE environment, B = 1, 5, 10 candidates, DDIM 10 steps and DDPM 100 steps (infer.py's default),
-   with a randomly initialised head of the default size (width 64, 3 layers, To 16, H 32): latency does
-   not depend on the weights. Then DDIM for infer.py's batch of 50 environments, where B costs nearly
-   B-fold (the batch is compute-bound already at B = 1). Targets, one environment: B = 5 <= 1.5x B = 1;
-   B = 5 median <= 25 ms.
+   the frozen encoder in the loop on raw frames, at history To = 2, 4, 8, 16. Each variant runs
+   head.main itself (exactly `python head.py --history To [--no-cache] --steps K`) in a FRESH process
+   on synthetic demos, so the process's peak RSS above its warmed-up baseline is the variant's own
+   memory. Targets: cached >= 20x uncached at To = 16; the cached run's own peak memory nearly flat
+   in To (To 16 <= 1.5x To 2) while the uncached one grows.
+2. Verification overhead. One policy query as infer.py times it (policy.sample_actions + verify_select),
+   B = 1, 5, 10 candidates, DDIM 10 steps and DDPM 100 steps, for ONE environment and (DDIM) for
+   infer.py's batch of 50, with a randomly initialised head of the default size: latency does not
+   depend on the weights. Targets, one environment: B = 5 <= 1.5x B = 1; B = 5 median <= 25 ms.
 3. Rolling encoder buffer. The encoder's cost per control step with infer.py's history buffer (encode
-   the newest frame only) vs re-encoding all To = 16 frames of the window, for 1 environment and for 50
-   in lockstep (infer.py's default --episodes).
-4. Environment. Control steps/s of each task (25 physics steps + one 64-px render per step) driven by
-   its scripted expert; resets and planning are not timed. Target >= 500 steps/s.
-5. Stages. The wall time of each README pipeline stage, read from the artefacts' own records in
-   --runs/--task (encoder.pt and head_*.pt store train_seconds); what is not stored is marked
-   "not recorded". Nothing is retrained.
+   the newest frame only) vs re-encoding all To = 16 frames of the window, for 1 and 50 environments.
+4. Environment. Control steps/s of each task (physics + one 64-px render per step) driven by its
+   scripted expert; resets and planning are not timed. Target >= 500 steps/s.
+5. Stages. The wall time of each pipeline stage, read from the artefacts' own records in --runs/--task
+   (encoder.pt and head_*.pt store train_seconds); what is not stored is marked "not recorded".
+6. Levers (only with --levers compile,bf16,loops): train.fit's cached To = 16 step as it is vs with
+   torch.compile, under bf16 autocast, or with AdamW + EMA as Python loops over the weight tensors,
+   alternating round by round in this process; each variant's first call (compilation) is timed apart.
 
 Only the stages section reads runs/ (read-only); everything else is synthetic, so the benchmark runs
 on a clean clone. --threads sets torch's threads (0: torch's default, all cores).
-
-Where the time goes (torch.profiler and component timings, 1 thread, tiny runs, measured niced on a
-busy 2-core machine: shares are indicative, absolute times are not)
-- Policy query, B = 1, DDIM 10 (~11-12 ms here): the ten denoiser forwards are ~90% of it (~95% at B = 5);
-  the DDIM arithmetic ~0.4 ms (~3%: its coefficients are Python floats read per step, no tensors rebuilt);
-  the observation memory is built once per query; verify_select ~0.03 ms. Inside one forward (~0.9 ms):
-  causal self-attention ~40%, cross-attention ~20%, MLP ~20%, time token ~5%, in/out projections ~3%.
-  At B = 1 the query is bound by per-op overhead, not arithmetic: ~7,000 ATen calls per query (nested
-  ones counted; 281 linears, 60 attention kernels, 100 layer norms), views/transposes/copies and op
-  dispatch ~1/3 of the CPU time. That fixed cost is why B = 5 costs less than 5x B = 1.
-- Policy query, B = 5: the same calls on 5x the rows; matrix products (~40%) and attention kernels
-  (~22%) now dominate, GELU ~10%, layer norm ~7%. Recomputing the memory's cross-attention keys/values
-  at every step (the only per-step work that could be hoisted) is ~3-4% of a forward. A prototype that
-  computes them once per query (same outputs, max difference 0.0) measured B = 1 9.47 ms, B = 5
-  15.72 ms against 9.39 / 15.65 ms as it is: no gain, so there is no second code path for it. The
-  B-proportional cost is the self-attention and the MLP over the 32 action tokens of each candidate.
-- Cached training step (To 16, batch 128): matrix products forward and backward ~40%, attention forward
-  + backward ~20%, reshaping copies ~8%, GELU forward + backward ~8%, layer norm ~6%, AdamW + EMA ~5%;
-  gathering the batch from the cache ~0.4%. The uncached step adds B x To = 2,048 encoder forwards.
-  Tried on the step and measured (alternating, same process, 2 threads): foreach AdamW + foreach EMA
-  0.93x and foreach + hand-written attention instead of SDPA 0.92x (72.9 / 78.3 / 79.3 ms); foreach
-  re-measured in session 19 by --levers loops at 1.02x, bit-identical weights, so train.fit now uses it; bf16
-  autocast 0.40x (80 vs 202 ms: at width 64 the casts cost more than this CPU's AMX matrix units save),
-  though it makes the conv encoder's training step 1.4x faster (55 vs 39 ms, batch 64). So the eager
-  step is close to what PyTorch gives here. Kernel fusion does not change that: torch.compile (inductor,
-  gcc 12) measured 1.04x in its default mode and 0.94x with mode="max-autotune" (96-103 ms eager, 2 threads,
-  a standalone prototype of this step), after 22-41 s of compilation with an empty inductor cache.
-  Section 6 (--levers) re-measures torch.compile and bf16 through train.fit itself: 0.99x and 0.40x
-  (104.5 / 105.9 / 262.8 ms, session 4).
-6. Levers (only with --levers compile,bf16,loops): train.fit's cached To = 16 step, as it is vs with
-   torch.compile(model) vs under bf16 autocast vs AdamW + EMA as Python loops over the weight tensors, the
-   variants alternating round by round in this process (synthetic cache, default head and batch); each
-   variant's first call (compilation) is timed apart.
 """
 from __future__ import annotations
 
@@ -98,14 +61,14 @@ import infer
 import policy
 import train
 
-HERE = os.path.dirname(os.path.abspath(__file__))
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))  # the repository: its modules import from there
 HISTORIES = (2, 4, 8, 16)         # the paper's context lengths
 CANDIDATES = (1, 5, 10)           # B: verification samples per query
 A = P = 8                         # lh_aloha: [x, y, z, grip] per arm, two arms (actions and proprio)
 EPISODE_LEN = 70                  # synthetic demos: about lh_aloha's mean episode length (7,090 frames / 100)
 SYN_TASK = "synthetic"            # the task name of the synthetic runs folder
 LEVERS = ("compile", "bf16", "loops")  # --levers: torch.compile (inductor), bf16 autocast, and AdamW + EMA as
-                                      # Python loops over the weight tensors (train.fit before session 19)
+                                      # Python loops over the weight tensors (train.fit's foreach=False)
 
 
 @dataclass
@@ -283,9 +246,9 @@ def caching_child(runs: str, history: str, mode: str, steps: str, threads: str):
 
 
 def run_caching_child(runs, history, mode, steps, threads) -> dict:
-    r = subprocess.run([sys.executable, "-c", "import sys, bench; bench.caching_child(*sys.argv[1:])",
+    r = subprocess.run([sys.executable, "-c", "import sys; from repro import bench; bench.caching_child(*sys.argv[1:])",
                         runs, str(history), mode, str(steps), str(threads)],
-                       capture_output=True, text=True, cwd=HERE)
+                       capture_output=True, text=True, cwd=ROOT)
     lines = [ln for ln in r.stdout.splitlines() if ln.startswith("BENCH_CHILD ")]
     if r.returncode != 0 or not lines:
         raise RuntimeError(f"caching child (To={history}, {mode}) failed:\n{r.stderr[-2000:]}")
@@ -642,5 +605,6 @@ def main(cfg: Config, given=()) -> dict:
 
 
 if __name__ == "__main__":
+    sys.argv[0] = "python -m repro.bench"  # argparse names the command in --help as it is typed
     cli.run_main(lambda cfg: main(cfg, flags_given(sys.argv[1:])),
                  cli.parse_config(Config, description=__doc__.split("\n")[0]))

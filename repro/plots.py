@@ -1,4 +1,4 @@
-"""Figures for runs/results.md, drawn with Pillow alone (the stages need no plotting library).
+"""Figures for docs/results.md, drawn with Pillow alone (the stages need no plotting library).
 
 Two charts cover every experiment: grouped bars (success of several policies per task) and lines
 (success against history length, number of samples, or training minutes). Values are rates in [0, 1]

@@ -1,0 +1,554 @@
+"""The tests of the reproduction machinery: the experiments' plan and runner, the report, its figures,
+the benchmark and the pipeline diagram (test_all.py tests the method itself).
+
+    python -m pytest -q test_all.py repro
+"""
+import fnmatch
+import importlib
+import json
+import math
+import os
+import re
+import shlex
+import signal
+import subprocess
+import sys
+import time
+from dataclasses import asdict, replace
+
+import numpy as np
+import pytest
+import torch
+from PIL import Image
+
+import cli
+import data
+import encoder
+import envs
+import head
+import infer
+import predictability
+import train
+from conftest import ROOT, run_script
+from repro import bench, diagram, experiments, jobs, plots, report
+
+README = open(os.path.join(ROOT, "README.md")).read()
+REPRO_MODULES = ["repro.experiments", "repro.report", "repro.bench", "repro.diagram"]  # the ones with a command line
+
+
+# ----------------------------------------------------------------------------------------------
+# the command lines: python -m repro.X from the repository root
+
+# Runs `python -m <module> --help` for each module in ONE interpreter (each would otherwise pay torch's
+# imports), in an order where no module runs as __main__ after another one imported it.
+HELP_DRIVER = r"""
+import contextlib, io, json, runpy, sys
+for name in json.loads(sys.stdin.read()):
+    out, err, code = io.StringIO(), io.StringIO(), 0
+    with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
+        sys.argv = [name, "--help"]
+        try:
+            runpy.run_module(name, run_name="__main__", alter_sys=True)
+        except SystemExit as e:
+            code = e.code if isinstance(e.code, int) else int(e.code is not None)
+    print(json.dumps([code, out.getvalue(), err.getvalue()]), flush=True)
+"""
+
+
+def test_every_repro_command_help_exits_0_and_names_its_command():
+    order = ["repro.diagram", "repro.bench", "repro.report", "repro.experiments"]  # experiments imports report
+    assert sorted(order) == sorted(REPRO_MODULES)
+    r = subprocess.run([sys.executable, "-c", HELP_DRIVER], input=json.dumps(order), capture_output=True, text=True,
+                       cwd=ROOT, env={**os.environ, "OMP_NUM_THREADS": "1"})
+    results = [json.loads(line) for line in r.stdout.splitlines()]
+    assert len(results) == len(order), r.stderr[-3000:]
+    for name, (code, out, err) in zip(order, results):
+        assert code == 0 and not err.strip(), f"{name} --help: exit {code}, stderr: {err}"
+        assert out.startswith(f"usage: python -m {name} "), out[:200]
+
+
+def readme_repro_commands():
+    """(module, argv) of every `python -m repro.<module> ...` in README.md's code blocks."""
+    found = []
+    for block in re.findall(r"```[^\n]*\n(.*?)```", README, re.S):
+        for part in re.split(r"&&|;|\n", block):
+            if part.strip().startswith("python -m repro."):
+                words = shlex.split(part, comments=True)
+                found.append((words[2], words[3:]))
+    return found
+
+
+def test_readme_repro_commands_parse():
+    """Each `python -m repro.X` command the README shows is accepted by that module's argument parser."""
+    commands = readme_repro_commands()
+    assert {m for m, _ in commands} >= {"repro.experiments", "repro.report"}
+    for module, argv in commands:
+        source = open(os.path.join(ROOT, *module.split(".")) + ".py").read()
+        config_class = re.search(r"cli\.parse_config\((\w+)", source).group(1)
+        try:
+            cli.parse_config(getattr(importlib.import_module(module), config_class), argv)
+        except SystemExit:
+            pytest.fail(f"README command does not parse: python -m {module} {' '.join(argv)}")
+
+
+def test_output_into_a_closed_pipe_ends_quietly(tmp_path):
+    """`python -m repro.experiments --dry-run | head -1`: the reader stops early and the write fails with EPIPE.
+    That is the user's choice, not our error: no traceback, and the SIGPIPE exit status a shell expects."""
+    proc = subprocess.Popen([sys.executable, "-m", "repro.experiments", "--dry-run", "--only", "main",
+                             "--task", "lh_aloha", "--runs", str(tmp_path)], cwd=ROOT, stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True)
+    proc.stdout.close()                          # gone before the plan is printed (its imports take seconds)
+    err = proc.stderr.read()
+    assert proc.wait(timeout=120) == 141 and "Traceback" not in err and "Exception ignored" not in err, err
+
+
+def test_peak_rss_sees_an_allocation():
+    base = bench.reset_peak_rss()
+    block = np.ones(100 * 2 ** 20 // 8)  # 100 MB, touched
+    del block
+    assert bench.peak_rss() - base >= 90  # the peak, after the memory was given back
+
+
+def test_bench_quick_writes_every_section(tmp_path):
+    out = str(tmp_path / "bench.json")
+    cfg = bench.Config(quick=True, out=out, runs=str(tmp_path / "no_runs"), threads=1, histories="2,16",
+                       cached_steps=3, uncached_steps=2, frames=140, queries=2, encoder_reps=2, env_rounds=2,
+                       env_steps=10)
+    rep = bench.main(cfg)
+    saved = json.load(open(out))
+    assert saved["table"] == json.loads(json.dumps(rep["table"]))
+    tags = {"caching": "caching", "verification": "verify", "rolling_buffer": "rolling", "environment": "env",
+            "stages": "stages"}  # JSON section -> its rows' tag in the table
+    for section, tag in tags.items():
+        assert section in saved and any(row[0] == tag for row in saved["table"]), section
+
+    def numbers(x):
+        if isinstance(x, dict):
+            return [n for v in x.values() for n in numbers(v)]
+        if isinstance(x, list):
+            return [n for v in x for n in numbers(v)]
+        return [x] if isinstance(x, (int, float)) and not isinstance(x, bool) else []
+    for section in ("caching", "verification", "rolling_buffer", "environment"):
+        vals = numbers(saved[section])
+        assert vals and all(math.isfinite(v) and v >= 0 for v in vals), section
+    c = saved["caching"]["by_history"]
+    for h in ("2", "16"):
+        assert c[h]["cached"]["samples_per_s"] > 0 and c[h]["uncached"]["peak_rss_delta_mb"] > 0
+    assert c["16"]["uncached"]["peak_rss_delta_mb"] > c["2"]["uncached"]["peak_rss_delta_mb"]  # 8x the frames
+    assert set(saved["verification"]["ddim10"]) >= {"B1", "B5", "B10", "B5_over_B1"}
+    assert set(saved["verification"][f"ddim10_{bench.EVAL_ENVS}envs"]) >= {"B1", "B10", "B10_over_B1"}
+    assert set(saved["environment"]) == set(envs.TASKS)
+    assert all(saved["stages"][s]["seconds"] is None and "not recorded" in saved["stages"][s]["note"]
+               for s in ("demos", "encoder", "cache", "head", "eval"))  # no runs folder: nothing to read
+
+
+def test_bench_quick_keeps_the_flags_given_on_the_command_line():
+    """--quick replaces the knobs left at their defaults, never one given explicitly, even at its default value
+    (`--quick --lever-steps 12` must run 12 steps, though 12 is the default)."""
+    given = bench.flags_given(["--quick", "--lever-steps", "12", "--rounds=6"])
+    assert given == {"quick", "lever_steps", "rounds"}
+    cfg = bench.resolve(bench.Config(quick=True, lever_steps=12, rounds=6), given)
+    assert (cfg.lever_steps, cfg.rounds, cfg.queries) == (12, 6, bench.QUICK["queries"])
+    assert bench.resolve(bench.Config(quick=True)).lever_steps == bench.QUICK["lever_steps"] != 12
+    assert bench.resolve(bench.Config(lever_steps=12), given).lever_steps == 12   # no --quick: nothing changes
+
+
+def test_bench_levers_time_the_real_training_step():
+    """--levers: each variant runs train.fit's cached step in this process; the baseline is 1.0x by definition,
+    and its rows reach the table. (compile is left out here: inductor's compilation alone takes ~20-40 s.)"""
+    cfg = bench.Config(levers="bf16", lever_steps=3, rounds=2)
+    bench.check_config(cfg)
+    res = bench.levers(cfg)
+    assert list(res["by_lever"]) == ["as it is", "bf16"] and res["To"] == 16 and res["batch"] == head.Config.batch_size
+    base, bf16 = res["by_lever"]["as it is"], res["by_lever"]["bf16"]
+    assert base["speedup"] == 1.0 and base["step_ms"] > 0 and base["first_call_s"] > 0
+    assert math.isclose(bf16["speedup"], base["step_ms"] / bf16["step_ms"], rel_tol=1e-9)
+    rows = bench.lever_rows(res)
+    assert [r[1] for r in rows] == ["To=16 cached step, as it is", "To=16 cached step, bf16"]
+    assert rows[1][3].endswith(f"; {bf16['speedup']:.2f}x as it is")
+    with pytest.raises(cli.UserError, match="--levers"):
+        bench.check_config(bench.Config(levers="bf16,fused"))
+
+
+def test_pipeline_png_is_what_diagram_py_draws():
+    committed = Image.open(os.path.join(ROOT, "assets", "pipeline.png")).convert("RGB")
+    drawn = diagram.draw()
+    assert committed.size == drawn.size and committed.tobytes() == drawn.tobytes(), \
+        "assets/pipeline.png is stale: redraw it with python -m repro.diagram"
+
+
+def test_pipeline_diagram_names_the_files_a_run_writes(tiny_runs):
+    written = os.listdir(os.path.join(tiny_runs, "lh_aloha"))
+    patterns = [re.sub(r"<[^>]+>", "*", f) for files, _ in diagram.ARTEFACTS for f in files]
+    for p in patterns:
+        assert any(fnmatch.fnmatch(f, p) for f in written), f"the diagram names {p}, which no stage writes"
+    for f in written:
+        assert any(fnmatch.fnmatch(f, p) for p in patterns), f"{f} is written but missing from the diagram"
+    assert [script for script, _, _ in diagram.STAGES] == ["data.py", "encoder.py", "cache.py", "head.py", "infer.py"]
+    assert all(os.path.exists(os.path.join(ROOT, script)) for script, _, _ in diagram.STAGES)
+
+
+def test_experiments_plan_pairs_every_policy_and_shares_jobs(monkeypatch):
+    cfg = jobs.Config()
+    plan = jobs.build_plan(cfg, jobs.EXPERIMENTS, jobs.TASKS)
+    assert len({e["key"] for e in plan.evals}) == sum(1 for j in plan.jobs.values() if j.argv[0] == "infer.py")
+    users = {e["exp"] for e in plan.evals if e["head_key"] == "runs/lh_aloha head h16_ptp_s0"}
+    assert users == set(jobs.EXPERIMENTS)                          # all 8 use it; it is trained once
+    for e in plan.evals:                                                 # every eval: the same held-out seeds
+        argv = plan.jobs[e["key"]].argv
+        assert argv[argv.index("--episodes") + 1] == "50" and "--seed" not in argv
+        assert e["head_key"] in plan.jobs[e["key"]].deps
+    with pytest.raises(cli.UserError, match="--only"):
+        experiments.parse_list("main,nope", jobs.EXPERIMENTS, "--only")
+    # verify: closed loop (chunk 1) samples with DDIM-10 for its cost, in its own files, and at B = 1, 3, 5 also with
+    # DDPM (B = 1 is the ablations' own eval, one job); chunk 8 keeps DDPM
+    verify = [e for e in plan.evals if e["exp"] == "verify" and e["task"] == "lh_aloha"]
+    closed_ddpm = {(e["samples"], e["select"]) for e in verify if e["chunk"] == 1 and e["sampler"] == "ddpm"}
+    assert len(verify) == 19 and closed_ddpm == {(1, "ptp"), (3, "ptp"), (3, "random"), (5, "ptp"), (5, "random")}
+    assert sorted((e["chunk"], e["sampler"]) for e in verify) == [(1, "ddim10")] * 7 + [(1, "ddpm")] * 5 + [(8, "ddpm")] * 7
+    ablation_b1 = [e["key"] for e in plan.evals if e["exp"] == "ablations" and e["task"] == "lh_aloha"
+                   and e["name"] == "h16_ptp_s0" and e["chunk"] == 1]
+    assert ablation_b1 == [e["key"] for e in verify if e["chunk"] == 1 and e["sampler"] == "ddpm" and e["samples"] == 1]
+    for e in verify:
+        argv = plan.jobs[e["key"]].argv
+        ddim = e["sampler"] == "ddim10"
+        assert ("--method" in argv) == ddim and e["stem"].endswith("_ddim10") == ddim, argv
+        if ddim:
+            assert argv[argv.index("--method") + 1:argv.index("--method") + 4] == ["ddim", "--denoise-steps", "10"]
+        assert cli.parse_config(infer.Config, argv[1:]).method == ("ddim" if ddim else "ddpm")
+    assert {e["sampler"] for e in plan.evals if e["exp"] != "verify"} == {"ddpm"}
+    # budget: the three diffusion rows again at each of BUDGETS, beside the main heads' own (shared) evals
+    budget = [e for e in plan.evals if e["exp"] == "budget"]
+    assert {e["task"] for e in budget} == set(jobs.BUDGET_TASKS)
+    main_keys = {e["key"] for e in plan.evals if e["exp"] == "main"}
+    for task in jobs.BUDGET_TASKS:
+        names = [e["name"] for e in budget if e["task"] == task]
+        assert names == [f"{row}{suffix}" for row in ("h16_ptp_s0", "h16_noptp_s0", "h2_ptp_s0")
+                         for suffix in ("", "_lr1e-3_6000steps", "_lr1e-3_12000steps")]
+    want = {"": (None, None), "_lr1e-3_6000steps": ("6000", "0.001"), "_lr1e-3_12000steps": ("12000", "0.001")}
+    for e in budget:
+        argv = plan.jobs[e["head_key"]].argv
+        flag = lambda f: argv[argv.index(f) + 1] if f in argv else None
+        suffix = next((x for x in want if x and e["name"].endswith(x)), "")
+        assert (flag("--steps"), flag("--lr")) == want[suffix], (e["name"], argv)
+        assert (e["key"] in main_keys) == (suffix == "")                  # the main recipe's evals are main's own
+    plan2 = jobs.build_plan(jobs.Config(seeds=2), ["budget"], ["lh_aloha"])  # a row's seeds in turn
+    assert [e["name"] for e in plan2.evals][:6] == ["h16_ptp_s0", "h16_ptp_s0_lr1e-3_6000steps",
+                                                    "h16_ptp_s0_lr1e-3_12000steps", "h16_ptp_s1",
+                                                    "h16_ptp_s1_lr1e-3_6000steps", "h16_ptp_s1_lr1e-3_12000steps"]
+    assert jobs.budget_recipes(4000) == [(head.Config.lr, 4000), (1e-3, 6000), (1e-3, 12000)]
+    monkeypatch.setattr(head.Config, "lr", 1e-3)   # when the main recipe is one of BUDGETS, it runs once
+    assert jobs.budget_recipes(6000) == [(1e-3, 6000), (1e-3, 12000)]
+
+
+def test_experiments_skip_only_what_was_trained_with_the_same_settings():
+    """A job counts as done only when its checkpoint was trained with every setting the plan wants: a head
+    of another --lr (say the default changed) is retrained; one that only logged differently is not."""
+    _, _, want = jobs.head_args("lh_aloha", 16, 6000)
+    got = {**asdict(want), "device": "cuda", "log_every": 10, "name": "h16_ptp_s0"}
+    assert jobs.same_config(got, want)
+    assert not jobs.same_config({**got, "lr": want.lr * 1.5}, want)
+    assert not jobs.same_config({**got, "steps": 4000}, want)
+    older = {k: v for k, v in got.items() if k != "past_actions"}      # a checkpoint from before that flag
+    assert jobs.same_config(older, want)
+    assert not jobs.same_config(older, replace(want, past_actions=True))
+    enc = encoder.Config()
+    assert not jobs.same_config({**asdict(enc), "batch_size": 64}, enc)
+
+
+def test_experiments_evaluate_each_head_before_training_the_next():
+    """The start order of run_jobs, replayed with one job at a time and every job finishing at once: the
+    encoder and cache first, then each head followed at once by its evaluation (not all heads first)."""
+    plan = jobs.build_plan(jobs.Config(seeds=2), ["main"], ["lh_aloha"])
+    waiting = {k: len(experiments.dependents(plan, k)) for k in plan.jobs}
+    done, order = set(), []
+    while len(done) < len(plan.jobs):
+        ready = [k for k in plan.jobs if k not in done and all(d in done for d in plan.jobs[k].deps)]
+        k = experiments.start_order(plan, ready, waiting)[0]
+        done.add(k)
+        order.append(k)
+    assert order[:2] == ["runs/lh_aloha encoder", "runs/lh_aloha cache"]
+    heads = [i for i, k in enumerate(order) if " head " in k]
+    assert len(heads) == 2 * len(jobs.MAIN)
+    for i in heads:                                                      # head, its eval, head, its eval ...
+        assert " eval " in order[i + 1] and order[i + 1] in experiments.dependents(plan, order[i])
+    assert order[2] == "runs/lh_aloha head h16_ptp_s0"                  # plan order among equal heads
+    names = [order[i].split(" head ")[1] for i in heads]                 # the h16 heads, then the h2 ones
+    h16 = 2 * sum(kw["history"] == 16 for _, kw in jobs.MAIN)
+    assert all(n.startswith("h16_") for n in names[:h16]) and all(n.startswith("h2_") for n in names[h16:])
+
+
+def test_experiments_start_the_uncached_heads_by_their_real_cost():
+    """An uncached step runs the encoder on every frame of the window: the 300-step uncached head is the
+    caching experiment's longest job and starts before the cached ones, not last beside an idle core."""
+    plan = jobs.build_plan(jobs.Config(), ["caching"], ["lh_aloha"])
+    heads = {k.split(" head ")[1]: k for k in plan.jobs if " head " in k}
+    order = experiments.start_order(plan, list(heads.values()), {k: 1 for k in heads.values()})
+    assert order[0] == heads[f"h16_ptp_s0_nocache_{max(jobs.UNCACHED_STEPS)}steps"], order
+
+
+def test_experiments_redo_a_done_job_whose_input_was_just_redone():
+    """An evaluation whose file matches the head on disk counts as done when the run starts, while that head
+    is about to be retrained (say at another --head-steps). Once the new head exists, the evaluation must
+    run again; a job whose check still passes on the new input (heads on a rebuilt, identical cache) not."""
+    plan = jobs.Plan(jobs.Config())
+    head_version = {"on disk": 0}
+    job = lambda key, deps, check: plan.add(jobs.Job(key, [key], "main", deps, check))
+    h = job("head", [], lambda: head_version["on disk"] == 1)
+    job("eval", [h], lambda: head_version["on disk"] == 0)              # made from the old head
+    job("gif", [h], lambda: True)                                       # still matches the new head
+    job("eval of eval", ["eval"], lambda: True)
+    done = {"eval", "gif", "eval of eval"}
+    head_version["on disk"] = 1                                         # the head was retrained
+    assert experiments.redo_after(plan, h, done) == ["eval"]
+    assert done == {"gif", "eval of eval"}                              # rechecked when "eval" is redone
+
+
+def test_paired_sign_test_counts_only_the_discordant_episodes():
+    ep = lambda won: {"episodes": [{"seed": 1_000_000 + i, "success": won(i)} for i in range(20)],
+                      "success_rate": sum(map(won, range(20))) / 20}
+    a, b = ep(lambda i: i < 12), ep(lambda i: 2 <= i < 4 or i >= 18)   # both solve 2, 3; only a 10, only b 2
+    assert report.discordant(a, b) == (10, 2) and report.discordant(b, a) == (2, 10)
+    assert math.isclose(report.sign_test(10, 2), 2 * (1 + 12 + 66) / 2 ** 12)   # P(<= 2 of 12 fair coin flips), x2
+    assert report.sign_test(10, 2) == report.sign_test(2, 10) and report.sign_test(5, 5) == 1.0
+    assert report.sign_test(0, 0) == 1.0 and report.sign_test(10, 0) == 2 / 2 ** 10
+    assert report.paired_line([(b, b)]).endswith("0:0, sign test p = 1.000")
+    many = {"episodes": [{"seed": i, "success": True} for i in range(20)], "success_rate": 1.0}
+    assert report.paired_line([(many, {**many, "episodes": [{**e, "success": False} for e in many["episodes"]],
+                                       "success_rate": 0.0})]).endswith("20:0, sign test p < 0.001")
+    line = report.paired_line([(a, b), (a, None)])                                # a missing eval is skipped
+    assert line.startswith("1 paired eval, mean gain +40.0 pts, discordant episodes 10:2, sign test p = 0.039")
+    with pytest.raises(ValueError, match="different initial states"):
+        report.discordant(a, {"episodes": a["episodes"][:-1]})
+
+
+def test_report_pairs_command_compares_evals_by_seed(tmp_path, capsys):
+    """python -m repro.report --pairs A:B,C:D prints each pair's counts and the pooled test; bad input is one line, exit 2."""
+    ep = lambda won, n=20: {"episodes": [{"seed": 1_000_000 + i, "success": won(i)} for i in range(n)],
+                            "success_rate": sum(map(won, range(n))) / n}
+    files = {}
+    for name, res in {"a": ep(lambda i: i < 12), "b": ep(lambda i: 2 <= i < 4 or i >= 18), "c": ep(lambda i: i < 5),
+                      "d": ep(lambda i: i < 3), "short": ep(lambda i: True, 19), "junk": {"config": {}}}.items():
+        files[name] = str(tmp_path / f"eval_{name}.json")
+        with open(files[name], "w") as fh:
+            json.dump(res, fh)
+    lines = report.compare(report.Config(pairs=f"{files['a']}:{files['b']}, {files['c']}:{files['d']}"))
+    assert lines[0] == f"{files['a']} 12/20 against {files['b']} 4/20: discordant episodes 10:2, sign test p = 0.039"
+    assert lines[1].endswith("5/20 against " + files["d"] + " 3/20: discordant episodes 2:0, sign test p = 0.500")
+    assert lines[2] == "pooled: 2 paired evals, mean gain +25.0 pts, discordant episodes 12:2, sign test p = 0.013"
+    assert capsys.readouterr().out.splitlines() == lines
+    for pairs, msg in [("", "comma-separated A.json:B.json"), (files["a"], "comma-separated A.json:B.json"),
+                       (f"{files['a']}:{tmp_path}/none.json", "none.json not found"),
+                       (f"{files['a']}:{files['junk']}", "not an evaluation JSON"),
+                       (f"{files['a']}:{files['short']}", "different initial states")]:
+        with pytest.raises(SystemExit) as exit_:
+            cli.run_main(report.compare, report.Config(pairs=pairs))
+        assert exit_.value.code == 2 and msg in capsys.readouterr().err
+
+
+def test_runs_folder_has_one_spelling(tmp_path, monkeypatch):
+    """Job keys (and the ledger's wall times) start with the --runs folder: every spelling of one folder must
+    give the same keys."""
+    monkeypatch.chdir(tmp_path)
+    for spelling in ("runs", "./runs", "runs/", str(tmp_path / "runs"), "sub/../runs"):
+        assert jobs.canonical_runs(spelling) == "runs", spelling
+    outside = str(tmp_path.parent / "elsewhere")                          # not under the working directory
+    assert jobs.canonical_runs(outside) == outside and jobs.canonical_runs("..") == str(tmp_path.parent)
+
+
+def test_predictability_job_stays_done_from_another_working_directory(tmp_path, monkeypatch):
+    """predictability.json stores its rollouts' paths as spelled on the command line that ran: from another working
+    directory (--runs spelled as an absolute path) the job must still count as done, not be fitted again."""
+    def job(runs):
+        plan = jobs.build_plan(jobs.Config(runs=runs), ("predictability",), ("lh_aloha",))
+        return plan.jobs[f"{jobs.canonical_runs(runs)}/lh_aloha predictability"]
+    monkeypatch.chdir(tmp_path)
+    (tmp_path / "sub").mkdir()
+    argv = job("runs").argv
+    files = argv[argv.index("--rollouts") + 1].split(",")
+    assert files[0].startswith("runs/lh_aloha/eval_")
+    for f in files + [data.demos_path("runs", "lh_aloha")]:
+        os.makedirs(os.path.dirname(f), exist_ok=True)
+        open(f, "wb").write(f.encode())                                  # stand-ins: only their hashes matter
+    res = {"folds": predictability.Config.folds, "expert": {"hash": cli.file_hash(data.demos_path("runs", "lh_aloha"))},
+           "rollouts": {f: {"hash": cli.file_hash(f)} for f in files}}
+    with open("runs/lh_aloha/predictability.json", "w") as fh:
+        json.dump(res, fh)
+    assert job("runs").check()
+    monkeypatch.chdir(tmp_path / "sub")
+    assert job(str(tmp_path / "runs")).check()                           # paths now /tmp/.../runs/lh_aloha/...
+    open(str(tmp_path / files[-1]), "ab").write(b"changed")
+    assert not job(str(tmp_path / "runs")).check()                       # a rollout that changed still counts
+
+
+def test_verify_pairs_compare_each_pick_with_the_right_baseline():
+    """The verification report's four comparisons pair the right evaluations: the PTP pick against the random
+    pick at the same B, each pick against B = 1 (plain sampling), and the paper's B = 5 against B = 1."""
+    ev = lambda tag: {"tag": tag}                                        # stand-ins: only identity matters here
+    samples = jobs.SAMPLES                                        # (1, 3, 5, 10)
+    got = {"ptp": [ev(f"ptp{b}") for b in samples], "random": [ev(f"rnd{b}") for b in samples]}
+    got["random"][0] = None                                              # B = 1 has no random pick to make
+    tags = lambda pairs: [(a["tag"], b["tag"]) for a, b in pairs]
+    ptp_rnd, ptp_b1, b5_b1, control = (tags(p) for p in report.verify_pairs(got, samples).values())
+    assert ptp_rnd == [("ptp3", "rnd3"), ("ptp5", "rnd5"), ("ptp10", "rnd10")]
+    assert ptp_b1 == [("ptp3", "ptp1"), ("ptp5", "ptp1"), ("ptp10", "ptp1")]
+    assert b5_b1 == [("ptp5", "ptp1")]
+    assert control == [("rnd3", "ptp1"), ("rnd5", "ptp1"), ("rnd10", "ptp1")]
+    assert list(report.verify_pairs(got, samples)) == list(report.VERIFY_COMPARISONS)
+
+
+def test_ablation_pairs_compare_columns_of_the_ablation_table():
+    """Each paired comparison of the ablations section names two of its columns, and each A.1-A.3 question
+    is asked once: a renamed column would otherwise leave its pair printing '—' without a word."""
+    labels = [c for c, _, _ in report.ABLATION_COLUMNS]
+    assert len(set(labels)) == len(labels)
+    pairs = [(a, b) for a, b, _ in report.ABLATION_PAIRS]
+    assert all(a in labels and b in labels and a != b for a, b in pairs) and len(set(pairs)) == len(pairs)
+    assert sum(own for _, _, own in report.ABLATION_COLUMNS) == 1          # only decoder-PTP has its own encoder
+
+
+def test_experiments_resumes_a_training_job_killed_mid_run(tmp_path):
+    """Killing experiments.py mid-head leaves head_<name>.resume.pt; the rerun must continue it with --resume
+    (head.py refuses to start over it), while the command the report shows stays the plain one."""
+    plan = jobs.build_plan(jobs.Config(runs=str(tmp_path)), ["main"], ["lh_aloha"])
+    job = plan.jobs[f"{tmp_path}/lh_aloha head h16_ptp_s0"]
+    assert job.artefact.endswith("head_h16_ptp_s0.pt") and experiments.job_argv(job) == job.argv
+    os.makedirs(os.path.dirname(job.artefact), exist_ok=True)
+    open(train.resume_path_of(job.artefact), "wb").close()
+    assert experiments.job_argv(job) == job.argv + ["--resume"] and "--resume" not in job.command
+    evaluation = next(j for j in plan.jobs.values() if j.argv[0] == "infer.py")
+    assert experiments.job_argv(evaluation) == evaluation.argv                # only training jobs resume
+
+
+def test_experiments_lock_refuses_a_second_run_and_takes_over_a_stale_one(tmp_path):
+    """Two experiments.py in one runs/ would train the same heads twice over each other's resumable state:
+    the second is refused in one line while the first lives; a lock left by a dead run is taken over."""
+    lock = os.path.join(tmp_path, experiments.LOCK)
+    other = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(600)", "repro.experiments"])  # killed below
+    try:
+        open(lock, "w").write(f"{other.pid}\n")
+        r = run_script("-m", "repro.experiments", "--only", "main", "--task", "lh_aloha", "--runs",
+                       str(tmp_path), "--encoder-steps", "1", "--head-steps", "1", "--episodes", "1")  # cheap if wrong
+        assert r.returncode == 2 and f"another experiments.py (pid {other.pid}) is running" in r.stderr
+        assert "Traceback" not in r.stderr and open(lock).read().strip() == str(other.pid)   # not stolen
+    finally:
+        other.kill()
+        other.wait()
+    with experiments.run_lock(str(tmp_path)):                       # the pid is dead now: a stale lock
+        assert open(lock).read().strip() == str(os.getpid())
+    assert not os.path.exists(lock)                                 # released on exit
+    open(lock, "w").write(f"{os.getpid()}\n")                      # alive, but pytest, not experiments.py
+    with experiments.run_lock(str(tmp_path)):
+        pass
+    open(lock, "w").close()                       # no pid yet: a run between O_EXCL and its write, not stale
+    with pytest.raises(cli.UserError, match="is starting"):
+        experiments.run_lock(str(tmp_path)).__enter__()
+    os.utime(lock, (time.time() - 60, time.time() - 60))           # empty for a minute: its maker died there
+    with experiments.run_lock(str(tmp_path)):
+        assert open(lock).read().strip() == str(os.getpid())
+
+
+def test_experiments_sigterm_stops_its_jobs_which_save_their_state(tmp_path):
+    """SIGTERM to experiments.py reaches its running training job, which saves its resumable state before
+    experiments.py exits (no orphan trains on), and the lock is released."""
+    runs = str(tmp_path)
+    assert run_script(os.path.join(ROOT, "data.py"), "--task", "lh_aloha", "--episodes", "3", "--runs", runs,
+                      "--gif-size", "32").returncode == 0
+    log = experiments.log_path(runs, f"{runs}/lh_aloha encoder")
+    proc = subprocess.Popen([sys.executable, "-m", "repro.experiments", "--only", "main", "--task",
+                             "lh_aloha", "--encoder-steps", "100000", "--jobs", "1", "--runs", runs], cwd=ROOT,
+                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+                            env={**os.environ, "OMP_NUM_THREADS": "1"})
+    deadline = time.time() + 120
+    while time.time() < deadline and not (os.path.exists(log) and "/100000 [" in open(log).read()):
+        time.sleep(0.5)                                             # until the encoder is training
+    assert os.path.exists(os.path.join(runs, experiments.LOCK))
+    proc.send_signal(signal.SIGTERM)
+    out, _ = proc.communicate(timeout=180)
+    assert proc.returncode == 130 and "stopped" in out and "Traceback" not in out, out[-2000:]
+    assert os.path.exists(train.resume_path_of(os.path.join(runs, "lh_aloha", "encoder.pt")))   # saved before the exit
+    assert not os.path.exists(os.path.join(runs, experiments.LOCK))
+
+
+def test_experiments_tiny_main_table_and_report(tmp_path):
+    """The main table at a tiny budget through experiments.py: trains, evaluates, skips what is done, and
+    writes the report's table with our numbers beside the paper's."""
+    runs = str(tmp_path)
+    assert run_script(os.path.join(ROOT, "data.py"), "--task", "lh_aloha", "--episodes", "3", "--runs", runs,
+               "--gif-size", "32").returncode == 0
+    docs = str(tmp_path / "docs")                                              # not the repository's docs/
+    args = ["-m", "repro.experiments", "--only", "main", "--task", "lh_aloha", "--episodes", "2",
+            "--head-steps", "3", "--encoder-steps", "3", "--runs", runs, "--jobs", "2", "--docs", docs]
+    rows_n, diffusion_n = len(jobs.MAIN), sum(label.startswith("Diffusion") for label, _ in jobs.MAIN)
+    r = run_script(*args)
+    assert r.returncode == 0, r.stdout[-3000:] + r.stderr[-3000:]
+    planned = 2 + 2 * rows_n                                                   # encoder, cache, a head and an eval a row
+    assert f"{planned} jobs planned, 0 already done, {planned} to run" in r.stdout
+    d = os.path.join(runs, "lh_aloha")
+    evals = [json.load(open(os.path.join(d, f))) for f in os.listdir(d) if f.startswith("eval_") and f.endswith(".json")]
+    assert len(evals) == rows_n
+    assert len({tuple(e["seed"] for e in ev["episodes"]) for ev in evals}) == 1   # paired: the same seeds
+    md = open(os.path.join(docs, "results.md")).read()
+    rows = [l for l in md.splitlines() if l.startswith("| Diffusion ") or l.startswith("| Regression ")]
+    assert [l.split(" | ")[0] for l in rows[:rows_n]] == ["| " + m for m, _ in jobs.MAIN]
+    assert "| 0.98 ± 0.01 |" in rows[0] and rows[0].count("/2, CI") == 1      # ours (lh_aloha) beside the paper
+    assert rows[0].count("—") == 2                                            # lh_square, square: not run
+    ends = md[md.index("How the episodes ended"):]                               # lh_aloha's outcome table
+    header = next(l for l in ends.splitlines() if l.startswith("| policy | episodes | "))
+    kinds = header.strip("| ").split(" | ")[2:]
+    assert kinds and set(kinds) <= set(envs.LhAloha.OUTCOMES), header
+    ptp_ends = next(l for l in ends.splitlines() if l.startswith("| Diffusion PTP | "))
+    assert ptp_ends.split(" | ")[1] == "2"                                       # its 2 episodes, each counted once
+    assert sum(int(x) for x in ptp_ends.strip("| ").split(" | ")[2:] if x) == 2
+    assert os.path.exists(os.path.join(docs, "fig_main.png"))
+    timed = next(l for l in md.splitlines() if l.startswith("| main | "))      # wall time: only what ran counts
+    assert timed.endswith(" min | — | — |") and "not timed" not in timed, timed
+    assert next(l for l in md.splitlines() if l.startswith("| history | ")) == "| history | — | — | — |"
+    ledger = json.load(open(os.path.join(runs, "experiments.json")))
+    assert len(ledger["jobs"]) == planned and all(j["returncode"] == 0 for j in ledger["jobs"].values())
+    r = run_script(*args)                                                       # everything current: nothing reruns
+    assert r.returncode == 0 and f"{planned} already done, 0 to run" in r.stdout
+    r = run_script(*args, "--seeds", "2", "--family", "diffusion")              # + seed 1 of the diffusion rows
+    n = diffusion_n
+    assert r.returncode == 0 and f"{2 + 4 * n} jobs planned, {2 + 2 * n} already done, {2 * n} to run" in r.stdout, \
+        r.stdout[-2000:]
+    rows = [l for l in open(os.path.join(docs, "results.md")).read().splitlines() if l.startswith("| ")]
+    rate = lambda name: json.load(open(os.path.join(d, f"eval_{name}_1_n2.json")))["success_rate"]  # B=1, 2 episodes
+    rates = {"Diffusion PTP": [rate("h16_ptp_s0"), rate("h16_ptp_s1")], "Regression PTP": [rate("h16_reg_ptp_s0")]}
+    ptp, reg = (next(l for l in rows if l.startswith(f"| {m} |")) for m in ("Diffusion PTP", "Regression PTP"))
+    assert f"{np.mean(rates['Diffusion PTP']):.2f} ± {np.std(rates['Diffusion PTP']):.2f} (2 seeds: " in ptp
+    assert "seeds" not in reg and f"{rates['Regression PTP'][0]:.2f} (" in reg  # one seed: no ± and no count
+    # other --head-steps: the diffusion heads retrain, and their evaluations (current against the OLD heads
+    # when the run starts) rerun once the new heads exist
+    r = run_script(*[("4" if a == "3" and args[i - 1] == "--head-steps" else a) for i, a in enumerate(args)],
+                   "--family", "diffusion")
+    assert r.returncode == 0 and f"{n} to run" in r.stdout and f"{n} of the done jobs take an input" in r.stdout, \
+        r.stdout
+    for name in ("h16_ptp_s0", "h16_noptp_s0", "h2_ptp_s0"):
+        assert torch.load(os.path.join(d, f"head_{name}.pt"), weights_only=False)["config"]["steps"] == 4
+        res = json.load(open(os.path.join(d, f"eval_{name}_1_n2.json")))
+        assert res["head_hash"] == cli.file_hash(os.path.join(d, f"head_{name}.pt")), name
+    # the report at --head-steps 4 counts no evaluation of a head trained at another budget: the regression
+    # heads (3 steps) show "—", though their evaluations still match the head files they were run on
+    rows = [l for l in open(os.path.join(docs, "results.md")).read().splitlines() if l.startswith("| ")]
+    ptp, reg = (next(l for l in rows if l.startswith(f"| {m} |")) for m in ("Diffusion PTP", "Regression PTP"))
+    assert "/2, CI" in ptp and "/2, CI" not in reg and reg.count("—") == 3, (ptp, reg)
+    # --head-batch reaches every head's command and check: every head is due again
+    r = run_script(*args, "--head-batch", "5", "--dry-run")
+    assert r.returncode == 0 and f"{rows_n} to run" in r.stdout, r.stdout[-2000:]
+    assert r.stdout.count("--batch-size 5") == rows_n, r.stdout[-2000:]
+
+
+def test_plot_legend_names_are_never_cut_off(tmp_path):
+    """A legend name longer than the right margin widens the canvas instead of running off its edge
+    (a name such as "closed loop, DDPM, random" must keep its last letters)."""
+    for names in (["ptp", "random"], ["closed loop, DDPM, random", "an even longer legend name than that one, x"]):
+        path = str(tmp_path / "fig.png")
+        plots.lines(path, "t", {n: [(1, 0.5), (5, 0.9)] for n in names}, "samples B")
+        img = np.asarray(Image.open(path).convert("L"))
+        inked = np.nonzero((img < 200).any(axis=0))[0]                # columns with anything drawn in them
+        assert img.shape[1] >= plots.W and inked.max() < img.shape[1] - 4, (names, img.shape, inked.max())
+        plots.bars(path, "t", {"task": {n: 0.5 for n in names}})
+        img = np.asarray(Image.open(path).convert("L"))
+        assert np.nonzero((img < 200).any(axis=0))[0].max() < img.shape[1] - 4
+    assert img.shape[1] > plots.W                                      # the long names did widen it
