@@ -1382,7 +1382,7 @@ def test_readme_source_links_point_at_the_definitions():
         where = definition_lines(os.path.join(HERE, path), name)
         assert int(line) in where, f"[{text}]({path}#L{line}): {name} is defined at line(s) {where} of {path}"
     linked = {text.strip("`").split(".")[-1] for text, _, _ in links}
-    assert {"head_loss", "build_cache", "verify_select"} <= linked  # the PTP loss, the cache, the verifier
+    assert {"ptp_loss", "build_cache", "verify_select"} <= linked  # the PTP loss, the cache, the verifier
 
 
 def readme_commands():
@@ -1517,11 +1517,11 @@ def test_predictability_ratio_with_a_constant_expert_dimension(tmp_path):
 
 
 def test_readme_file_tree_lists_every_source_file():
-    readme = open(os.path.join(HERE, "README.md")).read()
-    tree = readme[readme.index("### The files"):]
+    """The file map under "## Reading order" names every top-level .py file and the repro/ folder."""
+    tree = README[README.index("## Reading order"):]
     tree = tree[tree.index("```") + 3:]
     listed = {line.split()[0] for line in tree[:tree.index("```")].splitlines() if line.strip()}
-    sources = {f for f in os.listdir(HERE) if f.endswith(".py")}
+    sources = {f for f in os.listdir(HERE) if f.endswith(".py")} | {"repro/"}
     assert sources <= listed, f"README's file tree misses {sorted(sources - listed)}"
 
 

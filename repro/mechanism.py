@@ -1,0 +1,141 @@
+"""What the reverse process puts in the past slots, and what that does to the executed chunk.
+
+Success rates are noisy (50 episodes: +-10 points); these two errors are cheap and far less so. On
+held-out expert demonstrations (seeds HELD_OUT_SEED_BASE + i, disjoint from the training demos and
+from the evaluation episodes), every head of a task is queried on every k-th frame's window, and the
+sampled tokens are compared with the expert's actions (normalised to [-1, 1], mean squared error):
+
+  past    tokens 0..To-2 against the true past actions (NaN for a zeroed-input no-PTP head: no value)
+  chunk   the executed tokens To-1 .. To-1+chunk-1 against the expert's next actions
+  chunk, past given   the same with the past slots overwritten, at every denoising step, by the true past
+          actions noised to that step: the paper's no-PTP training input, so the train/test gap is closed
+
+and "random past" is the past error of a random other window's true actions: what knowing nothing scores.
+
+    python -m repro.mechanism --task lh_aloha                # every head_*.pt of runs/lh_aloha/
+    python -m repro.mechanism --task lh_aloha --heads h16_ptp_s0,h16_noptp_s0
+
+Writes runs/<task>/mechanism.json (one entry per head) and prints a table.
+"""
+from __future__ import annotations
+
+import glob
+import json
+import os
+from dataclasses import dataclass, field
+
+import numpy as np
+import torch
+
+import cache
+import cli
+import data
+import encoder as encoder_lib
+import envs
+import head
+import infer
+import policy
+
+HELD_OUT_SEED_BASE = 2_000_000  # demos 0.. train, 1,000,000.. evaluate, these are neither
+
+
+@dataclass
+class Config:
+    task: str = field(default="lh_aloha", metadata={"help": "task: reads runs/<task>/"})
+    runs: str = field(default="runs", metadata={"help": "root folder of all artefacts"})
+    heads: str = field(default="", metadata={"help": "comma-separated head names (default: every head_*.pt)"})
+    episodes: int = field(default=10, metadata={"help": "held-out expert demonstrations"})
+    every: int = field(default=6, metadata={"help": "query the window of every k-th frame"})
+    chunk: int = field(default=8, metadata={"help": "executed tokens compared (infer.py's --chunk)"})
+    seed: int = field(default=0, metadata={"help": "seed of the diffusion noise"})
+
+
+def held_out_demos(task, n, image_size):
+    """n successful expert episodes from seeds HELD_OUT_SEED_BASE + i -> dict like a demos.npz."""
+    env, eps, seed = envs.make(task, image_size=image_size), [], HELD_OUT_SEED_BASE
+    while len(eps) < n:
+        ok, arrays = envs.run_expert(env, seed)
+        seed += 1
+        if ok:
+            eps.append(arrays)
+    env.close()
+    out = {k: np.concatenate([e[k] for e in eps]) for k in ("image", "proprio", "action")}
+    out["episode_ends"] = np.cumsum([len(e["action"]) for e in eps])
+    return out
+
+
+def sample_with_true_past(model, sched, obs, true_act, valid, generator):
+    """DDPM with the past slots overwritten before every network call by the true actions noised to that
+    step (the no-PTP training input). obs (N, To, E+P), true_act (N, H, A), valid (N, H) -> (N, H, A)."""
+    N, H, A, k = obs.shape[0], model.cfg.horizon, model.cfg.action_dim, model.cfg.n_obs - 1
+    memory, fed = model.encode_obs(obs), model.fed_tokens(valid)[..., None]  # (N, To, D), (N, H, 1)
+
+    def denoise(x, t):
+        eps = torch.randn(N, k, A, generator=generator)
+        x = torch.cat([sched.add_noise(true_act[:, :k], eps, t), x[:, k:]], dim=1)
+        return model(x * fed, t, memory)
+    return sched.sample(denoise, (N, H, A), generator, "ddpm")
+
+
+@torch.no_grad()
+def measure(path, demos, emb, cfg):
+    """One head -> its errors on the held-out windows (see the module docstring)."""
+    model, sched, ckpt = head.load_head(path)
+    hc, st = ckpt["config"], ckpt["stats"]
+    To, s, F = hc["history"], hc["subsample"], hc["future"]
+    act = data.normalize(torch.as_tensor(demos["action"], dtype=torch.float32), st["action"])  # (N, A)
+    prop = data.normalize(torch.as_tensor(demos["proprio"], dtype=torch.float32), st["proprio"])  # (N, P)
+    win = {k: torch.from_numpy(v) for k, v in data.window_indices(demos["episode_ends"], To, s, F).items()}
+    rows = torch.arange(0, len(act), cfg.every)
+    oi, ai = win["obs_idx"][rows], win["act_idx"][rows]  # (n, To), (n, H)
+    obs = torch.cat([emb[oi], prop[oi]], dim=-1)  # (n, To, E+P)
+    if hc.get("past_actions"):
+        obs = head.with_past_actions(obs, act[oi[:, :-1]], ~win["obs_pad"][rows, :-1])
+    valid = ~win["act_pad_before"][rows]  # (n, H)
+    g = torch.Generator().manual_seed(cfg.seed)
+    cand = policy.sample_actions(model, sched, obs, 1, g, "ddpm", past_valid=valid[:, :To - 1],
+                                 keep_untrained=True)[:, 0]  # (n, H, A)
+    true = act[ai]  # (n, H, A)
+    err = ((cand - true) ** 2).mean(-1)  # (n, H)
+    past_ok = valid[:, :To - 1] & err[:, :To - 1].isfinite()
+    cur = slice(To - 1, To - 1 + cfg.chunk)
+    out = {"head": path, "history": To, "n_windows": len(rows),
+           "past_mse": float(err[:, :To - 1][past_ok].mean()) if past_ok.any() else None,
+           "chunk_mse": float(err[:, cur].mean())}
+    shuffled = true[torch.randperm(len(rows), generator=torch.Generator().manual_seed(1))]
+    out["random_past_mse"] = float(((shuffled - true) ** 2).mean(-1)[:, :To - 1][valid[:, :To - 1]].mean())
+    if not hc["regression"]:
+        given = sample_with_true_past(model, sched, obs, true, valid, g)
+        out["chunk_mse_past_given"] = float(((given - true) ** 2).mean(-1)[:, cur].mean())
+    return out
+
+
+def main(cfg: Config):
+    cli.check_task(cfg.task)
+    for flag in ("episodes", "every", "chunk"):
+        cli.check_range("--" + flag, getattr(cfg, flag), 1)
+    tdir = data.task_dir(cfg.runs, cfg.task)
+    names = [n for n in cfg.heads.split(",") if n]
+    paths = [os.path.join(tdir, f"head_{n}.pt") for n in names] or sorted(
+        p for p in glob.glob(os.path.join(tdir, "head_*.pt")) if not p.endswith(".resume.pt"))
+    missing = [p for p in paths if not os.path.exists(p)]
+    if missing or not paths:
+        raise cli.UserError(f"no head at {missing[0] if missing else tdir + '/head_*.pt'}; train one with: "
+                            f"python head.py --task {cfg.task}")
+    enc, _ = encoder_lib.load_encoder(os.path.join(tdir, "encoder.pt"), "cpu", cfg.task)
+    demos = held_out_demos(cfg.task, cfg.episodes, enc.cfg.image_size)
+    emb = torch.from_numpy(cache.embed_frames(enc, demos["image"])).float()  # (N, E)
+    results = {}
+    for p in paths:
+        r = measure(p, demos, emb, cfg)
+        results[infer.head_name_of(p)] = r
+        fmt = lambda v: "  —  " if v is None else f"{v:.4f}"
+        print(f"{infer.head_name_of(p):28s} past {fmt(r['past_mse'])} (random {r['random_past_mse']:.4f}) | "
+              f"chunk {r['chunk_mse']:.4f} | chunk, past given {fmt(r.get('chunk_mse_past_given'))}")
+    out = os.path.join(tdir, "mechanism.json")
+    cli.atomic_write_bytes(out, json.dumps({"config": vars(cfg), "results": results}, indent=1).encode())
+    print(f"-> {out}")
+
+
+if __name__ == "__main__":
+    cli.run_main(main, cli.parse_config(Config, description=__doc__.split("\n")[0]))
