@@ -1154,7 +1154,7 @@ def test_head_interrupt_then_resume_is_bit_identical(tmp_path, monkeypatch):
 
 
 def test_foreach_update_is_bit_identical_to_loops():
-    """train.fit updates AdamW and the EMA with foreach kernels (session 19); the Python loops over the weight
+    """train.fit updates AdamW and the EMA with foreach kernels; the Python loops over the weight
     tensors it replaced must give the same weights bit for bit, or the README's tables would not re-run."""
     g = torch.Generator().manual_seed(0)
     To, H, E, A, N = 4, 8, 6, 3, 64

@@ -35,7 +35,7 @@ from repro.jobs import (ABLATION_RUNS, BUDGET_TASKS, CACHED_STEPS, CLOSED_LOOP_S
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))  # the repository: docs/ lives there
 
-PAPER = {  # the paper's Table 1: success rate, mean ± std over 3 seeds (../shared/SPEC.md)
+PAPER = {  # the paper's Table 1: success rate, mean ± std over 3 seeds (arXiv 2505.09561)
     "Diffusion PTP": {"square": "0.89 ± 0.01", "lh_square": "0.93 ± 0.02", "lh_aloha": "0.98 ± 0.01"},
     "Diffusion no-PTP": {"square": "0.17 ± 0.01", "lh_square": "0.03 ± 0.02", "lh_aloha": "0.20 ± 0.19"},
     "Diffusion no-history": {"square": "0.79 ± 0.06", "lh_square": "0.12 ± 0.05", "lh_aloha": "0.28 ± 0.04"},
