@@ -1441,13 +1441,12 @@ def test_predictability_of_ar1_is_its_noise_variance():
     """a_t = 0.9 a_{t-1} + N(0, 0.1^2): the best predictor's error is 0.01 from 1 or 15 previous actions;
     white noise of variance 0.25 stays unpredictable (error = its variance)."""
     x, ends = ar1(0.9, 0.1)
-    for K in (1, 15):
-        eps = predictability.holdout_error(x, ends, K, steps=600, folds=2)
-        assert 0.0085 < eps < 0.0125, (K, eps)
+    eps = {K: predictability.holdout_error(x, ends, K, steps=600, folds=2) for K in (1, 15)}
+    assert all(0.0085 < e < 0.0125 for e in eps.values()), eps
     w = np.random.default_rng(1).normal(0, 0.5, x.shape)
-    assert 0.22 < predictability.holdout_error(w, ends, 1, steps=600, folds=2) < 0.29
-    # the ratio the paper plots: the AR(1) "expert" is far more predictable than white noise
-    assert predictability.holdout_error(x, ends, 1, steps=600, folds=2) / 0.25 < 0.1
+    noise = predictability.holdout_error(w, ends, 1, steps=600, folds=2)
+    assert 0.22 < noise < 0.29, noise
+    assert eps[1] / noise < 0.1  # the ratio the paper plots: the AR(1) "expert" is far more predictable
 
 
 def test_corrupt_history_shuffle_and_truncate():

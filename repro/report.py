@@ -257,7 +257,7 @@ def write(cfg, plan, ledger_path) -> str:
     doc = Doc(Results(plan), plan, docs_dir(cfg))
     ledger = read_json(ledger_path) or {}
     md = header(doc)
-    for section in (main_table, predictability_section, history_section, verification_section, caching_section,
+    for section in (main_table, mechanism_section, predictability_section, history_section, verification_section, caching_section,
                     ablations_section, diagnostic_section, budget_section):
         md += section(doc)
     md += wall_times(doc, ledger)
@@ -321,6 +321,30 @@ def main_table(doc) -> list:
     for task in TASKS:
         md.append(f"**{TASK_TITLE[task]}**:\n\n" + outcome_table({label: main_res[label, task] for label, _ in MAIN})
                   + "\n")
+    return md
+
+
+def mechanism_section(doc) -> list:
+    """The past slots and the executed chunk of each main-table head (seed 0), from runs/<task>/mechanism.json."""
+    md = ["\n## The mechanism: what the past slots hold, and the executed chunk\n\nOn held-out expert "
+          "demonstrations (`python -m repro.mechanism --task T`: seeds 2,000,000 + i, every 6th frame's window, "
+          "DDPM, one sample), the mean squared error in normalised action units of the past tokens against the "
+          "true past actions (`random`: another window's true past, what knowing nothing scores), of the "
+          "executed chunk against the expert's next 8 actions, and of that chunk when the past slots are "
+          "given the true past actions noised to each denoising step (the no-PTP training input).\n"]
+    fmt = lambda v: "—" if v is None else f"{v:.4f}"
+    for task in TASKS:
+        got = (read_json(os.path.join(doc.cfg.runs, task, "mechanism.json")) or {}).get("results", {})
+        rows = []
+        for label, kw in MAIN:
+            r = got.get(plan_name(doc.plan, task, "main", kw, 0))
+            rows.append([label] + ([fmt(r["past_mse"]), fmt(r["random_past_mse"]), fmt(r["chunk_mse"]),
+                                    fmt(r.get("chunk_mse_past_given"))] if r else ["—"] * 4))
+        if any(row[1] != "—" for row in rows):
+            md.append(f"**{TASK_TITLE[task]}**:\n\n" + table(["head", "past", "random past", "chunk",
+                                                                "chunk, past given"], rows) + "\n")
+        else:
+            md.append(f"**{TASK_TITLE[task]}**: — (`python -m repro.mechanism --task {task}`)\n")
     return md
 
 
