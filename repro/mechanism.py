@@ -11,6 +11,9 @@ sampled tokens are compared with the expert's actions (normalised to [-1, 1], me
           actions noised to that step: the paper's no-PTP training input, so the train/test gap is closed
 
 and "random past" is the past error of a random other window's true actions: what knowing nothing scores.
+"Reliance" is how much a head's current and future tokens lean on what the past slots hold in training:
+their epsilon loss with the past slots' inputs replaced by pure noise, over the loss with the noised true
+past actions (the same noise draws); 1 means the past inputs are ignored.
 
     python -m repro.mechanism --task lh_aloha                # every head_*.pt of runs/lh_aloha/
     python -m repro.mechanism --task lh_aloha --heads h16_ptp_s0,h16_noptp_s0
@@ -77,6 +80,17 @@ def sample_with_true_past(model, sched, obs, true_act, valid, generator):
     return sched.sample(denoise, (N, H, A), generator, "ddpm")
 
 
+def reliance(model, sched, obs, true, valid, generator):
+    """Future-token epsilon loss with the past inputs replaced by pure noise, over the loss with the noised
+    true past actions, at the same draws. obs (N, To, E+P), true (N, H, A), valid (N, H) -> float."""
+    N, k = true.shape[0], model.cfg.n_obs - 1
+    eps, t = torch.randn(true.shape, generator=generator), torch.randint(0, sched.T, (N,), generator=generator)
+    x, fed, memory = sched.add_noise(true, eps, t), model.fed_tokens(valid)[..., None], model.encode_obs(obs)
+    noised = torch.cat([torch.randn(x[:, :k].shape, generator=generator), x[:, k:]], dim=1)
+    loss = lambda inp: float(((model(inp * fed, t, memory) - eps)[:, k:] ** 2).mean())
+    return loss(noised) / loss(x)
+
+
 @torch.no_grad()
 def measure(path, demos, emb, cfg):
     """One head -> its errors on the held-out windows (see the module docstring)."""
@@ -107,6 +121,7 @@ def measure(path, demos, emb, cfg):
     if not hc["regression"]:
         given = sample_with_true_past(model, sched, obs, true, valid, g)
         out["chunk_mse_past_given"] = float(((given - true) ** 2).mean(-1)[:, cur].mean())
+        out["reliance"] = reliance(model, sched, obs, true, valid, g)
     return out
 
 
@@ -131,7 +146,8 @@ def main(cfg: Config):
         results[infer.head_name_of(p)] = r
         fmt = lambda v: "  —  " if v is None else f"{v:.4f}"
         print(f"{infer.head_name_of(p):28s} past {fmt(r['past_mse'])} (random {r['random_past_mse']:.4f}) | "
-              f"chunk {r['chunk_mse']:.4f} | chunk, past given {fmt(r.get('chunk_mse_past_given'))}")
+              f"chunk {r['chunk_mse']:.4f} | chunk, past given {fmt(r.get('chunk_mse_past_given'))} | "
+              f"reliance {fmt(r.get('reliance'))}")
     out = os.path.join(tdir, "mechanism.json")
     cli.atomic_write_bytes(out, json.dumps({"config": vars(cfg), "results": results}, indent=1).encode())
     print(f"-> {out}")

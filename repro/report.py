@@ -331,7 +331,9 @@ def mechanism_section(doc) -> list:
           "DDPM, one sample), the mean squared error in normalised action units of the past tokens against the "
           "true past actions (`random`: another window's true past, what knowing nothing scores), of the "
           "executed chunk against the expert's next 8 actions, and of that chunk when the past slots are "
-          "given the true past actions noised to each denoising step (the no-PTP training input).\n"]
+          "given the true past actions noised to each denoising step (the no-PTP training input). `reliance`: "
+          "the current and future tokens' training loss with pure noise in the past slots, over the loss with "
+          "the noised true past (1: the past inputs are ignored).\n"]
     fmt = lambda v: "—" if v is None else f"{v:.4f}"
     for task in TASKS:
         got = (read_json(os.path.join(doc.cfg.runs, task, "mechanism.json")) or {}).get("results", {})
@@ -339,10 +341,10 @@ def mechanism_section(doc) -> list:
         for label, kw in MAIN:
             r = got.get(plan_name(doc.plan, task, "main", kw, 0))
             rows.append([label] + ([fmt(r["past_mse"]), fmt(r["random_past_mse"]), fmt(r["chunk_mse"]),
-                                    fmt(r.get("chunk_mse_past_given"))] if r else ["—"] * 4))
+                                    fmt(r.get("chunk_mse_past_given")), fmt(r.get("reliance"))] if r else ["—"] * 5))
         if any(row[1] != "—" for row in rows):
             md.append(f"**{TASK_TITLE[task]}**:\n\n" + table(["head", "past", "random past", "chunk",
-                                                                "chunk, past given"], rows) + "\n")
+                                                                "chunk, past given", "reliance"], rows) + "\n")
         else:
             md.append(f"**{TASK_TITLE[task]}**: — (`python -m repro.mechanism --task {task}`)\n")
     return md

@@ -26,11 +26,13 @@ import data
 import encoder
 import envs
 import head
+import diffusion
 import infer
+import policy
 import predictability
 import train
 from conftest import ROOT, run_script
-from repro import bench, diagram, experiments, jobs, plots, report
+from repro import bench, diagram, experiments, jobs, mechanism, plots, report
 
 README = open(os.path.join(ROOT, "README.md")).read()
 REPRO_MODULES = ["repro.experiments", "repro.report", "repro.bench", "repro.diagram"]  # the ones with a command line
@@ -552,3 +554,27 @@ def test_plot_legend_names_are_never_cut_off(tmp_path):
         img = np.asarray(Image.open(path).convert("L"))
         assert np.nonzero((img < 200).any(axis=0))[0].max() < img.shape[1] - 4
     assert img.shape[1] > plots.W                                      # the long names did widen it
+
+
+# ----------------------------------------------------------------------------------------------- mechanism
+@pytest.mark.parametrize("zero_unsupervised", [False, True])
+def test_reliance_is_one_exactly_when_the_past_gets_no_input(zero_unsupervised):
+    """The paper's no-PTP reads its noised true past (reliance != 1); with zeroed inputs nothing reaches it."""
+    torch.manual_seed(0)
+    model = policy.Denoiser(policy.DenoiserConfig(6, 2, 4, 8, 32, 2, 2, 0, zero_unsupervised=zero_unsupervised))
+    g = torch.Generator().manual_seed(3)
+    obs, true = torch.randn(16, 4, 6, generator=g), torch.rand(16, 8, 2, generator=g) * 2 - 1
+    valid = torch.ones(16, 8, dtype=torch.bool)
+    r = mechanism.reliance(model, diffusion.DiffusionSchedule(), obs, true, valid, torch.Generator().manual_seed(0))
+    assert (r == 1.0) == zero_unsupervised, r
+
+
+def test_mechanism_end_to_end(tiny_runs):
+    r = run_script("-m", "repro.mechanism", "--task", "lh_aloha", "--runs", tiny_runs, "--episodes", "1",
+                   "--every", "25")
+    assert r.returncode == 0, r.stderr[-2000:]
+    got = json.load(open(os.path.join(tiny_runs, "lh_aloha", "mechanism.json")))["results"]["h4_ptp_s0"]
+    for k in ("past_mse", "random_past_mse", "chunk_mse", "chunk_mse_past_given", "reliance"):
+        assert math.isfinite(got[k]) and got[k] > 0, (k, got)
+    r = run_script("-m", "repro.mechanism", "--task", "lh_aloha", "--runs", tiny_runs, "--heads", "nope")
+    assert r.returncode == 2 and "python head.py" in r.stderr and "Traceback" not in r.stderr, r.stderr
