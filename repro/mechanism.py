@@ -80,6 +80,7 @@ def sample_with_true_past(model, sched, obs, true_act, valid, generator):
     return sched.sample(denoise, (N, H, A), generator, "ddpm")
 
 
+@torch.no_grad()
 def reliance(model, sched, obs, true, valid, generator):
     """Future-token epsilon loss with the past inputs replaced by pure noise, over the loss with the noised
     true past actions, at the same draws. obs (N, To, E+P), true (N, H, A), valid (N, H) -> float."""
