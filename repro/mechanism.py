@@ -53,6 +53,15 @@ class Config:
     seed: int = field(default=0, metadata={"help": "seed of the diffusion noise"})
 
 
+def report_json(path):
+    """A previous mechanism.json, or None."""
+    try:
+        with open(path) as f:
+            return json.load(f)
+    except (OSError, ValueError):
+        return None
+
+
 def held_out_demos(task, n, image_size):
     """n successful expert episodes from seeds HELD_OUT_SEED_BASE + i -> dict like a demos.npz."""
     env, eps, seed = envs.make(task, image_size=image_size), [], HELD_OUT_SEED_BASE
@@ -114,7 +123,7 @@ def measure(path, demos, emb, cfg):
     err = ((cand - true) ** 2).mean(-1)  # (n, H)
     past_ok = valid[:, :To - 1] & err[:, :To - 1].isfinite()
     cur = slice(To - 1, To - 1 + cfg.chunk)
-    out = {"head": path, "history": To, "n_windows": len(rows),
+    out = {"head": path, "head_hash": cli.file_hash(path), "history": To, "n_windows": len(rows),
            "past_mse": float(err[:, :To - 1][past_ok].mean()) if past_ok.any() else None,
            "chunk_mse": float(err[:, cur].mean())}
     shuffled = true[torch.randperm(len(rows), generator=torch.Generator().manual_seed(1))]
@@ -141,7 +150,11 @@ def main(cfg: Config):
     enc, _ = encoder_lib.load_encoder(os.path.join(tdir, "encoder.pt"), "cpu", cfg.task)
     demos = held_out_demos(cfg.task, cfg.episodes, enc.cfg.image_size)
     emb = torch.from_numpy(cache.embed_frames(enc, demos["image"])).float()  # (N, E)
-    results = {}
+    out = os.path.join(tdir, "mechanism.json")
+    old = report_json(out)
+    same = old and {k: v for k, v in old["config"].items() if k not in ("heads", "runs")} == \
+        {k: v for k, v in vars(cfg).items() if k not in ("heads", "runs")}
+    results = old["results"] if same else {}  # measured with the same settings: keep the other heads' entries
     for p in paths:
         r = measure(p, demos, emb, cfg)
         results[infer.head_name_of(p)] = r
@@ -149,7 +162,6 @@ def main(cfg: Config):
         print(f"{infer.head_name_of(p):28s} past {fmt(r['past_mse'])} (random {r['random_past_mse']:.4f}) | "
               f"chunk {r['chunk_mse']:.4f} | chunk, past given {fmt(r.get('chunk_mse_past_given'))} | "
               f"reliance {fmt(r.get('reliance'))}")
-    out = os.path.join(tdir, "mechanism.json")
     cli.atomic_write_bytes(out, json.dumps({"config": vars(cfg), "results": results}, indent=1).encode())
     print(f"-> {out}")
 

@@ -339,7 +339,9 @@ def mechanism_section(doc) -> list:
         got = (read_json(os.path.join(doc.cfg.runs, task, "mechanism.json")) or {}).get("results", {})
         rows = []
         for label, kw in MAIN:
-            r = got.get(plan_name(doc.plan, task, "main", kw, 0))
+            name = plan_name(doc.plan, task, "main", kw, 0)
+            r, path = got.get(name), os.path.join(doc.cfg.runs, task, f"head_{name}.pt")
+            r = r if r and os.path.exists(path) and r.get("head_hash") == cli.file_hash(path) else None  # current only
             rows.append([label] + ([fmt(r["past_mse"]), fmt(r["random_past_mse"]), fmt(r["chunk_mse"]),
                                     fmt(r.get("chunk_mse_past_given")), fmt(r.get("reliance"))] if r else ["—"] * 5))
         if any(row[1] != "—" for row in rows):
