@@ -73,6 +73,9 @@ class Config:
     corrupt_history: str = field(default="none", metadata={
         "help": "diagnostic: shuffle the past frames, or truncate them to the last two (the older slots as at an episode start)",
         "choices": ["none", "shuffle", "truncate"]})
+    past_given: bool = field(default=False, metadata={
+        "help": "diagnostic: at every denoising step the past slots hold the executed actions noised to that "
+                "step (a no-PTP head's training input), closing its train/test gap"})
     seed: int = field(default=0, metadata={"help": "seed of the diffusion noise and random picks"})
     gifs: int = field(default=4, metadata={"help": "write GIFs of the first N episodes"})
     gif_size: int = field(default=160, metadata={"help": "GIF frame size"})
@@ -100,6 +103,7 @@ def output_stem(cfg: Config, head_name: str) -> str:
     sampler = sampler_name(cfg.method, cfg.denoise_steps)
     extra += "" if sampler == sampler_name(Config.method, Config.denoise_steps) else f"_{sampler}"
     extra += "" if cfg.corrupt_history == Config.corrupt_history else f"_{cfg.corrupt_history}"
+    extra += "_pastgiven" if cfg.past_given else ""
     extra += "" if cfg.seed == Config.seed else f"_seed{cfg.seed}"
     extra += "" if cfg.episodes == Config.episodes else f"_n{cfg.episodes}"  # never overwrite the default-size eval
     return os.path.join(cfg.runs, cfg.task, f"eval_{head_name}_{cfg.samples}{extra}")
@@ -285,8 +289,8 @@ def rollout(cfg: Config, pool, seeds, model, sched, enc, ckpt, device, desc="eva
 def query_policy(cfg: Config, model, sched, tokens, valid, executed_past, noise_gens, pick_gens):
     """One batched policy query: B candidates per live episode, then the one to run.
     tokens (n, To, E+P), valid (n, To-1), executed_past (n, To-1, A) -> candidates (n, B, H, A), pick (n,)."""
-    cand = policy.sample_actions(model, sched, tokens, cfg.samples, noise_gens, cfg.method,
-                                 cfg.denoise_steps, past_valid=valid)                    # (n, B, H, A)
+    cand = policy.sample_actions(model, sched, tokens, cfg.samples, noise_gens, cfg.method, cfg.denoise_steps,
+                                 past_valid=valid, past_given=executed_past if cfg.past_given else None)
     if cfg.select == "ptp":
         return cand, verify_select(cand, executed_past, valid)                            # (n,)
     return cand, torch.cat([torch.randint(0, cfg.samples, (1,), generator=g, device=g.device) for g in pick_gens])

@@ -156,12 +156,14 @@ def ptp_loss(model, sched, obs, act, pad_before, generator):
 
 @torch.no_grad()
 def sample_actions(model, sched, obs, n_samples, generator, method=diffusion.SAMPLER,
-                   steps=diffusion.DDIM_STEPS, noise=None, past_valid=None, keep_untrained=False):
+                   steps=diffusion.DDIM_STEPS, noise=None, past_valid=None, keep_untrained=False, past_given=None):
     """obs (N, To, E+P) -> candidates (N, B, H, A), all N*B in ONE batched denoising loop. past_valid
     (N, To-1) bool, False before the episode start (None: all valid). Padded tokens get no input, as in
     training. Tokens without a loss (no-PTP past tokens) come back as NaN, never trained, unless
     keep_untrained (a diagnostic: what the reverse process put there). generator: one torch.Generator, or a
-    list of N (query n's B candidates then draw from generator n only)."""
+    list of N (query n's B candidates then draw from generator n only). past_given (N, To-1, A), a
+    diagnostic: before every network call the past slots are overwritten by these actions noised to that
+    step, the input a no-PTP head trained on, so the train/test gap of its past slots is closed."""
     N, B, H, A, To = obs.shape[0], n_samples, model.cfg.horizon, model.cfg.action_dim, model.cfg.n_obs
     valid = torch.ones(N, H, dtype=torch.bool, device=obs.device)  # (N, H)
     if past_valid is not None:
@@ -174,7 +176,12 @@ def sample_actions(model, sched, obs, n_samples, generator, method=diffusion.SAM
     else:
         memory = memory.repeat_interleave(B, dim=0)  # (N*B, To, D), the B candidates of a query side by side
         fed_b = fed.repeat_interleave(B, dim=0)[..., None]  # (N*B, H, 1)
-        denoise = lambda x, t: model(x * fed_b, t, memory)  # (N*B, H, A)
+        given = None if past_given is None else past_given.repeat_interleave(B, dim=0)  # (N*B, To-1, A)
+
+        def denoise(x, t):  # (N*B, H, A) -> epsilon (N*B, H, A)
+            if given is not None:
+                x = torch.cat([sched.add_noise(given, diffusion.randn(given.shape, generator), t), x[:, To - 1:]], 1)
+            return model(x * fed_b, t, memory)
         x = sched.sample(denoise, (N * B, H, A), generator, method, steps, noise)
     shown = fed if keep_untrained else model.supervised * valid  # (N, H)
     return x.reshape(N, B, H, A).masked_fill(shown[:, None, :, None] == 0, float("nan"))  # (N, B, H, A)

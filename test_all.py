@@ -538,6 +538,18 @@ def test_no_ptp_past_inputs_as_the_papers_code(zero_unsupervised):
     assert torch.equal(raw[:, :, 3:], cand[:, :, 3:])
 
 
+def test_past_given_closes_the_gap_only_where_the_past_is_read():
+    """infer.py --past-given: the paper's no-PTP head's current tokens change with the given past; a head
+    whose past gets no input (zeroed) samples exactly as without it, from the same noise."""
+    obs = torch.randn(3, 4, 6, generator=torch.Generator().manual_seed(1))
+    given = torch.rand(3, 3, 2, generator=torch.Generator().manual_seed(2)) * 2 - 1
+    for zero in (False, True):
+        model, sched = small_model(c=0, zero_unsupervised=zero), diffusion.DiffusionSchedule()
+        a, b = (policy.sample_actions(model, sched, obs, 2, [torch.Generator().manual_seed(n) for n in range(3)],
+                                      "ddim", past_given=p) for p in (None, given))
+        assert torch.equal(a[:, :, 3:], b[:, :, 3:]) == zero
+
+
 @pytest.mark.parametrize("regression", [False, True])
 def test_obs_mask_hides_later_frames_from_past_tokens(regression):
     """Action token i reads observation tokens 0..i only (the paper's memory mask); without the mask a

@@ -76,19 +76,6 @@ def held_out_demos(task, n, image_size):
     return out
 
 
-def sample_with_true_past(model, sched, obs, true_act, valid, generator):
-    """DDPM with the past slots overwritten before every network call by the true actions noised to that
-    step (the no-PTP training input). obs (N, To, E+P), true_act (N, H, A), valid (N, H) -> (N, H, A)."""
-    N, H, A, k = obs.shape[0], model.cfg.horizon, model.cfg.action_dim, model.cfg.n_obs - 1
-    memory, fed = model.encode_obs(obs), model.fed_tokens(valid)[..., None]  # (N, To, D), (N, H, 1)
-
-    def denoise(x, t):
-        eps = torch.randn(N, k, A, generator=generator)
-        x = torch.cat([sched.add_noise(true_act[:, :k], eps, t), x[:, k:]], dim=1)
-        return model(x * fed, t, memory)
-    return sched.sample(denoise, (N, H, A), generator, "ddpm")
-
-
 @torch.no_grad()
 def reliance(model, sched, obs, true, valid, generator):
     """Future-token epsilon loss with the past inputs replaced by pure noise, over the loss with the noised
@@ -129,7 +116,8 @@ def measure(path, demos, emb, cfg):
     shuffled = true[torch.randperm(len(rows), generator=torch.Generator().manual_seed(1))]
     out["random_past_mse"] = float(((shuffled - true) ** 2).mean(-1)[:, :To - 1][valid[:, :To - 1]].mean())
     if not hc["regression"]:
-        given = sample_with_true_past(model, sched, obs, true, valid, g)
+        given = policy.sample_actions(model, sched, obs, 1, g, "ddpm", past_valid=valid[:, :To - 1],
+                                      past_given=true[:, :To - 1])[:, 0]  # (n, H, A)
         out["chunk_mse_past_given"] = float(((given - true) ** 2).mean(-1)[:, cur].mean())
         out["reliance"] = reliance(model, sched, obs, true, valid, g)
     return out
