@@ -349,7 +349,21 @@ def mechanism_section(doc) -> list:
                                                                 "chunk, past given", "reliance"], rows) + "\n")
         else:
             md.append(f"**{TASK_TITLE[task]}**: — (`python -m repro.mechanism --task {task}`)\n")
+        md.append(past_given_line(doc, task))
     return md
+
+
+def past_given_line(doc, task) -> str:
+    """The paper's no-PTP head evaluated with `infer.py --past-given` against its plain evaluation, if run."""
+    name = plan_name(doc.plan, task, "main", dict(MAIN)["Diffusion no-PTP"], 0)
+    path, plain = os.path.join(doc.cfg.runs, task, f"head_{name}.pt"), doc.R.get(task=task, exp="main", name=name)
+    given = read_json(os.path.join(doc.cfg.runs, task, f"eval_{name}_1_pastgiven.json"))
+    if not (given and plain and os.path.exists(path) and given.get("head_hash") == cli.file_hash(path)):
+        return ""
+    cmd = f"python infer.py --task {task} --head {path} --samples 1 --past-given"
+    return (f"The paper's no-PTP head with its past slots given the executed actions (`{cmd}`): "
+            f"{cell(given)}, against {cell(plain)} without; given against plain, "
+            f"{paired_line([(given, plain)])}.\n")
 
 
 def predictability_section(doc) -> list:
