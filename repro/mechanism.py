@@ -38,6 +38,7 @@ import envs
 import head
 import infer
 import policy
+from repro.jobs import read_json
 
 HELD_OUT_SEED_BASE = 2_000_000  # demos 0.. train, 1,000,000.. evaluate, these are neither
 
@@ -51,15 +52,6 @@ class Config:
     every: int = field(default=6, metadata={"help": "query the window of every k-th frame"})
     chunk: int = field(default=8, metadata={"help": "executed tokens compared (infer.py's --chunk)"})
     seed: int = field(default=0, metadata={"help": "seed of the diffusion noise"})
-
-
-def report_json(path):
-    """A previous mechanism.json, or None."""
-    try:
-        with open(path) as f:
-            return json.load(f)
-    except (OSError, ValueError):
-        return None
 
 
 def held_out_demos(task, n, image_size):
@@ -139,7 +131,7 @@ def main(cfg: Config):
     demos = held_out_demos(cfg.task, cfg.episodes, enc.cfg.image_size)
     emb = torch.from_numpy(cache.embed_frames(enc, demos["image"])).float()  # (N, E)
     out = os.path.join(tdir, "mechanism.json")
-    old = report_json(out)
+    old = read_json(out)
     same = old and {k: v for k, v in old["config"].items() if k not in ("heads", "runs")} == \
         {k: v for k, v in vars(cfg).items() if k not in ("heads", "runs")}
     results = old["results"] if same else {}  # measured with the same settings: keep the other heads' entries
