@@ -14,15 +14,19 @@ def run_script(*args, cwd=None):
                           env={**os.environ, "OMP_NUM_THREADS": "1"})
 
 
-@pytest.fixture(scope="module")
+TINY_HEAD = ["--width", "16", "--layers", "1", "--heads", "2"]  # sampling's cost is per layer: a small head's evals are quick
+
+
+@pytest.fixture(scope="package")
 def tiny_runs(tmp_path_factory):
-    """Every stage through its real command line, at a tiny budget (the artefacts, not the skill)."""
+    """Every stage through its real command line, at a tiny budget (the artefacts, not the skill), built once
+    for both test files. A test may add files to it; none may change or remove the ones built here."""
     runs = str(tmp_path_factory.mktemp("runs"))
     steps = [
         ["data.py", "--task", "lh_aloha", "--episodes", "3", "--runs", runs, "--gif-size", "32"],
         ["encoder.py", "--task", "lh_aloha", "--steps", "4", "--batch-size", "4", "--runs", runs],
         ["cache.py", "--task", "lh_aloha", "--runs", runs],
-        ["head.py", "--task", "lh_aloha", "--history", "4", "--steps", "4", "--batch-size", "8", "--runs", runs],
+        ["head.py", "--task", "lh_aloha", "--history", "4", "--steps", "4", "--batch-size", "8", *TINY_HEAD, "--runs", runs],
         ["infer.py", "--task", "lh_aloha", "--head", os.path.join(runs, "lh_aloha", "head_h4_ptp_s0.pt"),
          "--episodes", "2", "--samples", "3", "--gifs", "1", "--gif-size", "32", "--runs", runs],
     ]

@@ -29,7 +29,7 @@ import infer
 import policy
 import sim
 import train
-from conftest import run_script
+from conftest import TINY_HEAD, run_script
 
 
 # ==============================================================================================
@@ -797,29 +797,31 @@ def test_cache_equals_encoder_on_the_same_frames(tiny_runs):
     assert cache.check_cache(tiny_runs, "lh_aloha") is None
 
 
-def test_eval_is_deterministic(tiny_runs):
+def test_same_seed_same_rollouts(tiny_runs):
+    """Stronger than equal successes: the executed actions, saved byte-reproducibly, hash the same (DDPM, the
+    default sampler, which draws fresh noise at every step)."""
     head = os.path.join(tiny_runs, "lh_aloha", "head_h4_ptp_s0.pt")
     cfg = infer.Config(task="lh_aloha", runs=tiny_runs, head=head, episodes=2, samples=3, gifs=0, seed=5)
     a = infer.evaluate(cfg, quiet=True)
     b = infer.evaluate(cfg, quiet=True)
-    assert a["episodes"] == b["episodes"]
+    assert a["episodes"] == b["episodes"] and a["rollouts_hash"] == b["rollouts_hash"]
     ra = np.load(infer.output_stem(cfg, "h4_ptp_s0") + ".npz")["action"]
     assert ra.shape[1] == 8
 
 
 def test_eval_episode_does_not_depend_on_the_other_episodes(tiny_runs):
-    """Each episode draws from its own generators: episode 0 of a 3-episode evaluation is episode 0 of a
+    """Each episode draws from its own generators: episode 0 of a 2-episode evaluation is episode 0 of a
     1-episode one (up to float rounding of the larger batch); with one shared generator it would not be."""
     head = os.path.join(tiny_runs, "lh_aloha", "head_h4_ptp_s0.pt")
     runs = {}
-    for n in (1, 3):
+    for n in (1, 2):
         cfg = infer.Config(task="lh_aloha", runs=tiny_runs, head=head, episodes=n, samples=3, select="random",
                            gifs=0, seed=2)
         ev = infer.evaluate(cfg, quiet=True)
         roll = np.load(infer.output_stem(cfg, "h4_ptp_s0") + ".npz")
         runs[n] = ev["episodes"][0], roll["action"][:roll["episode_ends"][0]]
-    assert runs[1][0] == runs[3][0]
-    assert np.abs(runs[1][1] - runs[3][1]).max() < 1e-3  # one shared generator: ~1 here
+    assert runs[1][0] == runs[2][0]
+    assert np.abs(runs[1][1] - runs[2][1]).max() < 1e-3  # one shared generator: ~1 here
 
 
 def test_encoder_crop_random_in_train_centre_in_eval():
@@ -1293,13 +1295,6 @@ def test_damaged_cache_is_rebuilt(tmp_path, bad_runs, capsys):
     assert "unreadable" in capsys.readouterr().out and np.array_equal(np.load(path)["emb"], good)
 
 
-def test_same_seed_same_rollouts(tiny_runs):
-    # stronger than equal successes: the executed actions, saved byte-reproducibly, hash the same
-    cfg = infer.Config(task="lh_aloha", runs=tiny_runs, history=4, episodes=1, samples=2, gifs=0, seed=7)
-    a, b = infer.evaluate(cfg, quiet=True), infer.evaluate(cfg, quiet=True)
-    assert a["rollouts_hash"] == b["rollouts_hash"] and a["episodes"] == b["episodes"]
-
-
 # ==============================================================================================
 # infer.py's rolling history buffer gives what re-encoding each window gives
 # (batched candidates vs one at a time with the same noise: test_batched_sampling_equals_one_candidate_at_a_time)
@@ -1327,7 +1322,7 @@ def test_history_buffer_equals_reencoding_each_window(tiny_runs, monkeypatch):
                         queries.append(tokens.clone()) or sample_actions(m, sc, tokens, *a, **kw))
     chunk = 4
     cfg = infer.Config(task="lh_aloha", runs=tiny_runs, head=os.path.join(d, "head_h4_ptp_s0.pt"), episodes=1,
-                       samples=2, chunk=chunk, gifs=0, seed=11)
+                       samples=2, chunk=chunk, gifs=0, seed=11, method="ddim", denoise_steps=2)  # any sampler will do
     infer.evaluate(cfg, quiet=True)
     enc, _ = load_encoder(os.path.join(d, "encoder.pt"))
     To, s, E = 4, 3, enc.cfg.emb_dim
@@ -1500,11 +1495,11 @@ def test_past_action_tokens_carry_the_executed_actions(tmp_path, monkeypatch):
 
 def test_past_action_head_evaluates(tiny_runs):
     r = run_script(os.path.join(HERE, "head.py"), "--task", "lh_aloha", "--history", "4", "--steps", "2",
-                   "--batch-size", "8", "--past-actions", "--runs", tiny_runs)
+                   "--batch-size", "8", "--past-actions", *TINY_HEAD, "--runs", tiny_runs)
     assert r.returncode == 0, r.stderr[-2000:]
     path = os.path.join(tiny_runs, "lh_aloha", "head_h4_ptp_pa_s0.pt")
-    res = infer.evaluate(infer.Config(task="lh_aloha", runs=tiny_runs, head=path, episodes=1, samples=2, gifs=0),
-                         quiet=True)
+    res = infer.evaluate(infer.Config(task="lh_aloha", runs=tiny_runs, head=path, episodes=1, samples=2, gifs=0,
+                                      method="ddim", denoise_steps=2), quiet=True)
     assert res["head_config"]["past_actions"] and len(res["episodes"]) == 1
 
 

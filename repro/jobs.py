@@ -57,6 +57,7 @@ class Config:
     family: str = field(default="", metadata={"help": "main table: train only the 'diffusion' or the 'regression' "
                                                       "rows (default both)"})
     episodes: int = field(default=50, metadata={"help": "held-out episodes per evaluation (the same seeds for all)"})
+    gifs: int = field(default=8, metadata={"help": "GIFs of the first N episodes of each evaluation"})
     jobs: int = field(default=2, metadata={"help": "jobs run side by side (each gets cores/jobs threads)"})
     threads: int = field(default=0, metadata={"help": "torch threads per job (0: cores/jobs; 1 beside another run)"})
     runs: str = field(default="runs", metadata={"help": "root folder of all artefacts"})
@@ -209,7 +210,7 @@ class Plan:
         method, steps = sampler
         sampler_name = infer.sampler_name(method, steps)
         icfg = infer.Config(task=task, runs=runs, head=head_file(runs, task, name), samples=samples, select=select,
-                            chunk=chunk, episodes=self.cfg.episodes, corrupt_history=corrupt, gifs=8,
+                            chunk=chunk, episodes=self.cfg.episodes, corrupt_history=corrupt, gifs=self.cfg.gifs,
                             method=method, denoise_steps=steps)
         stem = infer.output_stem(icfg, name)
         argv = ["infer.py", "--task", task, "--head", icfg.head, "--samples", str(samples)]
@@ -217,7 +218,7 @@ class Plan:
         if sampler_name != infer.sampler_name(*DEFAULT_SAMPLER):
             argv += ["--method", method] + (["--denoise-steps", str(steps)] if method == "ddim" else [])
         argv += ["--corrupt-history", corrupt] if corrupt != "none" else []
-        argv += ["--episodes", str(self.cfg.episodes), "--gifs", "8", "--runs", runs]
+        argv += ["--episodes", str(self.cfg.episodes), "--gifs", str(self.cfg.gifs), "--runs", runs]
 
         def check():
             res = read_json(stem + ".json")
@@ -273,8 +274,8 @@ def build_plan(cfg: Config, experiments, tasks) -> Plan:
         for task in tasks:
             if exp == "budget" and task not in BUDGET_TASKS:
                 continue
-            ptp16 = p.head(task, exp, 16)
-            if exp == "main":
+            ptp16 = None if exp == "main" else p.head(task, exp, 16)  # main adds it as its first row, or not at all
+            if exp == "main":                                         # with --family regression
                 for seed in range(cfg.seeds):
                     for label, kw in MAIN:
                         if cfg.family and not label.lower().startswith(cfg.family):
@@ -336,6 +337,7 @@ def check_plan_flags(cfg):
     """The flags that shape the plan, checked before anything is read or run (experiments.py and report.py)."""
     cli.check_range("--seeds", cfg.seeds, 1, 10)
     cli.check_range("--episodes", cfg.episodes, 1, 10_000)
+    cli.check_range("--gifs", cfg.gifs, 0)
     cli.check_range("--head-steps", cfg.head_steps, 1)
     cli.check_range("--head-batch", cfg.head_batch, 1)
     cli.check_range("--encoder-steps", cfg.encoder_steps, 1)

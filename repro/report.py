@@ -654,6 +654,7 @@ class Config:
                                                     "repository's docs/)"})
     seeds: int = field(default=REPORT_SEEDS, metadata={"help": "head seeds shown in the main table"})
     episodes: int = field(default=jobs.Config.episodes, metadata={"help": "held-out episodes per evaluation"})
+    gifs: int = field(default=jobs.Config.gifs, metadata={"help": "GIFs per evaluation (only the commands shown)"})
     head_steps: int = field(default=jobs.Config.head_steps, metadata={"help": "optimiser steps of every "
                                                                               "full-length head"})
     head_batch: int = field(default=jobs.Config.head_batch, metadata={"help": "samples per step of every head"})
@@ -667,7 +668,8 @@ def main(cfg: Config):
     if cfg.pairs:
         return compare(cfg)
     plan_cfg = jobs.Config(runs=canonical_runs(cfg.runs), docs=cfg.docs, seeds=cfg.seeds, episodes=cfg.episodes,
-                           head_steps=cfg.head_steps, head_batch=cfg.head_batch, encoder_steps=cfg.encoder_steps)
+                           gifs=cfg.gifs, head_steps=cfg.head_steps, head_batch=cfg.head_batch,
+                           encoder_steps=cfg.encoder_steps)
     check_plan_flags(plan_cfg)
     check_docs_writable(plan_cfg)
     path = write_all(plan_cfg)

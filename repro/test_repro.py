@@ -111,10 +111,11 @@ def test_peak_rss_sees_an_allocation():
     assert bench.peak_rss() - base >= 90  # the peak, after the memory was given back
 
 
-def test_bench_quick_writes_every_section(tmp_path):
+def test_bench_quick_writes_every_section(tmp_path, monkeypatch):
     out = str(tmp_path / "bench.json")
-    cfg = bench.Config(quick=True, out=out, runs=str(tmp_path / "no_runs"), threads=1, histories="2,16",
-                       cached_steps=3, uncached_steps=2, frames=140, queries=2, encoder_reps=2, env_rounds=2,
+    monkeypatch.setattr(bench, "EVAL_ENVS", 4)                     # the evaluation's batch, at a test's size
+    cfg = bench.Config(quick=True, out=out, runs=str(tmp_path / "no_runs"), threads=1, histories="16",
+                       cached_steps=3, uncached_steps=2, frames=140, queries=1, encoder_reps=2, env_rounds=2,
                        env_steps=10)
     rep = bench.main(cfg)
     saved = json.load(open(out))
@@ -133,10 +134,9 @@ def test_bench_quick_writes_every_section(tmp_path):
     for section in ("caching", "verification", "rolling_buffer", "environment"):
         vals = numbers(saved[section])
         assert vals and all(math.isfinite(v) and v >= 0 for v in vals), section
-    c = saved["caching"]["by_history"]
-    for h in ("2", "16"):
-        assert c[h]["cached"]["samples_per_s"] > 0 and c[h]["uncached"]["peak_rss_delta_mb"] > 0
-    assert c["16"]["uncached"]["peak_rss_delta_mb"] > c["2"]["uncached"]["peak_rss_delta_mb"]  # 8x the frames
+    c = saved["caching"]["by_history"]["16"]
+    assert c["cached"]["samples_per_s"] > 0 and c["uncached"]["samples_per_s"] > 0
+    assert c["uncached"]["peak_rss_delta_mb"] > c["cached"]["peak_rss_delta_mb"] > 0  # the encoder's activations
     assert set(saved["verification"]["ddim10"]) >= {"B1", "B5", "B10", "B5_over_B1"}
     assert set(saved["verification"][f"ddim10_{bench.EVAL_ENVS}envs"]) >= {"B1", "B10", "B10_over_B1"}
     assert set(saved["environment"]) == set(envs.TASKS)
@@ -474,32 +474,38 @@ def test_experiments_sigterm_stops_its_jobs_which_save_their_state(tmp_path):
 
 def test_experiments_tiny_main_table_and_report(tmp_path):
     """The main table at a tiny budget through experiments.py: trains, evaluates, skips what is done, and
-    writes the report's table with our numbers beside the paper's."""
+    writes the report's table with our numbers beside the paper's. The regression rows stand for every row
+    here (an evaluation of theirs is one pass a query); test_experiments_plan_pairs_every_policy_and_shares_jobs
+    checks the plan of all of them."""
     runs = str(tmp_path)
     assert run_script(os.path.join(ROOT, "data.py"), "--task", "lh_aloha", "--episodes", "3", "--runs", runs,
                "--gif-size", "32").returncode == 0
     docs = str(tmp_path / "docs")                                              # not the repository's docs/
-    args = ["-m", "repro.experiments", "--only", "main", "--task", "lh_aloha", "--episodes", "2",
-            "--head-steps", "3", "--encoder-steps", "3", "--runs", runs, "--jobs", "2", "--docs", docs]
-    rows_n, diffusion_n = len(jobs.MAIN), sum(label.startswith("Diffusion") for label, _ in jobs.MAIN)
+    args = ["-m", "repro.experiments", "--only", "main", "--family", "regression", "--task", "lh_aloha",
+            "--episodes", "2", "--gifs", "0", "--head-steps", "3", "--encoder-steps", "3", "--runs", runs,
+            "--jobs", "2", "--docs", docs]
+    n = sum(label.startswith("Regression") for label, _ in jobs.MAIN)
     r = run_script(*args)
     assert r.returncode == 0, r.stdout[-3000:] + r.stderr[-3000:]
-    planned = 2 + 2 * rows_n                                                   # encoder, cache, a head and an eval a row
+    planned = 2 + 2 * n                                                        # encoder, cache, a head and an eval a row
     assert f"{planned} jobs planned, 0 already done, {planned} to run" in r.stdout
     d = os.path.join(runs, "lh_aloha")
     evals = [json.load(open(os.path.join(d, f))) for f in os.listdir(d) if f.startswith("eval_") and f.endswith(".json")]
-    assert len(evals) == rows_n
+    assert len(evals) == n and not any(f.startswith("eval_") and f.endswith(".gif") for f in os.listdir(d))
     assert len({tuple(e["seed"] for e in ev["episodes"]) for ev in evals}) == 1   # paired: the same seeds
     md = open(os.path.join(docs, "results.md")).read()
     rows = [l for l in md.splitlines() if l.startswith("| Diffusion ") or l.startswith("| Regression ")]
-    assert [l.split(" | ")[0] for l in rows[:rows_n]] == ["| " + m for m, _ in jobs.MAIN]
-    assert "| 0.98 ± 0.01 |" in rows[0] and rows[0].count("/2, CI") == 1      # ours (lh_aloha) beside the paper
-    assert rows[0].count("—") == 2                                            # lh_square, square: not run
+    assert [l.split(" | ")[0] for l in rows[:len(jobs.MAIN)]] == ["| " + m for m, _ in jobs.MAIN]
+    ptp = next(l for l in rows if l.startswith("| Regression PTP |"))
+    rate = json.load(open(os.path.join(d, "eval_h16_reg_ptp_s0_1_n2.json")))["success_rate"]  # B=1, 2 episodes
+    assert "| 0.99 ± 0.02 |" in ptp and ptp.count("—") == 2                   # beside the paper; 2 tasks not run
+    assert f"| {rate:.2f} (" in ptp and ptp.count("/2, CI") == 1 and "seeds" not in ptp, ptp  # one seed: no ±
+    assert rows[0].startswith("| Diffusion PTP |") and rows[0].count("—") == 3  # not trained: --family regression
     ends = md[md.index("How the episodes ended"):]                               # lh_aloha's outcome table
     header = next(l for l in ends.splitlines() if l.startswith("| policy | episodes | "))
     kinds = header.strip("| ").split(" | ")[2:]
     assert kinds and set(kinds) <= set(envs.LhAloha.OUTCOMES), header
-    ptp_ends = next(l for l in ends.splitlines() if l.startswith("| Diffusion PTP | "))
+    ptp_ends = next(l for l in ends.splitlines() if l.startswith("| Regression PTP | "))
     assert ptp_ends.split(" | ")[1] == "2"                                       # its 2 episodes, each counted once
     assert sum(int(x) for x in ptp_ends.strip("| ").split(" | ")[2:] if x) == 2
     assert os.path.exists(os.path.join(docs, "fig_main.png"))
@@ -510,35 +516,32 @@ def test_experiments_tiny_main_table_and_report(tmp_path):
     assert len(ledger["jobs"]) == planned and all(j["returncode"] == 0 for j in ledger["jobs"].values())
     r = run_script(*args)                                                       # everything current: nothing reruns
     assert r.returncode == 0 and f"{planned} already done, 0 to run" in r.stdout
-    r = run_script(*args, "--seeds", "2", "--family", "diffusion")              # + seed 1 of the diffusion rows
-    n = diffusion_n
-    assert r.returncode == 0 and f"{2 + 4 * n} jobs planned, {2 + 2 * n} already done, {2 * n} to run" in r.stdout, \
-        r.stdout[-2000:]
-    rows = [l for l in open(os.path.join(docs, "results.md")).read().splitlines() if l.startswith("| ")]
-    rate = lambda name: json.load(open(os.path.join(d, f"eval_{name}_1_n2.json")))["success_rate"]  # B=1, 2 episodes
-    rates = {"Diffusion PTP": [rate("h16_ptp_s0"), rate("h16_ptp_s1")], "Regression PTP": [rate("h16_reg_ptp_s0")]}
-    ptp, reg = (next(l for l in rows if l.startswith(f"| {m} |")) for m in ("Diffusion PTP", "Regression PTP"))
-    assert f"{np.mean(rates['Diffusion PTP']):.2f} ± {np.std(rates['Diffusion PTP']):.2f} (2 seeds: " in ptp
-    assert "seeds" not in reg and f"{rates['Regression PTP'][0]:.2f} (" in reg  # one seed: no ± and no count
-    # other --head-steps: the diffusion heads retrain, and their evaluations (current against the OLD heads
-    # when the run starts) rerun once the new heads exist
-    r = run_script(*[("4" if a == "3" and args[i - 1] == "--head-steps" else a) for i, a in enumerate(args)],
-                   "--family", "diffusion")
+    # other --head-steps: every head is due, and its evaluation (current against the OLD head) is checked again
+    four = [("4" if a == "3" and args[i - 1] == "--head-steps" else a) for i, a in enumerate(args)]
+    r = run_script(*four, "--dry-run")
     assert r.returncode == 0 and f"{n} to run" in r.stdout and f"{n} of the done jobs take an input" in r.stdout, \
         r.stdout
-    for name in ("h16_ptp_s0", "h16_noptp_s0", "h2_ptp_s0"):
-        assert torch.load(os.path.join(d, f"head_{name}.pt"), weights_only=False)["config"]["steps"] == 4
-        res = json.load(open(os.path.join(d, f"eval_{name}_1_n2.json")))
-        assert res["head_hash"] == cli.file_hash(os.path.join(d, f"head_{name}.pt")), name
-    # the report at --head-steps 4 counts no evaluation of a head trained at another budget: the regression
-    # heads (3 steps) show "—", though their evaluations still match the head files they were run on
+    # ... and the report at --head-steps 4 counts no evaluation of a head trained at another budget, though the
+    # evaluations still match the head files they were run on
+    r = run_script("-m", "repro.report", "--runs", runs, "--docs", docs, "--episodes", "2", "--head-steps", "4",
+                   "--encoder-steps", "3")
+    assert r.returncode == 0, r.stderr[-2000:]
     rows = [l for l in open(os.path.join(docs, "results.md")).read().splitlines() if l.startswith("| ")]
-    ptp, reg = (next(l for l in rows if l.startswith(f"| {m} |")) for m in ("Diffusion PTP", "Regression PTP"))
-    assert "/2, CI" in ptp and "/2, CI" not in reg and reg.count("—") == 3, (ptp, reg)
+    assert next(l for l in rows if l.startswith("| Regression PTP |")).count("/2, CI") == 0
     # --head-batch reaches every head's command and check: every head is due again
     r = run_script(*args, "--head-batch", "5", "--dry-run")
-    assert r.returncode == 0 and f"{rows_n} to run" in r.stdout, r.stdout[-2000:]
-    assert r.stdout.count("--batch-size 5") == rows_n, r.stdout[-2000:]
+    assert r.returncode == 0 and f"{n} to run" in r.stdout, r.stdout[-2000:]
+    assert r.stdout.count("--batch-size 5") == n, r.stdout[-2000:]
+
+
+def test_report_shows_the_mean_and_spread_of_several_seeds():
+    ev = lambda wins: {"success_rate": np.mean(wins), "ci95": infer.wilson(sum(wins), len(wins)),
+                       "episodes": [{"seed": i, "success": w} for i, w in enumerate(wins)]}
+    assert report.seeds_cell([None, None]) == "—"
+    assert report.seeds_cell([ev([1, 0]), None]) == report.cell(ev([1, 0])) == "0.50 (1/2, CI 0.09–0.91)"
+    lo, hi = infer.wilson(3, 4)
+    assert report.seeds_cell([ev([1, 0]), ev([1, 1])]) == \
+        f"0.75 ± 0.25 (2 seeds: 0.50, 1.00; pooled CI {lo:.2f}–{hi:.2f})"
 
 
 def test_plot_legend_names_are_never_cut_off(tmp_path):
