@@ -1,11 +1,22 @@
-"""What test_all.py and repro/test_repro.py share: a tiny run of every stage through its real command line."""
+"""What test_all.py and repro/test_repro.py share: tiny runs of the real command lines, built in the background.
+
+pytest runs the tests one at a time, on one core. The two slow chains of subprocesses (every stage once, and
+experiments.py's main table) run in one child process on the other core, started as soon as collection
+shows that a chosen test needs them, in the order the tests need them; a fixture waits for its folder.
+"""
 import os
+import shutil
 import subprocess
 import sys
+import tempfile
+import time
 
 import pytest
 
 ROOT = os.path.dirname(os.path.abspath(__file__))  # the repository: the stage scripts and the repro package
+TINY_HEAD = ["--width", "16", "--layers", "1", "--heads", "2"]  # sampling's cost is per layer: a small head's evals are quick
+DONE = ".built"  # written into a build's folder when it is complete
+_bg = {}  # the background child: its root folder and process
 
 
 def run_script(*args, cwd=None):
@@ -14,23 +25,91 @@ def run_script(*args, cwd=None):
                           env={**os.environ, "OMP_NUM_THREADS": "1"})
 
 
-TINY_HEAD = ["--width", "16", "--layers", "1", "--heads", "2"]  # sampling's cost is per layer: a small head's evals are quick
+def demos_step(runs):
+    return ["data.py", "--task", "lh_aloha", "--episodes", "3", "--runs", runs, "--gif-size", "32"]
 
 
-@pytest.fixture(scope="package")
-def tiny_runs(tmp_path_factory):
-    """Every stage through its real command line, at a tiny budget (the artefacts, not the skill), built once
-    for both test files. A test may add files to it; none may change or remove the ones built here."""
-    runs = str(tmp_path_factory.mktemp("runs"))
-    steps = [
-        ["data.py", "--task", "lh_aloha", "--episodes", "3", "--runs", runs, "--gif-size", "32"],
+def tiny_runs_steps(runs):
+    """Every stage's command at a tiny budget (the artefacts, not the skill)."""
+    return [
+        demos_step(runs),
         ["encoder.py", "--task", "lh_aloha", "--steps", "4", "--batch-size", "4", "--runs", runs],
         ["cache.py", "--task", "lh_aloha", "--runs", runs],
-        ["head.py", "--task", "lh_aloha", "--history", "4", "--steps", "4", "--batch-size", "8", *TINY_HEAD, "--runs", runs],
+        ["head.py", "--task", "lh_aloha", "--history", "4", "--steps", "4", "--batch-size", "8", *TINY_HEAD,
+         "--runs", runs],
         ["infer.py", "--task", "lh_aloha", "--head", os.path.join(runs, "lh_aloha", "head_h4_ptp_s0.pt"),
          "--episodes", "2", "--samples", "3", "--gifs", "1", "--gif-size", "32", "--runs", runs],
     ]
-    for s in steps:
-        r = run_script(os.path.join(ROOT, s[0]), *s[1:])
-        assert r.returncode == 0, f"{s[0]} failed:\n{r.stderr[-2000:]}"
-    return runs
+
+
+def tiny_table_args(runs):
+    """experiments.py's main table at a tiny budget: the regression rows, whose evaluations are one pass a query."""
+    return ["-m", "repro.experiments", "--only", "main", "--family", "regression", "--task", "lh_aloha",
+            "--episodes", "2", "--gifs", "0", "--head-steps", "3", "--encoder-steps", "3", "--runs", runs,
+            "--jobs", "1", "--threads", "1", "--docs", os.path.join(runs, "docs")]
+
+
+BUILDS = {  # name -> the commands that build its folder, in the order the tests need them
+    "tiny_runs": tiny_runs_steps,
+    "tiny_table": lambda runs: [demos_step(runs), tiny_table_args(runs)],
+}
+
+
+def build(root, names):
+    """Each build in turn; a failing command's output goes to stdout, and the exit code is 1."""
+    for name in names:
+        runs = os.path.join(root, name)
+        for step in BUILDS[name](runs):
+            r = run_script(*step) if step[0] == "-m" else run_script(os.path.join(ROOT, step[0]), *step[1:])
+            if r.returncode != 0:
+                print(f"{name}: {' '.join(step)} failed:\n{r.stdout[-2000:]}\n{r.stderr[-2000:]}")
+                sys.exit(1)
+            last = r.stdout
+        with open(os.path.join(runs, DONE), "w") as fh:
+            fh.write(last)  # the last command's output, for the tests to read
+
+
+@pytest.hookimpl(trylast=True)  # after -k and -m have deselected what will not run
+def pytest_collection_modifyitems(config, items):
+    wanted = [b for b in BUILDS if any(b in getattr(item, "fixturenames", ()) for item in items)]
+    if wanted:
+        _bg["root"] = tempfile.mkdtemp(prefix="tiny_builds_")
+        _bg["log"] = open(os.path.join(_bg["root"], "build.log"), "w+")
+        _bg["proc"] = subprocess.Popen([sys.executable, __file__, _bg["root"], *wanted], stdout=_bg["log"],
+                                       stderr=subprocess.STDOUT, cwd=ROOT, env={**os.environ, "OMP_NUM_THREADS": "1"})
+
+
+def pytest_unconfigure(config):
+    if "proc" in _bg:
+        _bg["proc"].kill()  # an aborted run must not leave it training
+        _bg["proc"].wait()
+        _bg["log"].close()
+        shutil.rmtree(_bg["root"], ignore_errors=True)
+
+
+def wait_for(name):
+    """Block until the background child has built `name` -> (its folder, the output of its last command)."""
+    runs = os.path.join(_bg["root"], name)
+    while not os.path.exists(os.path.join(runs, DONE)):
+        if _bg["proc"].poll() is not None and not os.path.exists(os.path.join(runs, DONE)):
+            _bg["log"].seek(0)
+            pytest.fail(f"the background build of {name} failed:\n{_bg['log'].read()[-4000:]}")
+        time.sleep(0.2)
+    return runs, open(os.path.join(runs, DONE)).read()
+
+
+@pytest.fixture(scope="package")
+def tiny_runs():
+    """The tiny run's folder, shared by both test files: a test may add files to it, and none may change or
+    remove the ones built here."""
+    return wait_for("tiny_runs")[0]
+
+
+@pytest.fixture
+def tiny_table():
+    """(the folder of experiments.py's tiny main table, run once; experiments.py's output)."""
+    return wait_for("tiny_table")
+
+
+if __name__ == "__main__":  # the background child: python conftest.py <root> <build names>
+    build(sys.argv[1], sys.argv[2:])

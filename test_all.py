@@ -655,7 +655,7 @@ def toy_memory_task(n_episodes=24, L=20, cue_frames=12, To=4, s=3, F=4):
 
 
 def toy_cfg(**kw):
-    return head.Config(history=4, future=4, steps=kw.pop("steps", 700), batch_size=64, lr=3e-3, warmup=50,
+    return head.Config(history=4, future=4, steps=kw.pop("steps", 300), batch_size=64, lr=3e-3, warmup=50,
                        log_every=kw.pop("log_every", 100), width=48, layers=2, heads=2, **kw)
 
 
@@ -664,15 +664,15 @@ def test_training_learns_the_memory_task_and_past_tokens():
     cfg = toy_cfg()
     torch.manual_seed(cfg.seed)
     model, sched = small_model(obs_dim=4, width=48, layers=2), diffusion.DiffusionSchedule()
-    ema, curve, _ = train.fit(cfg, model, sched, policy.ptp_loss, lambda oi: feats[oi], act, win)  # ~10 s
-    assert curve[0][1] > 0.2 and curve[-1][1] < 0.08, curve  # eps-MSE starts near 1 (measured: ~0.05 at the end)
+    ema, curve, _ = train.fit(cfg, model, sched, policy.ptp_loss, lambda oi: feats[oi], act, win)
+    assert curve[0][1] > 0.2 and curve[-1][1] < 0.08, curve  # the eps-MSE falls
     rows = torch.from_numpy(np.flatnonzero(t >= 12))  # the goal is only in the history here
     cand = policy.sample_actions(ema, sched, feats[win["obs_idx"][rows]], 1, torch.Generator().manual_seed(0),
                                past_valid=~win["act_pad_before"][rows, :3])[:, 0]  # (n, H, A)
     target = act[win["act_idx"][rows]]  # (n, H, A)
     err = (cand - target) ** 2  # (n, H, A); no padding for t >= 12
     past_err, future_err = err[:, :3].mean(), err[:, 3:].mean()
-    # targets' variance is 0.32 and the wrong goal costs ~1.3; measured over 3 seeds: past 0.011, future 0.008
+    # the targets' variance is 0.32 and the wrong goal costs ~1.3: a head blind to the history fails by far
     assert past_err < 0.03 and future_err < 0.03 and err.mean((1, 2)).max() < 0.4, (past_err, future_err)
 
 
@@ -797,31 +797,23 @@ def test_cache_equals_encoder_on_the_same_frames(tiny_runs):
     assert cache.check_cache(tiny_runs, "lh_aloha") is None
 
 
-def test_same_seed_same_rollouts(tiny_runs):
-    """Stronger than equal successes: the executed actions, saved byte-reproducibly, hash the same (DDPM, the
-    default sampler, which draws fresh noise at every step)."""
+def test_same_seed_same_rollouts_and_each_episode_its_own_draws(tiny_runs):
+    """Stronger than equal successes: two runs with one seed save byte-identical rollouts (DDPM, the default
+    sampler, draws fresh noise at every step). And each episode draws from its own generators: episode 0 of
+    the 2-episode run is the 1-episode run's (up to float rounding of the larger batch); with one shared
+    generator it would not be."""
     head = os.path.join(tiny_runs, "lh_aloha", "head_h4_ptp_s0.pt")
-    cfg = infer.Config(task="lh_aloha", runs=tiny_runs, head=head, episodes=2, samples=3, gifs=0, seed=5)
+    cfg = infer.Config(task="lh_aloha", runs=tiny_runs, head=head, episodes=2, samples=3, chunk=16, gifs=0, seed=5)
     a = infer.evaluate(cfg, quiet=True)
+    roll = np.load(infer.output_stem(cfg, "h4_ptp_s0") + ".npz")
     b = infer.evaluate(cfg, quiet=True)
     assert a["episodes"] == b["episodes"] and a["rollouts_hash"] == b["rollouts_hash"]
-    ra = np.load(infer.output_stem(cfg, "h4_ptp_s0") + ".npz")["action"]
-    assert ra.shape[1] == 8
-
-
-def test_eval_episode_does_not_depend_on_the_other_episodes(tiny_runs):
-    """Each episode draws from its own generators: episode 0 of a 2-episode evaluation is episode 0 of a
-    1-episode one (up to float rounding of the larger batch); with one shared generator it would not be."""
-    head = os.path.join(tiny_runs, "lh_aloha", "head_h4_ptp_s0.pt")
-    runs = {}
-    for n in (1, 2):
-        cfg = infer.Config(task="lh_aloha", runs=tiny_runs, head=head, episodes=n, samples=3, select="random",
-                           gifs=0, seed=2)
-        ev = infer.evaluate(cfg, quiet=True)
-        roll = np.load(infer.output_stem(cfg, "h4_ptp_s0") + ".npz")
-        runs[n] = ev["episodes"][0], roll["action"][:roll["episode_ends"][0]]
-    assert runs[1][0] == runs[2][0]
-    assert np.abs(runs[1][1] - runs[2][1]).max() < 1e-3  # one shared generator: ~1 here
+    assert roll["action"].shape[1] == 8
+    one = replace(cfg, episodes=1)
+    c = infer.evaluate(one, quiet=True)
+    first = np.load(infer.output_stem(one, "h4_ptp_s0") + ".npz")["action"]
+    assert c["episodes"][0] == a["episodes"][0]
+    assert np.abs(first - roll["action"][:roll["episode_ends"][0]]).max() < 1e-3  # one shared generator: ~1
 
 
 def test_encoder_crop_random_in_train_centre_in_eval():

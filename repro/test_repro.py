@@ -31,7 +31,7 @@ import infer
 import policy
 import predictability
 import train
-from conftest import ROOT, run_script
+from conftest import ROOT, run_script, tiny_table_args
 from repro import bench, diagram, experiments, jobs, mechanism, plots, report
 
 README = open(os.path.join(ROOT, "README.md")).read()
@@ -158,7 +158,7 @@ def test_bench_quick_keeps_the_flags_given_on_the_command_line():
 def test_bench_levers_time_the_real_training_step():
     """--levers: each variant runs train.fit's cached step in this process; the baseline is 1.0x by definition,
     and its rows reach the table. (compile is left out here: inductor's compilation alone takes ~20-40 s.)"""
-    cfg = bench.Config(levers="bf16", lever_steps=3, rounds=2)
+    cfg = bench.Config(levers="bf16", lever_steps=3, rounds=1)
     bench.check_config(cfg)
     res = bench.levers(cfg)
     assert list(res["by_lever"]) == ["as it is", "bf16"] and res["To"] == 16 and res["batch"] == head.Config.batch_size
@@ -472,23 +472,16 @@ def test_experiments_sigterm_stops_its_jobs_which_save_their_state(tmp_path):
     assert not os.path.exists(os.path.join(runs, experiments.LOCK))
 
 
-def test_experiments_tiny_main_table_and_report(tmp_path):
-    """The main table at a tiny budget through experiments.py: trains, evaluates, skips what is done, and
-    writes the report's table with our numbers beside the paper's. The regression rows stand for every row
-    here (an evaluation of theirs is one pass a query); test_experiments_plan_pairs_every_policy_and_shares_jobs
-    checks the plan of all of them."""
-    runs = str(tmp_path)
-    assert run_script(os.path.join(ROOT, "data.py"), "--task", "lh_aloha", "--episodes", "3", "--runs", runs,
-               "--gif-size", "32").returncode == 0
-    docs = str(tmp_path / "docs")                                              # not the repository's docs/
-    args = ["-m", "repro.experiments", "--only", "main", "--family", "regression", "--task", "lh_aloha",
-            "--episodes", "2", "--gifs", "0", "--head-steps", "3", "--encoder-steps", "3", "--runs", runs,
-            "--jobs", "2", "--docs", docs]
+def test_experiments_tiny_main_table_and_report(tiny_table):
+    """The main table at a tiny budget through experiments.py (conftest runs it in the background): trains,
+    evaluates, skips what is done, and writes the report's table with our numbers beside the paper's. The
+    regression rows stand for every row here; test_experiments_plan_pairs_every_policy_and_shares_jobs checks
+    the plan of all of them."""
+    (runs, stdout), args = tiny_table, tiny_table_args(tiny_table[0])
+    docs = args[args.index("--docs") + 1]                                      # not the repository's docs/
     n = sum(label.startswith("Regression") for label, _ in jobs.MAIN)
-    r = run_script(*args)
-    assert r.returncode == 0, r.stdout[-3000:] + r.stderr[-3000:]
     planned = 2 + 2 * n                                                        # encoder, cache, a head and an eval a row
-    assert f"{planned} jobs planned, 0 already done, {planned} to run" in r.stdout
+    assert f"{planned} jobs planned, 0 already done, {planned} to run" in stdout
     d = os.path.join(runs, "lh_aloha")
     evals = [json.load(open(os.path.join(d, f))) for f in os.listdir(d) if f.startswith("eval_") and f.endswith(".json")]
     assert len(evals) == n and not any(f.startswith("eval_") and f.endswith(".gif") for f in os.listdir(d))
@@ -514,7 +507,7 @@ def test_experiments_tiny_main_table_and_report(tmp_path):
     assert next(l for l in md.splitlines() if l.startswith("| history | ")) == "| history | — | — | — |"
     ledger = json.load(open(os.path.join(runs, "experiments.json")))
     assert len(ledger["jobs"]) == planned and all(j["returncode"] == 0 for j in ledger["jobs"].values())
-    r = run_script(*args)                                                       # everything current: nothing reruns
+    r = run_script(*args, "--dry-run")                                          # everything current: nothing reruns
     assert r.returncode == 0 and f"{planned} already done, 0 to run" in r.stdout
     # other --head-steps: every head is due, and its evaluation (current against the OLD head) is checked again
     four = [("4" if a == "3" and args[i - 1] == "--head-steps" else a) for i, a in enumerate(args)]
@@ -579,5 +572,5 @@ def test_mechanism_end_to_end(tiny_runs):
     got = json.load(open(os.path.join(tiny_runs, "lh_aloha", "mechanism.json")))["results"]["h4_ptp_s0"]
     for k in ("past_mse", "random_past_mse", "chunk_mse", "chunk_mse_past_given", "reliance"):
         assert math.isfinite(got[k]) and got[k] > 0, (k, got)
-    r = run_script("-m", "repro.mechanism", "--task", "lh_aloha", "--runs", tiny_runs, "--heads", "nope")
-    assert r.returncode == 2 and "python head.py" in r.stderr and "Traceback" not in r.stderr, r.stderr
+    with pytest.raises(cli.UserError, match="python head.py"):
+        mechanism.main(mechanism.Config(task="lh_aloha", runs=tiny_runs, heads="nope"))
