@@ -121,6 +121,9 @@ def check_config(cfg: Config):
     cli.check_range("--gif-size", cfg.gif_size, 16, 1024)
     cli.check_range("--chunk", cfg.chunk, 1)  # the upper bound, F + 1, comes with the head
     cli.check_range("--seed", cfg.seed, 0)
+    if cfg.past_given and cfg.samples > 1:  # every candidate's past slots would be the given actions
+        raise cli.UserError(f"--past-given gives every candidate the executed past, so verification has nothing "
+                            f"to pick by; pass --samples 1, not --samples {cfg.samples}")
 
 
 # ------------------------------------------------------------------ ALGO LOGIC: SELF-VERIFICATION

@@ -1002,6 +1002,7 @@ BAD_INPUT = [  # (script, arguments, runs variant, words the one-line error must
     ("infer.py", "--gifs -1", "ok", "--gifs"),
     ("infer.py", "--history 1", "ok", "--history"),
     ("infer.py", "--seed -1", "ok", "--seed must be >= 0"),
+    ("infer.py", "--past-given --samples 3", "ok", "pass --samples 1, not --samples 3"),
     ("infer.py", "", "ok", "make it with: python head.py --task lh_aloha --history 16"),
     ("infer.py", "--head {root}/other/head_lh_square.pt", "ok", "a head for task 'lh_square', not --task 'lh_aloha'"),
     ("infer.py", "--history 2 --head {runs}/lh_aloha/head_h4_ptp_s0.pt", "ok", "--history 4, not --history 2"),
@@ -1393,6 +1394,33 @@ def readme_commands():
                 words = shlex.split(part, comments=True)
                 found.append((words[1], words[2:]))
     return found
+
+
+def markdown_table(text, header_start):
+    """The markdown table whose header line starts with header_start -> {row label: {column: cell}}; a label's
+    trailing "(ours)" or "(the paper's)" is dropped."""
+    lines = text[text.index(header_start):].splitlines()
+    rows = []
+    for line in lines:
+        if not line.startswith("|"):
+            break
+        rows.append([c.strip() for c in line.strip().strip("|").split("|")])
+    header = rows[0]
+    return {re.sub(r" \((ours|the paper's)\)$", "", r[0]): dict(zip(header[1:], r[1:])) for r in rows[2:]}
+
+
+def test_readme_main_table_is_the_reports():
+    """The README's main table is a copy of docs/results.md's, which repro.report writes from the artefacts:
+    every cell must start as the report's ("0.96 (48/50)" of "0.96 (48/50, CI 0.87–0.99)"), so that the
+    README cannot keep numbers of an earlier recipe."""
+    start = "| method | LH ALOHA (ours) |"
+    readme = markdown_table(README, start)
+    report = markdown_table(open(os.path.join(HERE, "docs", "results.md")).read(), start)
+    assert readme and all(cells for cells in readme.values())
+    for label, cells in readme.items():
+        for column, cell in cells.items():
+            mine, theirs = cell.replace("**", "").rstrip(")"), report[label][column]
+            assert theirs.startswith(mine), f"README's {label} / {column}: {cell!r}, the report's {theirs!r}"
 
 
 def test_readme_commands_parse():

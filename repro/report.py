@@ -312,7 +312,8 @@ def main_table(doc) -> list:
     md.append(f"\n![main table](fig_main.png)\n\nTraining seeds: a cell with ± is the mean ± std (numpy's, over "
               f"seeds) of the head seeds that exist, 0 to {cfg.seeds - 1}; a cell without is one seed (the paper: "
               f"3 seeds). One encoder per task (seed 0) is shared by all heads. How each policy succeeds and fails "
-              f"(first episodes of its eval):\n")
+              f"(first episodes of its eval; each evaluation writes these GIFs under runs/, which git ignores: "
+              f"the links open in the checkout that ran it, and assets/ keeps the README's few):\n")
     rows = [[label] + [gif_links(main_res[label, t][0], doc.out) for t in TASKS] for label, _ in MAIN]  # seed 0's
     md.append(table(["method"] + [TASK_TITLE[t] for t in TASKS], rows))
     md.append("\nHow the episodes ended, every head seed pooled (`outcome` in envs.py, read at the end of each "
