@@ -1,8 +1,9 @@
 """What test_all.py and repro/test_repro.py share: tiny runs of the real command lines, built in the background.
 
-pytest runs the tests one at a time, on one core. The two slow chains of subprocesses (every stage once, and
-experiments.py's main table) run in one child process on the other core, started as soon as collection
-shows that a chosen test needs them, in the order the tests need them; a fixture waits for its folder.
+pytest runs the tests one at a time, on one core. The slow chains of subprocesses (every stage once,
+experiments.py's main table, a quick bench) run in one child process on the other core, started as soon as
+collection shows that a chosen test needs them, in the order the tests need them; a fixture waits for its
+folder.
 """
 import os
 import shutil
@@ -49,9 +50,18 @@ def tiny_table_args(runs):
             "--jobs", "1", "--threads", "1", "--docs", os.path.join(runs, "docs")]
 
 
+def bench_quick_args(runs):
+    """repro.bench --quick at a test's size: every section, To = 16 only, a 4-environment evaluation batch."""
+    return ["-m", "repro.bench", "--quick", "--out", os.path.join(runs, "bench.json"), "--runs",
+            os.path.join(runs, "no_runs"), "--threads", "1", "--histories", "16", "--cached-steps", "3",
+            "--uncached-steps", "2", "--frames", "140", "--queries", "1", "--eval-envs", "4", "--encoder-reps", "2",
+            "--env-rounds", "2", "--env-steps", "10"]
+
+
 BUILDS = {  # name -> the commands that build its folder, in the order the tests need them
-    "tiny_runs": tiny_runs_steps,
-    "tiny_table": lambda runs: [demos_step(runs), tiny_table_args(runs)],
+    "tiny_runs": tiny_runs_steps,                          # test_all.py's end-to-end tests
+    "bench_quick": lambda runs: [bench_quick_args(runs)],  # repro's first tests; its timings are rough beside the
+    "tiny_table": lambda runs: [demos_step(runs), tiny_table_args(runs)],  # tests, and none is checked
 }
 
 
@@ -59,6 +69,7 @@ def build(root, names):
     """Each build in turn; a failing command's output goes to stdout, and the exit code is 1."""
     for name in names:
         runs = os.path.join(root, name)
+        os.makedirs(runs, exist_ok=True)
         for step in BUILDS[name](runs):
             r = run_script(*step) if step[0] == "-m" else run_script(os.path.join(ROOT, step[0]), *step[1:])
             if r.returncode != 0:
@@ -109,6 +120,12 @@ def tiny_runs():
 def tiny_table():
     """(the folder of experiments.py's tiny main table, run once; experiments.py's output)."""
     return wait_for("tiny_table")
+
+
+@pytest.fixture
+def bench_quick():
+    """(the folder of a quick bench run, holding its bench.json; bench's output)."""
+    return wait_for("bench_quick")
 
 
 if __name__ == "__main__":  # the background child: python conftest.py <root> <build names>

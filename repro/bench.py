@@ -86,6 +86,8 @@ class Config:
     uncached_steps: int = field(default=10, metadata={"help": "caching: training steps of an uncached variant"})
     frames: int = field(default=7000, metadata={"help": "caching: synthetic demo frames (lh_aloha has 7,090)"})
     queries: int = field(default=100, metadata={"help": "verification: DDIM queries timed per B (DDPM: 1/6)"})
+    eval_envs: int = field(default=50, metadata={"help": "verification: environments sharing a query in an "
+                                                         "evaluation (infer.py steps its --episodes 50 together)"})
     encoder_reps: int = field(default=30, metadata={"help": "rolling buffer: timed steps per variant (50 envs: 1/5)"})
     env_rounds: int = field(default=5, metadata={"help": "environment: interleaved rounds over the tasks"})
     env_steps: int = field(default=100, metadata={"help": "environment: control steps per task and round"})
@@ -122,6 +124,7 @@ def check_config(cfg: Config) -> tuple:
             raise cli.UserError(f"--histories: {h} is not in the paper's table {sorted(data.FUTURE_TOKENS)}")
     for flag in ("rounds", "queries", "encoder_reps", "env_rounds", "env_steps"):
         cli.check_range("--" + flag.replace("_", "-"), getattr(cfg, flag), 1)
+    cli.check_range("--eval-envs", cfg.eval_envs, 2, 1000)
     cli.check_range("--cached-steps", cfg.cached_steps, 2)  # a step time needs two log lines
     cli.check_range("--uncached-steps", cfg.uncached_steps, 2)
     cli.check_range("--frames", cfg.frames, 2 * EPISODE_LEN, 1_000_000)
@@ -283,9 +286,7 @@ def caching(cfg: Config, hs: tuple) -> dict:
 
 
 # ----------------------------------------------------------------------------------------------
-# 2. verification overhead: one policy query, for one environment and for infer.py's batch of 50
-
-EVAL_ENVS = 50                    # infer.py steps all its episodes together: --episodes 50 is one batch of 50
+# 2. verification overhead: one policy query, for one environment and for infer.py's batch of --eval-envs
 
 
 def default_head():
@@ -306,7 +307,7 @@ def verification(cfg: Config) -> dict:
     model, sched, To, H = default_head()
     g = torch.Generator().manual_seed(0)
     inputs = {}
-    for n in (1, EVAL_ENVS):
+    for n in (1, cfg.eval_envs):
         inputs[n] = (torch.randn(n, To, model.cfg.obs_dim, generator=g),      # (n, To, E+P)
                      torch.ones(n, To - 1, dtype=torch.bool),                 # (n, To-1): mid-episode, all past valid
                      torch.rand(n, To - 1, A, generator=g) * 2 - 1)           # (n, To-1, A): executed actions
@@ -317,7 +318,7 @@ def verification(cfg: Config) -> dict:
         infer.verify_select(cand, executed, valid)  # (n,)
 
     # DDIM-10 at both sizes, DDPM-100 for one environment only (at 50 a B = 10 query takes seconds)
-    kinds = (("ddim", 10, 1), ("ddpm", sched.T, 1), ("ddim", 10, EVAL_ENVS))
+    kinds = (("ddim", 10, 1), ("ddpm", sched.T, 1), ("ddim", 10, cfg.eval_envs))
     variants = [(m, steps, B, n) for m, steps, n in kinds for B in CANDIDATES]
     n_costly = max(2, cfg.queries // 6)          # the costly kinds (DDPM, 50 envs) get a sixth of the timings
     every = max(1, cfg.queries // n_costly)      # ... spread evenly over the rounds
@@ -336,7 +337,7 @@ def verification(cfg: Config) -> dict:
         res[f"{method}{steps}" + (f"_{n}envs" if n > 1 else "")] = row
     return {"head": {"width": model.cfg.width, "layers": model.cfg.layers, "To": To, "H": H,
                      "params": sum(p.numel() for p in model.parameters())},
-            "threads": torch.get_num_threads(), **res}  # a key ending _50envs: 50 environments, else one
+            "threads": torch.get_num_threads(), **res}  # a key ending _<n>envs: n environments, else one
 
 
 # ----------------------------------------------------------------------------------------------
@@ -526,7 +527,8 @@ def table_rows(rep: dict, hs: tuple) -> list:
             note = f"whole process {whole:.2f}x" + (f"; target <= 1.5x: {verdict(own <= 1.5)}" if mode == "cached" else "")
             rows.append(("caching", f"{mode} own peak memory To=16 / To=2", f"{own:.2f}x", note))
     v = rep["verification"]
-    for key in ("ddim10", "ddpm100", f"ddim10_{EVAL_ENVS}envs"):
+    many = next(k for k in v if k.startswith("ddim10_") and k.endswith("envs"))  # ddim10_<--eval-envs>envs
+    for key in ("ddim10", "ddpm100", many):
         for B in CANDIDATES:
             s = v[key][f"B{B}"]
             note = ""

@@ -31,7 +31,7 @@ import infer
 import policy
 import predictability
 import train
-from conftest import ROOT, run_script, tiny_table_args
+from conftest import ROOT, bench_quick_args, run_script, tiny_table_args
 from repro import bench, diagram, experiments, jobs, mechanism, plots, report
 
 README = open(os.path.join(ROOT, "README.md")).read()
@@ -111,15 +111,12 @@ def test_peak_rss_sees_an_allocation():
     assert bench.peak_rss() - base >= 90  # the peak, after the memory was given back
 
 
-def test_bench_quick_writes_every_section(tmp_path, monkeypatch):
-    out = str(tmp_path / "bench.json")
-    monkeypatch.setattr(bench, "EVAL_ENVS", 4)                     # the evaluation's batch, at a test's size
-    cfg = bench.Config(quick=True, out=out, runs=str(tmp_path / "no_runs"), threads=1, histories="16",
-                       cached_steps=3, uncached_steps=2, frames=140, queries=1, encoder_reps=2, env_rounds=2,
-                       env_steps=10)
-    rep = bench.main(cfg)
-    saved = json.load(open(out))
-    assert saved["table"] == json.loads(json.dumps(rep["table"]))
+def test_bench_quick_writes_every_section(bench_quick):
+    """conftest runs bench_quick_args in the background: every section reaches the JSON and its table."""
+    runs, stdout = bench_quick
+    saved = json.load(open(os.path.join(runs, "bench.json")))
+    assert "bench done in" in stdout and (saved["config"]["histories"], saved["config"]["eval_envs"]) == ("16", 4)
+    assert saved["table"] == json.loads(json.dumps(bench.table_rows(saved, (16,))))   # the table is the JSON's
     tags = {"caching": "caching", "verification": "verify", "rolling_buffer": "rolling", "environment": "env",
             "stages": "stages"}  # JSON section -> its rows' tag in the table
     for section, tag in tags.items():
@@ -138,7 +135,7 @@ def test_bench_quick_writes_every_section(tmp_path, monkeypatch):
     assert c["cached"]["samples_per_s"] > 0 and c["uncached"]["samples_per_s"] > 0
     assert c["uncached"]["peak_rss_delta_mb"] > c["cached"]["peak_rss_delta_mb"] > 0  # the encoder's activations
     assert set(saved["verification"]["ddim10"]) >= {"B1", "B5", "B10", "B5_over_B1"}
-    assert set(saved["verification"][f"ddim10_{bench.EVAL_ENVS}envs"]) >= {"B1", "B10", "B10_over_B1"}
+    assert set(saved["verification"]["ddim10_4envs"]) >= {"B1", "B10", "B10_over_B1"}
     assert set(saved["environment"]) == set(envs.TASKS)
     assert all(saved["stages"][s]["seconds"] is None and "not recorded" in saved["stages"][s]["note"]
                for s in ("demos", "encoder", "cache", "head", "eval"))  # no runs folder: nothing to read
