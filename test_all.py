@@ -29,7 +29,7 @@ import infer
 import policy
 import sim
 import train
-from conftest import TINY_HEAD, run_script
+from conftest import run_script
 
 
 # ==============================================================================================
@@ -1514,9 +1514,8 @@ def test_past_action_tokens_carry_the_executed_actions(tmp_path, monkeypatch):
 
 
 def test_past_action_head_evaluates(tiny_runs):
-    r = run_script(os.path.join(HERE, "head.py"), "--task", "lh_aloha", "--history", "4", "--steps", "2",
-                   "--batch-size", "8", "--past-actions", *TINY_HEAD, "--runs", tiny_runs)
-    assert r.returncode == 0, r.stderr[-2000:]
+    head.main(head.Config(task="lh_aloha", runs=tiny_runs, history=4, steps=2, batch_size=8, past_actions=True,
+                          width=16, layers=1, heads=2))
     path = os.path.join(tiny_runs, "lh_aloha", "head_h4_ptp_pa_s0.pt")
     res = infer.evaluate(infer.Config(task="lh_aloha", runs=tiny_runs, head=path, episodes=1, samples=2, gifs=0,
                                       method="ddim", denoise_steps=2), quiet=True)
