@@ -469,7 +469,7 @@ def test_experiments_sigterm_stops_its_jobs_which_save_their_state(tmp_path):
     assert not os.path.exists(os.path.join(runs, experiments.LOCK))
 
 
-def test_experiments_tiny_main_table_and_report(tiny_table):
+def test_experiments_tiny_main_table_and_report(tiny_table, capsys):
     """The main table at a tiny budget through experiments.py (conftest runs it in the background): trains,
     evaluates, skips what is done, and writes the report's table with our numbers beside the paper's. The
     regression rows stand for every row here; test_experiments_plan_pairs_every_policy_and_shares_jobs checks
@@ -504,24 +504,23 @@ def test_experiments_tiny_main_table_and_report(tiny_table):
     assert next(l for l in md.splitlines() if l.startswith("| history | ")) == "| history | — | — | — |"
     ledger = json.load(open(os.path.join(runs, "experiments.json")))
     assert len(ledger["jobs"]) == planned and all(j["returncode"] == 0 for j in ledger["jobs"].values())
-    r = run_script(*args, "--dry-run")                                          # everything current: nothing reruns
-    assert r.returncode == 0 and f"{planned} already done, 0 to run" in r.stdout
+    def dry_run(*argv):  # in this process: the plan is what is tested, not another interpreter's start
+        experiments.main(cli.parse_config(jobs.Config, [*argv[2:], "--dry-run"]))
+        return capsys.readouterr().out
+    out = dry_run(*args)                                                        # everything current: nothing reruns
+    assert f"{planned} already done, 0 to run" in out
     # other --head-steps: every head is due, and its evaluation (current against the OLD head) is checked again
     four = [("4" if a == "3" and args[i - 1] == "--head-steps" else a) for i, a in enumerate(args)]
-    r = run_script(*four, "--dry-run")
-    assert r.returncode == 0 and f"{n} to run" in r.stdout and f"{n} of the done jobs take an input" in r.stdout, \
-        r.stdout
+    out = dry_run(*four)
+    assert f"{n} to run" in out and f"{n} of the done jobs take an input" in out, out
     # ... and the report at --head-steps 4 counts no evaluation of a head trained at another budget, though the
     # evaluations still match the head files they were run on
-    r = run_script("-m", "repro.report", "--runs", runs, "--docs", docs, "--episodes", "2", "--head-steps", "4",
-                   "--encoder-steps", "3")
-    assert r.returncode == 0, r.stderr[-2000:]
+    report.main(report.Config(runs=runs, docs=docs, episodes=2, head_steps=4, encoder_steps=3))
     rows = [l for l in open(os.path.join(docs, "results.md")).read().splitlines() if l.startswith("| ")]
     assert next(l for l in rows if l.startswith("| Regression PTP |")).count("/2, CI") == 0
     # --head-batch reaches every head's command and check: every head is due again
-    r = run_script(*args, "--head-batch", "5", "--dry-run")
-    assert r.returncode == 0 and f"{n} to run" in r.stdout, r.stdout[-2000:]
-    assert r.stdout.count("--batch-size 5") == n, r.stdout[-2000:]
+    out = dry_run(*args, "--head-batch", "5")
+    assert f"{n} to run" in out and out.count("--batch-size 5") == n, out[-2000:]
 
 
 def test_report_shows_the_mean_and_spread_of_several_seeds():
