@@ -71,7 +71,7 @@ def build(root, names):
         runs = os.path.join(root, name)
         os.makedirs(runs, exist_ok=True)
         for step in BUILDS[name](runs):
-            r = run_script(*step) if step[0] == "-m" else run_script(os.path.join(ROOT, step[0]), *step[1:])
+            r = run_script(*step)  # from ROOT: "head.py ..." and "-m repro.bench ..." alike
             if r.returncode != 0:
                 print(f"{name}: {' '.join(step)} failed:\n{r.stdout[-2000:]}\n{r.stderr[-2000:]}")
                 sys.exit(1)
