@@ -26,6 +26,7 @@ Run from the repository root:
     python -m repro.experiments --only main --head-batch 64 --runs runs_b64   # the same at batch 64
     python -m repro.experiments --only main --task lh_square  # one task
     python -m repro.experiments --only main --seeds 3 --family diffusion   # + seeds 1, 2 of the diffusion rows
+    python -m repro.experiments --only main --seeds 3 --rows h16_ptp,h16_noptp   # + seeds 1, 2 of two rows
     python -m repro.experiments                               # everything (see README for the times)
     python -m repro.experiments --report                      # only rewrite docs/results.md and its figures
     python -m repro.experiments --dry-run                     # list the jobs still to run, run nothing
@@ -48,8 +49,8 @@ from dataclasses import replace
 import cli
 import train
 from repro import report
-from repro.jobs import (EXPERIMENTS, TASKS, Config, Job, Plan, build_plan, canonical_runs, check_plan_flags,
-                        read_json)
+from repro.jobs import (EXPERIMENTS, MAIN, TASKS, Config, Job, Plan, build_plan, canonical_runs,
+                        check_plan_flags, main_row_name, read_json)
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))  # the repository: where the stage scripts are
 
@@ -292,6 +293,7 @@ def main(cfg: Config):
     check_plan_flags(cfg)
     if cfg.family not in ("", "diffusion", "regression"):
         raise cli.UserError(f"--family: expected diffusion or regression, got {cfg.family!r}")
+    parse_list(cfg.rows, [main_row_name(TASKS[0], kw) for _, kw in MAIN], "--rows")
     cli.check_range("--jobs", cfg.jobs, 1, 16)
     cli.check_range("--threads", cfg.threads, 0, 64)
     cli.check_writable(cfg.runs)

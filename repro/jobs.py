@@ -56,6 +56,9 @@ class Config:
     seeds: int = field(default=1, metadata={"help": "training seeds of the main table's heads (paper: 3)"})
     family: str = field(default="", metadata={"help": "main table: train only the 'diffusion' or the 'regression' "
                                                       "rows (default both)"})
+    rows: str = field(default="", metadata={"help": "main table: train only these comma-separated rows, by their "
+                                                    "heads' names without the seed (e.g. h16_ptp,h16_noptp; "
+                                                    "default all)"})
     episodes: int = field(default=50, metadata={"help": "held-out episodes per evaluation (the same seeds for all)"})
     gifs: int = field(default=8, metadata={"help": "GIFs of the first N episodes of each evaluation"})
     jobs: int = field(default=2, metadata={"help": "jobs run side by side (each gets cores/jobs threads)"})
@@ -265,6 +268,11 @@ MAIN = [  # (label, head kwargs): the paper's Table 1 rows
 ]
 
 
+def main_row_name(task, kw):
+    """A main-table row's name, as --rows spells it: its head's name without the seed (h16_noptp_zeroin)."""
+    return head_args(task, steps=head.Config.steps, **kw)[1].rsplit("_s0", 1)[0]
+
+
 def build_plan(cfg: Config, experiments, tasks) -> Plan:
     """Every job of the chosen experiments, in the order they should run (main first: it feeds the rest)."""
     p = Plan(cfg)
@@ -279,6 +287,8 @@ def build_plan(cfg: Config, experiments, tasks) -> Plan:
                 for seed in range(cfg.seeds):
                     for label, kw in MAIN:
                         if cfg.family and not label.lower().startswith(cfg.family):
+                            continue
+                        if cfg.rows and main_row_name(task, kw) not in cfg.rows.split(","):
                             continue
                         p.eval(task, exp, p.head(task, exp, seed=seed, **kw))
             elif exp == "history":

@@ -248,7 +248,7 @@ def check_docs_writable(cfg):
 def write_all(cfg) -> str:
     """The report of every experiment and task, at least the paper's REPORT_SEEDS head seeds (what is missing
     says so), from what exists under cfg.runs -> the path of results.md."""
-    full = build_plan(replace(cfg, seeds=max(cfg.seeds, REPORT_SEEDS), family=""), EXPERIMENTS, TASKS)
+    full = build_plan(replace(cfg, seeds=max(cfg.seeds, REPORT_SEEDS), family="", rows=""), EXPERIMENTS, TASKS)
     return write(cfg, full, os.path.join(cfg.runs, "experiments.json"))
 
 
