@@ -11,8 +11,8 @@ rewrites the report. A training job killed mid-run continues from its resumable 
     history         PTP heads at history 2, 4, 8, 16                                  Fig. 6
     diagnostic      h16 heads (PTP, no-PTP) with the history shuffled / truncated     (ours)
     verify          B = 1, 3, 5, 10, PTP pick vs random pick: closed loop (chunk 1,   Fig. 7
-                    DDIM-10 for its cost; B = 1, 3, 5 also with DDPM) and an under-trained
-                    (1,000-step) head
+                    DDIM-10 for its cost) for the PTP head with and without the
+                    observation mask, and an under-trained (1,000-step) head at chunk 8
     predictability  eps_expert / eps_policy, K = 1 and 15, for c = none/half/full     Fig. 2, 5
     caching         success vs training minutes, cached vs uncached (--no-cache)      Fig. 8
     ablations       encoder- vs decoder-PTP (A.1), chunk 1 vs 8 (A.2), past actions   App. A

@@ -31,14 +31,13 @@ SAMPLES = (1, 3, 5, 10)              # verification budgets
 UNDER_TRAINED_STEPS = 1000           # the "under-trained checkpoint" of the verification experiment
 DEFAULT_SAMPLER = (infer.Config.method, infer.Config.denoise_steps)   # infer.py's: DDPM in all 100 steps
 CLOSED_LOOP_SAMPLER = ("ddim", 10)   # verify's closed-loop evals sample with DDIM in 10 steps instead: chunk 1
-                                     # queries the policy 8x as often and B = 10 denoises 10 candidates a query,
-                                     # which DDPM's 100 steps make about 7x slower
-DEFAULT_CLOSED_LOOP_SAMPLES = (1, 3, 5)  # ... and the closed loop with the default sampler up to the paper's B = 5
-                                     # only: at chunk 1 a DDPM eval's cost grows about B-fold, and B = 5 is the
-                                     # plan's slowest eval already
-VERIFY_SETTINGS = (  # verify's evals, in the report's order: (under-trained head?, chunk, sampler, budgets B)
-    (False, 1, CLOSED_LOOP_SAMPLER, SAMPLES), (False, 1, DEFAULT_SAMPLER, DEFAULT_CLOSED_LOOP_SAMPLES),
-    (True, 8, DEFAULT_SAMPLER, SAMPLES))
+                                     # queries the policy 8x as often and B = 10 denoises 10 candidates a query;
+                                     # DDPM's 100 steps would make each of those queries 10x dearer again
+UNDER_TRAINED = f"h16_ptp_s0_{UNDER_TRAINED_STEPS}steps"
+VERIFY_SETTINGS = (  # verify's evals, in the report's order: (label, head, chunk, sampler, budgets B)
+    ("closed loop", "h16_ptp_s0", 1, CLOSED_LOOP_SAMPLER, SAMPLES),
+    ("closed loop, no obs mask", "h16_ptp_nomask_s0", 1, CLOSED_LOOP_SAMPLER, SAMPLES),  # our variant's pick
+    ("under-trained", UNDER_TRAINED, 8, DEFAULT_SAMPLER, SAMPLES))
 CACHED_STEPS = (1000, 2000, 3000)    # caching curve: shorter cached runs (+ the main 4000-step head) ...
 UNCACHED_STEPS = (150, 300)          # ... against uncached runs of comparable wall-clock time
 REPORT_SEEDS = 3                     # the main table shows every training seed 0..2 that exists (paper: 3)
@@ -300,12 +299,12 @@ def build_plan(cfg: Config, experiments, tasks) -> Plan:
                         p.eval(task, exp, h, corrupt=mode)
                 p.eval(task, exp, p.head(task, exp, 2))
             elif exp == "verify":
-                under = p.head(task, exp, 16, steps=UNDER_TRAINED_STEPS, name=f"h16_ptp_s0_{UNDER_TRAINED_STEPS}steps")
-                for under_trained, chunk, sampler, budgets in VERIFY_SETTINGS:
+                heads = {"h16_ptp_s0": ptp16, "h16_ptp_nomask_s0": p.head(task, exp, 16, no_obs_mask=True),
+                         UNDER_TRAINED: p.head(task, exp, 16, steps=UNDER_TRAINED_STEPS, name=UNDER_TRAINED)}
+                for _, name, chunk, sampler, budgets in VERIFY_SETTINGS:
                     for b in budgets:
                         for sel in ("ptp", "random") if b > 1 else ("ptp",):
-                            p.eval(task, exp, under if under_trained else ptp16, samples=b, select=sel, chunk=chunk,
-                                   sampler=sampler)
+                            p.eval(task, exp, heads[name], samples=b, select=sel, chunk=chunk, sampler=sampler)
             elif exp == "predictability":
                 stems = [p.eval(task, exp, p.head(task, exp, seed=0, **kw)) for _, kw in MAIN]
                 stems.append(p.eval(task, exp, p.head(task, exp, 16, past_tokens=7)))  # c = half

@@ -28,7 +28,7 @@ import cli
 import head
 import infer
 from repro import jobs, plots
-from repro.jobs import (ABLATION_RUNS, BUDGET_TASKS, CACHED_STEPS, CLOSED_LOOP_SAMPLER, DEFAULT_CLOSED_LOOP_SAMPLES,
+from repro.jobs import (ABLATION_RUNS, BUDGET_TASKS, CACHED_STEPS, CLOSED_LOOP_SAMPLER,
                         DEFAULT_SAMPLER, EXPERIMENTS, MAIN, REPORT_SEEDS, SAMPLES, TASKS, UNCACHED_STEPS,
                         UNDER_TRAINED_STEPS, VERIFY_SETTINGS, budget_name, budget_recipes, build_plan,
                         canonical_runs, check_plan_flags, head_args, read_json)
@@ -415,24 +415,20 @@ def history_section(doc) -> list:
 
 def verify_settings() -> list:
     """[(label, head name, chunk, sampler name, budgets B)]: jobs.VERIFY_SETTINGS as the report names them."""
-    settings = []
-    for under, chunk, sm, budgets in VERIFY_SETTINGS:
-        name = infer.sampler_name(*sm)
-        settings.append(("under-trained", f"h16_ptp_s0_{UNDER_TRAINED_STEPS}steps", chunk, name, budgets) if under
-                        else (f"closed loop, {name.upper()}", "h16_ptp_s0", chunk, name, budgets))
-    return settings
+    return [(f"{label}, {infer.sampler_name(*sm).upper()}" if chunk == 1 else label, name, chunk,
+             infer.sampler_name(*sm), budgets) for label, name, chunk, sm, budgets in VERIFY_SETTINGS]
 
 
 def verification_section(doc) -> list:
     """Section 4: B candidates, PTP pick vs random pick, per task and pooled over the tasks."""
     closed_sampler, default_sampler = (infer.sampler_name(*sm) for sm in (CLOSED_LOOP_SAMPLER, DEFAULT_SAMPLER))
-    md = [f"\n## 4. Verification budget (paper Fig. 7): B candidates, PTP pick vs random pick\n\nTwo settings "
+    md = [f"\n## 4. Verification budget (paper Fig. 7): B candidates, PTP pick vs random pick\n\nThree settings "
           f"where a pick can matter: the h16 PTP head run closed loop (chunk 1, sampled with "
-          f"{closed_sampler.upper()} to keep its cost in bounds, and at B = "
-          f"{', '.join(map(str, DEFAULT_CLOSED_LOOP_SAMPLES))} also with the default sampler, "
-          f"{default_sampler.upper()}), and an under-trained head ({UNDER_TRAINED_STEPS} steps instead of "
-          f"{doc.cfg.head_steps}) at chunk 8 with the default sampler. B = 1 is plain sampling; a blank cell "
-          f"is a budget not planned.\n"]
+          f"{closed_sampler.upper()}: the default sampler, {default_sampler.upper()}, costs 10x as many denoiser "
+          f"passes a query, too many for a 2-core CPU at chunk 1 and B = 10); the same head trained with "
+          f"`--no-obs-mask` (our variant: each past token also reads the frames after its time), in the same "
+          f"closed loop; and an under-trained head ({UNDER_TRAINED_STEPS} steps instead of "
+          f"{doc.cfg.head_steps}) at chunk 8 with the default sampler. B = 1 is plain sampling.\n"]
     pooled = {c: [] for c in VERIFY_COMPARISONS}
     for task in TASKS:
         lines, pairs = verification_task(doc, task)
@@ -447,12 +443,15 @@ def verification_section(doc) -> list:
 
 def verification_task(doc, task):
     """One task's verification table, pairs, outcomes and figure -> (markdown lines, {comparison: pairs})."""
-    rows, series, outcomes, pairs = [], {}, {}, {c: [] for c in VERIFY_COMPARISONS}
+    rows, series, outcomes, pairs, lines = [], {}, {}, {c: [] for c in VERIFY_COMPARISONS}, []
+    picked = {}  # setting -> its PTP pick at each B: the mask's own comparison, at the same B
     for setting, name, chunk, sampler, budgets in verify_settings():
         got = {sel: [doc.R.get(task=task, exp="verify", name=name, chunk=chunk, samples=b, sampler=sampler,
                                select="ptp" if b == 1 else sel) for b in budgets] for sel in ("ptp", "random")}
+        picked[setting] = got["ptp"]
         for c, pair in verify_pairs(got, budgets).items():
             pairs[c] += pair
+            lines.append(f"- {setting}: {c}: {paired_line(pair)}\n")
         outcomes[f"{setting}, B=1"] = got["ptp"][:1]   # which failures a pick removes: memory or manipulation
         outcomes.update({f"{setting}, {sel} pick, B = {', '.join(map(str, budgets[1:]))}": got[sel][1:]
                          for sel in ("ptp", "random")})
@@ -462,8 +461,11 @@ def verification_task(doc, task):
             rate = dict(pts)
             rows.append([setting, sel] + ["" if b not in rate else "—" if rate[b] is None else f"{rate[b]:.2f}"
                                           for b in SAMPLES])
+    masked, unmasked = (picked[f"{s}, {infer.sampler_name(*CLOSED_LOOP_SAMPLER).upper()}"] for s in
+                        ("closed loop", "closed loop, no obs mask"))
+    lines.append(f"- the observation mask against none, PTP pick, every B: {paired_line(list(zip(masked, unmasked)))}\n")
     md = [f"**{TASK_TITLE[task]}**\n", table(["setting", "pick"] + [f"B={b}" for b in SAMPLES], rows) + "\n",
-          "Paired by seed:\n\n" + "".join(f"- {c}: {paired_line(pairs[c])}\n" for c in VERIFY_COMPARISONS)]
+          "Paired by seed:\n\n" + "".join(lines)]
     if any(r for rs in outcomes.values() for r in rs):
         md.append("\nHow the episodes ended, each pick's B > 1 pooled (does a pick remove the memory failures, "
                   "WRONG ..., or the manipulation ones?):\n\n" + outcome_table(outcomes, first="setting") + "\n")

@@ -199,15 +199,21 @@ def test_experiments_plan_pairs_every_policy_and_shares_jobs(monkeypatch):
         assert e["head_key"] in plan.jobs[e["key"]].deps
     with pytest.raises(cli.UserError, match="--only"):
         experiments.parse_list("main,nope", jobs.EXPERIMENTS, "--only")
-    # verify: closed loop (chunk 1) samples with DDIM-10 for its cost, in its own files, and at B = 1, 3, 5 also with
-    # DDPM (B = 1 is the ablations' own eval, one job); chunk 8 keeps DDPM
+    rows = jobs.build_plan(jobs.Config(seeds=3, rows="h16_ptp,h16_reg_noptp"), ["main"], ["lh_square"])
+    assert [e["name"] for e in rows.evals] == [f"h16_{k}_s{s}" for s in range(3) for k in ("ptp", "reg_noptp")]
+    assert [jobs.main_row_name("x", kw) for _, kw in jobs.MAIN] == [
+        "h16_ptp", "h16_noptp", "h2_ptp", "h16_noptp_zeroin", "h16_reg_ptp", "h16_reg_noptp", "h2_reg_ptp"]
+    with pytest.raises(cli.UserError, match="--rows: unknown 'h16_foo'"):
+        experiments.main(jobs.Config(only="main", rows="h16_ptp,h16_foo", dry_run=True))
+    # verify: closed loop (chunk 1) samples with DDIM-10 for its cost, in its own files, for the PTP head and its
+    # no-mask twin; the under-trained head at chunk 8 keeps DDPM
     verify = [e for e in plan.evals if e["exp"] == "verify" and e["task"] == "lh_aloha"]
-    closed_ddpm = {(e["samples"], e["select"]) for e in verify if e["chunk"] == 1 and e["sampler"] == "ddpm"}
-    assert len(verify) == 19 and closed_ddpm == {(1, "ptp"), (3, "ptp"), (3, "random"), (5, "ptp"), (5, "random")}
-    assert sorted((e["chunk"], e["sampler"]) for e in verify) == [(1, "ddim10")] * 7 + [(1, "ddpm")] * 5 + [(8, "ddpm")] * 7
-    ablation_b1 = [e["key"] for e in plan.evals if e["exp"] == "ablations" and e["task"] == "lh_aloha"
-                   and e["name"] == "h16_ptp_s0" and e["chunk"] == 1]
-    assert ablation_b1 == [e["key"] for e in verify if e["chunk"] == 1 and e["sampler"] == "ddpm" and e["samples"] == 1]
+    assert len(verify) == 21 and {e["sampler"] for e in verify if e["chunk"] == 1} == {"ddim10"}
+    assert sorted((e["name"], e["chunk"], e["sampler"]) for e in verify) == sorted(
+        [("h16_ptp_s0", 1, "ddim10")] * 7 + [("h16_ptp_nomask_s0", 1, "ddim10")] * 7
+        + [("h16_ptp_s0_1000steps", 8, "ddpm")] * 7)
+    nomask = plan.jobs[next(e["head_key"] for e in verify if e["name"] == "h16_ptp_nomask_s0")].argv
+    assert "--no-obs-mask" in nomask and "--past-tokens" not in nomask
     for e in verify:
         argv = plan.jobs[e["key"]].argv
         ddim = e["sampler"] == "ddim10"
