@@ -32,7 +32,7 @@ BATCH_SIZE = 512  # frames per encoder call: large for speed, small enough to bo
 @dataclass
 class Config:
     """Stage 2: embed every demo frame with the frozen encoder."""
-    task: str = field(default="lh_aloha", metadata={"help": "task: lh_aloha, lh_square or square"})
+    task: str = field(default="lh_aloha", metadata={"help": "task: lh_aloha, lh_square, square or lh_aloha_region"})
     runs: str = field(default="runs", metadata={"help": "root folder of all artefacts"})
     batch_size: int = field(default=BATCH_SIZE, metadata={"help": "frames per encoder call"})
     device: str = field(default="cpu", metadata={"help": "cpu or cuda"})

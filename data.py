@@ -183,7 +183,7 @@ def replay(env, seed: int, actions, size: int | None = None):
 @dataclass
 class DataConfig:
     """Collect noisy scripted-expert demonstrations of one task."""
-    task: str = field(default="lh_aloha", metadata={"help": "task: lh_aloha, lh_square or square"})
+    task: str = field(default="lh_aloha", metadata={"help": "task: lh_aloha, lh_square, square or lh_aloha_region"})
     episodes: int = field(default=100, metadata={"help": "number of successful demos to keep"})
     image_size: int = field(default=64, metadata={"help": "policy image size in pixels"})
     runs: str = field(default="runs", metadata={"help": "root folder of all artefacts"})

@@ -138,7 +138,7 @@ def load_encoder(path: str, device="cpu", task: str | None = None, demos_hash: s
 @dataclass
 class Config:
     """Stage 1: train the encoder inside a short-context (2-frame) diffusion policy with PTP."""
-    task: str = field(default="lh_aloha", metadata={"help": "task: lh_aloha, lh_square or square"})
+    task: str = field(default="lh_aloha", metadata={"help": "task: lh_aloha, lh_square, square or lh_aloha_region"})
     runs: str = field(default="runs", metadata={"help": "root folder of all artefacts"})
     subsample: int = field(default=3, metadata={"help": "s: control steps between the 2 frames"})
     steps: int = field(default=5000, metadata={"help": "optimiser steps"})

@@ -103,12 +103,16 @@ class LhAloha(Env):
         released = self.opening(0) > CUBE_HALF + 0.006 and self.tcp(0)[2] > self.body_pos("cube")[2] + 0.03
         return bool(self.visited_centre and self._placed() and released)
 
+    def goal_xy(self) -> np.ndarray:
+        """Where the cube must go back to: its own start."""
+        return self.cube_start[:2]
+
     def expert(self, rng):
         home_a, home_b = self._home_poses()
         home_a = home_a + rng.uniform(-0.01, 0.01, 3)
         cx, cy = self.cube_start[:2] + rng.uniform(-0.004, 0.004, 2)    # grasp point, few mm off
         meet = self.MEET + rng.uniform(-0.012, 0.012, 3)                # independent of the side
-        back = self.cube_start[:2] + rng.uniform(-0.006, 0.006, 2)
+        back = self.goal_xy() + rng.uniform(-0.006, 0.006, 2)
         hover = 0.09 + rng.uniform(-0.015, 0.015)
         p = Plan([home_a, home_b], [1.0, 1.0], rng)
         p.wait(2)
@@ -125,6 +129,65 @@ class LhAloha(Env):
         p.move(0, [back[0], back[1], CUBE_HALF + 0.003], 3, grip=1.0)    # release
         p.move(0, [back[0], back[1], 0.11], 5)
         return p.actions()
+
+
+class LhAlohaRegion(LhAloha):
+    """lh_aloha as the paper's public code defines it: the cube starts anywhere in one 20 x 20 cm region and
+    must go back to whichever of two targets, at the region's two ends, is nearer its start.
+
+    The two modes meet at the region's mid-line (y = 0), right under the meeting point: a start 5 mm to
+    either side of it sends the cube to targets 20 cm apart, so the past must be remembered precisely,
+    not only which side. Success is the code's rule too: the cube on the table within 5 cm of its
+    target, after it was held up more than 15 cm from it (no release asked for).
+
+        region x in [-0.20, 0.00], y in [-0.10, 0.10]       targets (-0.10, -0.10) and (-0.10, +0.10)
+    """
+
+    name = "lh_aloha_region"
+    REGION_LO, REGION_HI = np.array([-0.20, -0.10]), np.array([0.0, 0.10])
+    TARGETS = np.array([[-0.10, -0.10], [-0.10, 0.10]])
+    TOL = 0.05                          # success: within 5 cm of the target
+    CARRIED = 0.15                      # ... after the cube was held up more than 15 cm from it
+    OUTCOMES = ("success", "never carried away", "cube still up", "put down at the WRONG target",
+                "put down off its target")
+
+    def _reset_objects(self, rng):
+        xy = rng.uniform(self.REGION_LO, self.REGION_HI)
+        self.cube_start = np.array([xy[0], xy[1], CUBE_HALF])
+        d = np.linalg.norm(self.TARGETS - xy, axis=1)
+        self.target = np.r_[self.TARGETS[int(np.argmin(d))], CUBE_HALF]   # the nearer one (ties: the first)
+        self.side = 1.0 if self.target[1] > 0 else -1.0
+        self.set_object_pose("cube", self.cube_start)
+        self.carried = False
+
+    def _track(self):
+        c = self.body_pos("cube")
+        if c[2] > CUBE_HALF + 0.01 and np.linalg.norm(c - self.target) > self.CARRIED:
+            self.carried = True
+
+    def _on_table(self) -> bool:
+        return bool(self.body_pos("cube")[2] < CUBE_HALF + 0.005)
+
+    def _check_success(self):
+        c = self.body_pos("cube")
+        return bool(self.carried and self._on_table() and np.linalg.norm(c - self.target) < self.TOL)
+
+    def outcome(self) -> str:
+        """The memory failure: the cube put down nearer the other target than its own."""
+        if self.success:
+            return "success"
+        if not self.carried:
+            return "never carried away"
+        if not self._on_table():
+            return "cube still up"
+        c = self.body_pos("cube")[:2]
+        other = self.TARGETS[int(self.target[1] < 0)]
+        if np.linalg.norm(c - other) < np.linalg.norm(c - self.target[:2]):
+            return "put down at the WRONG target"
+        return "put down off its target"
+
+    def goal_xy(self) -> np.ndarray:
+        return self.target[:2]
 
 
 # ----------------------------------------------------------------------------------------------
@@ -314,7 +377,7 @@ class LhSquare(Square):
         return p.actions(jitter=self.JITTER)
 
 
-TASKS = {"lh_aloha": LhAloha, "lh_square": LhSquare, "square": Square}
+TASKS = {"lh_aloha": LhAloha, "lh_square": LhSquare, "square": Square, "lh_aloha_region": LhAlohaRegion}
 
 
 def make(task: str, **options) -> Env:

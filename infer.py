@@ -55,7 +55,7 @@ import policy
 @dataclass
 class Config:
     """Evaluate a trained head on held-out seeds, with PTP self-verification."""
-    task: str = field(default="lh_aloha", metadata={"help": "task: lh_aloha, lh_square or square"})
+    task: str = field(default="lh_aloha", metadata={"help": "task: lh_aloha, lh_square, square or lh_aloha_region"})
     runs: str = field(default="runs", metadata={"help": "root folder of all artefacts"})
     head: str = field(default="", metadata={"help": "head checkpoint (default runs/<task>/head_h<history>_ptp_s0.pt)"})
     history: int = field(default=0, metadata={"help": "To of the head: picks the default --head (0: 16), else "

@@ -35,7 +35,7 @@ from conftest import run_script
 # ==============================================================================================
 # envs.py: tasks, experts, success rules, determinism
 # ==============================================================================================
-TASK_NAMES = ["lh_aloha", "lh_square", "square"]
+TASK_NAMES = ["lh_aloha", "lh_square", "square", "lh_aloha_region"]
 
 
 @pytest.fixture(scope="module")
@@ -118,6 +118,40 @@ def test_outcome_names_how_an_episode_ended(env_of):
     assert env.outcome() == "dropped on the table"
     env.reset(seed=0)
     assert env.outcome() == "never lifted"                               # reset forgets the lift
+    env = env_of("lh_aloha_region")
+    env.reset(seed=4)
+    hold_home(env, 2)
+    assert env.outcome() == "never carried away"
+    env.carried = True
+    (tx, ty, z), other_y = env.target, -env.target[1]
+    for pos, want in [((tx, other_y, z), "put down at the WRONG target"), ((tx, ty * 0.3, z), "put down off its target"),
+                      ((tx, ty, 0.12), "cube still up")]:
+        at(env, "cube", pos)
+        assert env.outcome() == want and want in env.OUTCOMES, pos
+
+
+def test_lh_aloha_region_is_the_paper_codes_task(env_of):
+    """Starts fill one 20 x 20 cm region; the target is the nearer of the two at its ends, so the modes meet at
+    y = 0; success asks for the cube near it on the table after being held up far from it, not for the start."""
+    env = env_of("lh_aloha_region")
+    starts, targets = [], []
+    for seed in range(200):
+        env.reset(seed=seed)
+        starts.append(env.cube_start[:2])
+        targets.append(env.target[:2])
+    starts, targets = np.array(starts), np.array(targets)
+    assert np.all(starts >= env.REGION_LO) and np.all(starts <= env.REGION_HI)
+    assert np.ptp(starts, axis=0).min() > 0.18                        # one continuous region, not two spots
+    assert np.all(np.sign(targets[:, 1]) == np.where(starts[:, 1] > 0, 1, -1)) and np.all(targets[:, 0] == -0.10)
+    assert np.abs(starts[:, 1]).min() < 0.005                          # some starts lie mm from the boundary
+    env.reset(seed=4)
+    at = lambda pos: (env.set_object_pose("cube", pos), mujoco.mj_forward(env.model, env.data), env._track())
+    at(np.r_[env.target[:2], 0.02])
+    assert not env._check_success()                                     # on its target, but never carried away
+    at(np.r_[env.target[:2] + [0.0, -0.2 * env.side], 0.10])
+    assert env.carried
+    at(np.r_[env.target[:2] + [0.03, 0.02], 0.02])
+    assert env._check_success()                                         # within 5 cm, on the table
 
 
 # ----------------------------------------------------------------------------------------------
