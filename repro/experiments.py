@@ -49,7 +49,7 @@ from dataclasses import replace
 import cli
 import train
 from repro import report
-from repro.jobs import (EXPERIMENTS, MAIN, TASKS, Config, Job, Plan, build_plan, canonical_runs,
+from repro.jobs import (EXPERIMENTS, MAIN, TASKS, VARIANT_TASKS, Config, Job, Plan, build_plan, canonical_runs,
                         check_plan_flags, main_row_name, read_json)
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))  # the repository: where the stage scripts are
@@ -279,8 +279,8 @@ def dependents(plan, key):
     return out
 
 
-def parse_list(value, allowed, flag):
-    items = [v for v in value.split(",") if v] or list(allowed)
+def parse_list(value, allowed, flag, default=None):
+    items = [v for v in value.split(",") if v] or list(allowed if default is None else default)
     for v in items:
         if v not in allowed:
             raise cli.UserError(f"{flag}: unknown {v!r}; choose from {', '.join(allowed)}")
@@ -289,8 +289,10 @@ def parse_list(value, allowed, flag):
 
 def main(cfg: Config):
     cfg = replace(cfg, runs=canonical_runs(cfg.runs))
-    experiments, tasks = parse_list(cfg.only, EXPERIMENTS, "--only"), parse_list(cfg.task, TASKS, "--task")
+    experiments, tasks = parse_list(cfg.only, EXPERIMENTS, "--only"), parse_list(cfg.task, TASKS + VARIANT_TASKS, "--task", TASKS)
     check_plan_flags(cfg)
+    if "main" not in experiments and set(tasks) <= set(VARIANT_TASKS):
+        raise cli.UserError(f"--task {cfg.task}: runs the main table only; add --only main")
     if cfg.family not in ("", "diffusion", "regression"):
         raise cli.UserError(f"--family: expected diffusion or regression, got {cfg.family!r}")
     parse_list(cfg.rows, [main_row_name(TASKS[0], kw) for _, kw in MAIN], "--rows")

@@ -27,6 +27,8 @@ UNCACHED_STEP_COST = 15  # an h16 --no-cache step costs about 15 cached ones (be
 #                          starts the long uncached heads first, not last beside an idle core
 EXPERIMENTS = ("main", "history", "diagnostic", "verify", "predictability", "caching", "ablations", "budget")
 TASKS = ("lh_aloha", "lh_square", "square")
+VARIANT_TASKS = ("lh_aloha_region",)  # run when named with --task, and for the main table only: the paper code's
+                                     # lh_aloha, beside the paper's three tasks, not one of them
 SAMPLES = (1, 3, 5, 10)              # verification budgets
 UNDER_TRAINED_STEPS = 1000           # the "under-trained checkpoint" of the verification experiment
 DEFAULT_SAMPLER = (infer.Config.method, infer.Config.denoise_steps)   # infer.py's: DDPM in all 100 steps
@@ -51,7 +53,8 @@ BUDGET_TASKS = ("lh_aloha", "lh_square")  # where the 0.90 bar applies
 class Config:
     """Train what is missing, evaluate, and write docs/results.md with figures."""
     only: str = field(default="", metadata={"help": f"comma-separated experiments (default all): {', '.join(EXPERIMENTS)}"})
-    task: str = field(default="", metadata={"help": f"comma-separated tasks (default all): {', '.join(TASKS)}"})
+    task: str = field(default="", metadata={"help": f"comma-separated tasks (default all): {', '.join(TASKS)}; "
+                                                  f"or, for the main table only, {', '.join(VARIANT_TASKS)}"})
     seeds: int = field(default=1, metadata={"help": "training seeds of the main table's heads (paper: 3)"})
     family: str = field(default="", metadata={"help": "main table: train only the 'diffusion' or the 'regression' "
                                                       "rows (default both)"})
@@ -279,7 +282,7 @@ def build_plan(cfg: Config, experiments, tasks) -> Plan:
         if exp not in experiments:
             continue
         for task in tasks:
-            if exp == "budget" and task not in BUDGET_TASKS:
+            if exp == "budget" and task not in BUDGET_TASKS or exp != "main" and task in VARIANT_TASKS:
                 continue
             ptp16 = None if exp == "main" else p.head(task, exp, 16)  # main adds it as its first row, or not at all
             if exp == "main":                                         # with --family regression

@@ -30,7 +30,7 @@ import infer
 from repro import jobs, plots
 from repro.jobs import (ABLATION_RUNS, BUDGET_TASKS, CACHED_STEPS, CLOSED_LOOP_SAMPLER,
                         DEFAULT_SAMPLER, EXPERIMENTS, MAIN, REPORT_SEEDS, SAMPLES, TASKS, UNCACHED_STEPS,
-                        UNDER_TRAINED_STEPS, VERIFY_SETTINGS, budget_name, budget_recipes, build_plan,
+                        UNDER_TRAINED_STEPS, VARIANT_TASKS, VERIFY_SETTINGS, budget_name, budget_recipes, build_plan,
                         canonical_runs, check_plan_flags, head_args, read_json)
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))  # the repository: docs/ lives there
@@ -43,7 +43,7 @@ PAPER = {  # the paper's Table 1: success rate, mean ± std over 3 seeds (arXiv 
     "Regression no-PTP": {"square": "0.78 ± 0.03", "lh_square": "0.89 ± 0.01", "lh_aloha": "1.00 ± 0.00"},
     "Regression no-history": {"square": "0.19 ± 0.01", "lh_square": "0.00 ± 0.00", "lh_aloha": "0.43 ± 0.03"},
 }
-TASK_TITLE = {"lh_aloha": "LH ALOHA", "lh_square": "LH Square", "square": "Square"}
+TASK_TITLE = {"lh_aloha": "LH ALOHA", "lh_square": "LH Square", "square": "Square", "lh_aloha_region": "LH ALOHA region"}
 
 
 class Results:
@@ -248,7 +248,8 @@ def check_docs_writable(cfg):
 def write_all(cfg) -> str:
     """The report of every experiment and task, at least the paper's REPORT_SEEDS head seeds (what is missing
     says so), from what exists under cfg.runs -> the path of results.md."""
-    full = build_plan(replace(cfg, seeds=max(cfg.seeds, REPORT_SEEDS), family="", rows=""), EXPERIMENTS, TASKS)
+    full = build_plan(replace(cfg, seeds=max(cfg.seeds, REPORT_SEEDS), family="", rows=""), EXPERIMENTS,
+                      TASKS + VARIANT_TASKS)
     return write(cfg, full, os.path.join(cfg.runs, "experiments.json"))
 
 
@@ -257,7 +258,7 @@ def write(cfg, plan, ledger_path) -> str:
     doc = Doc(Results(plan), plan, docs_dir(cfg))
     ledger = read_json(ledger_path) or {}
     md = header(doc)
-    for section in (main_table, mechanism_section, predictability_section, history_section, verification_section, caching_section,
+    for section in (main_table, variant_section, mechanism_section, predictability_section, history_section, verification_section, caching_section,
                     ablations_section, diagnostic_section, budget_section):
         md += section(doc)
     md += wall_times(doc, ledger)
@@ -276,12 +277,12 @@ def header(doc) -> list:
             f"1,000,000 + i, the SAME seeds for every policy of a task (paired); CI = 95% Wilson interval.\n"]
 
 
-def main_results(doc) -> dict:
+def main_results(doc, tasks=TASKS) -> dict:
     """{(row label, task): [eval JSON or None for each head seed]} of the main table."""
     R, cfg = doc.R, doc.cfg
     return {(label, task): [R.get(task=task, exp="main", name=plan_name(doc.plan, task, "main", kw, s), samples=1,
                                   chunk=8) for s in range(cfg.seeds)]
-            for label, kw in MAIN for task in TASKS}
+            for label, kw in MAIN for task in tasks}
 
 
 def main_table(doc) -> list:
@@ -322,6 +323,30 @@ def main_table(doc) -> list:
     for task in TASKS:
         md.append(f"**{TASK_TITLE[task]}**:\n\n" + outcome_table({label: main_res[label, task] for label, _ in MAIN})
                   + "\n")
+    return md
+
+
+def variant_section(doc) -> list:
+    """Section 1b: the main table's rows on lh_aloha_region (the paper code's LH ALOHA), where they were run."""
+    res = main_results(doc, VARIANT_TASKS)
+    lh = main_results(doc, ("lh_aloha",))
+    md = []
+    for task in VARIANT_TASKS:
+        labels = [label for label, _ in MAIN if any(res[label, task])]
+        if not labels:
+            continue
+        md.append(f"\n## 1b. {TASK_TITLE[task]}: the paper code's LH ALOHA\n\nThe cube starts anywhere in one "
+                  f"20 x 20 cm region and goes back to the nearer of two targets at its ends (within 5 cm, after "
+                  f"being carried 15 cm away); the two modes meet under the meeting point. `python -m "
+                  f"repro.experiments --only main --task {task} --rows ...` trains the rows shown, on an encoder "
+                  f"of its own, and `lh_aloha`'s cells stand beside them.\n")
+        md.append(table(["method", f"{TASK_TITLE[task]} (ours)", "LH ALOHA (ours)", "LH ALOHA (paper)"],
+                        [[label, seeds_cell(res[label, task]), seeds_cell(lh[label, "lh_aloha"]),
+                          PAPER.get(label, {}).get("lh_aloha", "—")] for label in labels]))
+        md.append("\nPaired by held-out seed, PTP against the paper's no-PTP: "
+                  + paired_line(zip(res["Diffusion PTP", task], res["Diffusion no-PTP", task])) + "\n")
+        md.append("How the episodes ended (the memory failure: the cube put down at the WRONG target):\n\n"
+                  + outcome_table({label: res[label, task] for label in labels}) + "\n")
     return md
 
 

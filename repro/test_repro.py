@@ -205,6 +205,11 @@ def test_experiments_plan_pairs_every_policy_and_shares_jobs(monkeypatch):
         "h16_ptp", "h16_noptp", "h2_ptp", "h16_noptp_zeroin", "h16_reg_ptp", "h16_reg_noptp", "h2_reg_ptp"]
     with pytest.raises(cli.UserError, match="--rows: unknown 'h16_foo'"):
         experiments.main(jobs.Config(only="main", rows="h16_ptp,h16_foo", dry_run=True))
+    variant = jobs.build_plan(jobs.Config(), jobs.EXPERIMENTS, ["lh_aloha_region"])  # the main table only
+    assert {e["exp"] for e in variant.evals} == {"main"} and len(variant.evals) == len(jobs.MAIN)
+    assert "lh_aloha_region" not in {e["task"] for e in plan.evals}                 # not in the default tasks
+    with pytest.raises(cli.UserError, match="--task lh_aloha_region: runs the main table only"):
+        experiments.main(jobs.Config(only="verify", task="lh_aloha_region", dry_run=True))
     # verify: closed loop (chunk 1) samples with DDIM-10 for its cost, in its own files, for the PTP head and its
     # no-mask twin; the under-trained head at chunk 8 keeps DDPM
     verify = [e for e in plan.evals if e["exp"] == "verify" and e["task"] == "lh_aloha"]
