@@ -11,6 +11,9 @@ sampled tokens are compared with the expert's actions (normalised to [-1, 1], me
           actions noised to that step: the paper's no-PTP training input, so the train/test gap is closed
 
 and "random past" is the past error of a random other window's true actions: what knowing nothing scores.
+For a head with trained past tokens, "verify" asks what PTP self-verification can pick: B candidates per
+window, and the executed chunk's error of the verified pick (infer.verify_select against the true past), of a
+random candidate, and of the best one, with how well the verification score ranks the candidates' chunks.
 "Reliance" is how much a head's current and future tokens lean on what the past slots hold in training:
 their epsilon loss with the past slots' inputs replaced by pure noise, over the loss with the noised true
 past actions (the same noise draws); 1 means the past inputs are ignored.
@@ -52,6 +55,8 @@ class Config:
     every: int = field(default=6, metadata={"help": "query the window of every k-th frame"})
     chunk: int = field(default=8, metadata={"help": "executed tokens compared (infer.py's --chunk)"})
     seed: int = field(default=0, metadata={"help": "seed of the diffusion noise"})
+    verify_samples: int = field(default=10, metadata={"help": "B candidates a PTP head's verification picks among "
+                                                               "(1: skip)"})
 
 
 def held_out_demos(task, n, image_size):
@@ -81,6 +86,23 @@ def reliance(model, sched, obs, true, valid, generator):
 
 
 @torch.no_grad()
+def verify_gain(model, sched, obs, true, valid, cur, B, generator):
+    """What PTP self-verification can pick among B candidates of each held-out window, by their executed chunk's
+    error: the verified pick (infer.verify_select against the true past), a random one (the mean), the best one
+    (an oracle), and how well the verification score ranks them (Pearson r per window, averaged)."""
+    k = model.cfg.n_obs - 1
+    cands = policy.sample_actions(model, sched, obs, B, generator, "ddpm", past_valid=valid[:, :k])  # (n, B, H, A)
+    pick = infer.verify_select(cands, true[:, :k], valid[:, :k])  # (n,)
+    chunk = ((cands[:, :, cur] - true[:, None, cur]) ** 2).mean((-1, -2))  # (n, B)
+    past = ((cands[:, :, :k] - true[:, None, :k]) ** 2).sum(-1)  # (n, B, k): the score, as verify_select sums it
+    score = torch.where(valid[:, None, :k] & past.isfinite(), past, torch.zeros_like(past)).sum(-1)  # (n, B)
+    z = lambda v: (v - v.mean(1, keepdim=True)) / (v.std(1, keepdim=True) + 1e-12)
+    return {"samples": B, "chunk_mse_picked": float(chunk[torch.arange(len(pick)), pick].mean()),
+            "chunk_mse_random": float(chunk.mean()), "chunk_mse_best": float(chunk.min(1).values.mean()),
+            "score_chunk_r": float((z(score) * z(chunk)).sum(1).div(B - 1).mean())}
+
+
+@torch.no_grad()
 def measure(path, demos, emb, cfg):
     """One head -> its errors on the held-out windows (see the module docstring)."""
     model, sched, ckpt = head.load_head(path)
@@ -107,6 +129,8 @@ def measure(path, demos, emb, cfg):
            "chunk_mse": float(err[:, cur].mean())}
     shuffled = true[torch.randperm(len(rows), generator=torch.Generator().manual_seed(1))]
     out["random_past_mse"] = float(((shuffled - true) ** 2).mean(-1)[:, :To - 1][valid[:, :To - 1]].mean())
+    if out["past_mse"] is not None and not hc["regression"] and cfg.verify_samples > 1:
+        out["verify"] = verify_gain(model, sched, obs, true, valid, cur, cfg.verify_samples, g)
     if not hc["regression"]:
         given = policy.sample_actions(model, sched, obs, 1, g, "ddpm", past_valid=valid[:, :To - 1],
                                       past_given=true[:, :To - 1])[:, 0]  # (n, H, A)
@@ -117,8 +141,8 @@ def measure(path, demos, emb, cfg):
 
 def main(cfg: Config):
     cli.check_task(cfg.task)
-    for flag in ("episodes", "every", "chunk"):
-        cli.check_range("--" + flag, getattr(cfg, flag), 1)
+    for flag in ("episodes", "every", "chunk", "verify_samples"):
+        cli.check_range("--" + flag.replace("_", "-"), getattr(cfg, flag), 1)
     tdir = data.task_dir(cfg.runs, cfg.task)
     names = [n for n in cfg.heads.split(",") if n]
     paths = [os.path.join(tdir, f"head_{n}.pt") for n in names] or sorted(
@@ -132,8 +156,8 @@ def main(cfg: Config):
     emb = torch.from_numpy(cache.embed_frames(enc, demos["image"])).float()  # (N, E)
     out = os.path.join(tdir, "mechanism.json")
     old = read_json(out)
-    same = old and {k: v for k, v in old["config"].items() if k not in ("heads", "runs")} == \
-        {k: v for k, v in vars(cfg).items() if k not in ("heads", "runs")}
+    kept = lambda c: {k: v for k, v in c.items() if k not in ("heads", "runs", "verify_samples")}
+    same = old and kept(old["config"]) == kept(vars(cfg))  # verify_samples adds an entry, changes no other
     results = old["results"] if same else {}  # measured with the same settings: keep the other heads' entries
     for p in paths:
         r = measure(p, demos, emb, cfg)
@@ -142,6 +166,10 @@ def main(cfg: Config):
         print(f"{infer.head_name_of(p):28s} past {fmt(r['past_mse'])} (random {r['random_past_mse']:.4f}) | "
               f"chunk {r['chunk_mse']:.4f} | chunk, past given {fmt(r.get('chunk_mse_past_given'))} | "
               f"reliance {fmt(r.get('reliance'))}")
+        if "verify" in r:
+            v = r["verify"]
+            print(f"{'':28s} verify B={v['samples']}: chunk picked {v['chunk_mse_picked']:.4f}, random "
+                  f"{v['chunk_mse_random']:.4f}, best {v['chunk_mse_best']:.4f}; score-chunk r {v['score_chunk_r']:+.2f}")
     cli.atomic_write_bytes(out, json.dumps({"config": vars(cfg), "results": results}, indent=1).encode())
     print(f"-> {out}")
 

@@ -376,7 +376,27 @@ def mechanism_section(doc) -> list:
         else:
             md.append(f"**{TASK_TITLE[task]}**: — (`python -m repro.mechanism --task {task}`)\n")
         md.append(past_given_line(doc, task))
-    return md
+    return md + verify_gain_lines(doc)
+
+
+def verify_gain_lines(doc) -> list:
+    """What verification can pick among B candidates on the mechanism's held-out windows, for every head measured."""
+    rows = []
+    for task in TASKS + VARIANT_TASKS:
+        got = (read_json(os.path.join(doc.cfg.runs, task, "mechanism.json")) or {}).get("results", {})
+        for name, r in sorted(got.items()):
+            path = os.path.join(doc.cfg.runs, task, f"head_{name}.pt")
+            if "verify" in r and os.path.exists(path) and r.get("head_hash") == cli.file_hash(path):
+                v = r["verify"]
+                rows.append([TASK_TITLE[task], name, v["samples"]] + [f"{v[k]:.4f}" for k in (
+                    "chunk_mse_picked", "chunk_mse_random", "chunk_mse_best")] + [f"{v['score_chunk_r']:+.2f}"])
+    if not rows:
+        return []
+    return ["\nWhat verification can pick, on the same windows: B candidates each, and the executed chunk's error "
+            "of the candidate whose past tokens best match the true past (`picked`), of a random candidate "
+            "(`random`, the mean) and of the best one (`best`, an oracle); `r` is how well the verification score "
+            "ranks the candidates' chunks (Pearson, per window, averaged; 0: not at all).\n",
+            table(["task", "head", "B", "picked", "random", "best", "r"], rows) + "\n"]
 
 
 def past_given_line(doc, task) -> str:

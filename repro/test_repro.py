@@ -579,5 +579,8 @@ def test_mechanism_end_to_end(tiny_runs):
     got = json.load(open(os.path.join(tiny_runs, "lh_aloha", "mechanism.json")))["results"]["h4_ptp_s0"]
     for k in ("past_mse", "random_past_mse", "chunk_mse", "chunk_mse_past_given", "reliance"):
         assert math.isfinite(got[k]) and got[k] > 0, (k, got)
+    v = got["verify"]  # the best of B can only beat the mean candidate, which the verified pick may or may not
+    assert v["samples"] == 10 and 0 < v["chunk_mse_best"] <= v["chunk_mse_random"] and v["chunk_mse_picked"] > 0
+    assert v["chunk_mse_best"] <= v["chunk_mse_picked"] and -1 <= v["score_chunk_r"] <= 1
     with pytest.raises(cli.UserError, match="python head.py"):
         mechanism.main(mechanism.Config(task="lh_aloha", runs=tiny_runs, heads="nope"))
