@@ -38,7 +38,7 @@ CLOSED_LOOP_SAMPLER = ("ddim", 10)   # verify's closed-loop evals sample with DD
 UNDER_TRAINED = f"h16_ptp_s0_{UNDER_TRAINED_STEPS}steps"
 VERIFY_SETTINGS = (  # verify's evals, in the report's order: (label, head, chunk, sampler, budgets B)
     ("closed loop", "h16_ptp_s0", 1, CLOSED_LOOP_SAMPLER, SAMPLES),
-    ("closed loop, no obs mask", "h16_ptp_nomask_s0", 1, CLOSED_LOOP_SAMPLER, SAMPLES),  # our variant's pick
+    ("closed loop, no obs mask", "h16_ptp_nomask_s0", 1, CLOSED_LOOP_SAMPLER, SAMPLES),  # head.py --no-obs-mask
     ("under-trained", UNDER_TRAINED, 8, DEFAULT_SAMPLER, SAMPLES))
 CACHED_STEPS = (1000, 2000, 3000)    # caching curve: shorter cached runs (+ the main 4000-step head) ...
 UNCACHED_STEPS = (150, 300)          # ... against uncached runs of comparable wall-clock time
