@@ -129,8 +129,9 @@ def measure(path, demos, emb, cfg):
            "chunk_mse": float(err[:, cur].mean())}
     shuffled = true[torch.randperm(len(rows), generator=torch.Generator().manual_seed(1))]
     out["random_past_mse"] = float(((shuffled - true) ** 2).mean(-1)[:, :To - 1][valid[:, :To - 1]].mean())
-    if out["past_mse"] is not None and not hc["regression"] and cfg.verify_samples > 1:
-        out["verify"] = verify_gain(model, sched, obs, true, valid, cur, cfg.verify_samples, g)
+    if hc["past_tokens"] > 0 and not hc["regression"] and cfg.verify_samples > 1:  # trained past tokens to verify
+        out["verify"] = verify_gain(model, sched, obs, true, valid, cur, cfg.verify_samples,
+                                    torch.Generator().manual_seed(cfg.seed + 1))  # own draws: the rest stays as it was
     if not hc["regression"]:
         given = policy.sample_actions(model, sched, obs, 1, g, "ddpm", past_valid=valid[:, :To - 1],
                                       past_given=true[:, :To - 1])[:, 0]  # (n, H, A)

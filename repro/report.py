@@ -361,7 +361,7 @@ def mechanism_section(doc) -> list:
           "the current and future tokens' training loss with pure noise in the past slots, over the loss with "
           "the noised true past (1: the past inputs are ignored).\n"]
     fmt = lambda v: "—" if v is None else f"{v:.4f}"
-    for task in TASKS:
+    for task in TASKS + VARIANT_TASKS:
         got = (read_json(os.path.join(doc.cfg.runs, task, "mechanism.json")) or {}).get("results", {})
         rows = []
         for label, kw in MAIN:
