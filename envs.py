@@ -85,7 +85,7 @@ class LhAloha(Env):
             return "success"
         if not self.visited_centre:
             return "never at the centre"
-        if c[2] > CUBE_HALF + 0.005:
+        if not self._on_table():
             return "cube still up"                    # held, or resting on a finger
         y = c[1] * self.side                          # > 0: on the cube's own side
         if y < -self.CENTRE_R:
@@ -94,10 +94,12 @@ class LhAloha(Env):
             return "put back, not let go"
         return "put down off its start" if y > self.CENTRE_R else "put down mid-way"
 
+    def _on_table(self) -> bool:
+        return bool(self.body_pos("cube")[2] < CUBE_HALF + 0.005)
+
     def _placed(self) -> bool:
         """The cube back within TOL of its start in x and y, resting on the table."""
-        c = self.body_pos("cube")
-        return bool(np.linalg.norm(c[:2] - self.cube_start[:2]) < self.TOL and c[2] < CUBE_HALF + 0.005)
+        return bool(np.linalg.norm(self.body_pos("cube")[:2] - self.cube_start[:2]) < self.TOL and self._on_table())
 
     def _check_success(self):
         released = self.opening(0) > CUBE_HALF + 0.006 and self.tcp(0)[2] > self.body_pos("cube")[2] + 0.03
@@ -164,9 +166,6 @@ class LhAlohaRegion(LhAloha):
         c = self.body_pos("cube")
         if c[2] > CUBE_HALF + 0.01 and np.linalg.norm(c - self.target) > self.CARRIED:
             self.carried = True
-
-    def _on_table(self) -> bool:
-        return bool(self.body_pos("cube")[2] < CUBE_HALF + 0.005)
 
     def _check_success(self):
         c = self.body_pos("cube")

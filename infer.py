@@ -127,17 +127,23 @@ def check_config(cfg: Config):
 
 
 # ------------------------------------------------------------------ ALGO LOGIC: SELF-VERIFICATION
-def verify_select(candidates, executed_past, past_valid):
-    """PTP self-verification (paper eq. 3): argmin over B of sum over valid past positions of
-    ||a_hat_tau - a_tau||^2 (normalised actions). candidates (N,B,H,A), executed_past (N,To-1,A) at the
-    subsampled past times, past_valid (N,To-1) bool (False before the episode start) -> index (N,).
-    NaN candidate tokens (never trained: no-PTP) are skipped too, so no-PTP always keeps candidate 0."""
+def verify_scores(candidates, executed_past, past_valid):
+    """Each candidate's verification score (paper eq. 3): sum over valid past positions of ||a_hat_tau - a_tau||^2
+    (normalised actions). candidates (N,B,H,A), executed_past (N,To-1,A) at the subsampled past times,
+    past_valid (N,To-1) bool (False before the episode start) -> (N,B). NaN candidate tokens (never trained:
+    no-PTP) are skipped too, so every no-PTP candidate scores 0."""
     k = executed_past.shape[1]  # To-1 past tokens
     past = candidates[:, :, :k]  # (N, B, To-1, A)
     valid = past_valid[:, None] & past.isfinite().all(-1)  # (N, B, To-1)
     err = ((past - executed_past[:, None]) ** 2).sum(-1)  # (N, B, To-1)
     err = torch.where(valid, err, torch.zeros_like(err))  # where, not *: padding may hold NaN
-    return err.sum(-1).argmin(dim=1)  # (N,); no valid past -> all ties -> candidate 0 (argmin takes the first)
+    return err.sum(-1)  # (N, B)
+
+
+def verify_select(candidates, executed_past, past_valid):
+    """PTP self-verification: the index (N,) of each query's candidate with the lowest verify_scores. No valid
+    past (no-PTP, or an episode's first query) -> all ties -> candidate 0 (argmin takes the first)."""
+    return verify_scores(candidates, executed_past, past_valid).argmin(dim=1)
 
 
 def load_policy(cfg: Config, device):

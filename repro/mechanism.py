@@ -88,14 +88,13 @@ def reliance(model, sched, obs, true, valid, generator):
 @torch.no_grad()
 def verify_gain(model, sched, obs, true, valid, cur, B, generator):
     """What PTP self-verification can pick among B candidates of each held-out window, by their executed chunk's
-    error: the verified pick (infer.verify_select against the true past), a random one (the mean), the best one
+    error: the verified pick (infer.verify_scores against the true past), a random one (the mean), the best one
     (an oracle), and how well the verification score ranks them (Pearson r per window, averaged)."""
     k = model.cfg.n_obs - 1
     cands = policy.sample_actions(model, sched, obs, B, generator, "ddpm", past_valid=valid[:, :k])  # (n, B, H, A)
-    pick = infer.verify_select(cands, true[:, :k], valid[:, :k])  # (n,)
+    score = infer.verify_scores(cands, true[:, :k], valid[:, :k])  # (n, B)
+    pick = score.argmin(dim=1)  # (n,): infer.verify_select's pick
     chunk = ((cands[:, :, cur] - true[:, None, cur]) ** 2).mean((-1, -2))  # (n, B)
-    past = ((cands[:, :, :k] - true[:, None, :k]) ** 2).sum(-1)  # (n, B, k): the score, as verify_select sums it
-    score = torch.where(valid[:, None, :k] & past.isfinite(), past, torch.zeros_like(past)).sum(-1)  # (n, B)
     z = lambda v: (v - v.mean(1, keepdim=True)) / (v.std(1, keepdim=True) + 1e-12)
     return {"samples": B, "chunk_mse_picked": float(chunk[torch.arange(len(pick)), pick].mean()),
             "chunk_mse_random": float(chunk.mean()), "chunk_mse_best": float(chunk.min(1).values.mean()),

@@ -489,11 +489,11 @@ def verification_section(doc) -> list:
 def verification_task(doc, task):
     """One task's verification table, pairs, outcomes and figure -> (markdown lines, {comparison: pairs})."""
     rows, series, outcomes, pairs, lines = [], {}, {}, {c: [] for c in VERIFY_COMPARISONS}, []
-    picked = {}  # setting -> its PTP pick at each B: the mask's own comparison, at the same B
+    picked = {}  # head name -> its PTP pick at each B: the mask's own comparison, at the same B
     for setting, name, chunk, sampler, budgets in verify_settings():
         got = {sel: [doc.R.get(task=task, exp="verify", name=name, chunk=chunk, samples=b, sampler=sampler,
                                select="ptp" if b == 1 else sel) for b in budgets] for sel in ("ptp", "random")}
-        picked[setting] = got["ptp"]
+        picked[name] = got["ptp"]
         for c, pair in verify_pairs(got, budgets).items():
             pairs[c] += pair
             lines.append(f"- {setting}: {c}: {paired_line(pair)}\n")
@@ -506,8 +506,7 @@ def verification_task(doc, task):
             rate = dict(pts)
             rows.append([setting, sel] + ["" if b not in rate else "—" if rate[b] is None else f"{rate[b]:.2f}"
                                           for b in SAMPLES])
-    masked, unmasked = (picked[f"{s}, {infer.sampler_name(*CLOSED_LOOP_SAMPLER).upper()}"] for s in
-                        ("closed loop", "closed loop, no obs mask"))
+    masked, unmasked = picked["h16_ptp_s0"], picked["h16_ptp_nomask_s0"]
     lines.append(f"- the observation mask against none, PTP pick, every B: {paired_line(list(zip(masked, unmasked)))}\n")
     md = [f"**{TASK_TITLE[task]}**\n", table(["setting", "pick"] + [f"B={b}" for b in SAMPLES], rows) + "\n",
           "Paired by seed:\n\n" + "".join(lines)]
