@@ -191,6 +191,11 @@ def run_jobs(cfg: Config, plan: Plan, ledger_path: str) -> list:
                 k = ready.pop(0)
                 pending.remove(k)
                 job = plan.jobs[k]
+                if job.check():  # made since the run started (by hand, say): running it again would redo it
+                    done_keys.add(k)
+                    pending = requeue(plan, pending, redo_after(plan, k, done_keys))
+                    print(f"[{time.strftime('%H:%M:%S')}] done meanwhile, skipped: {job.command}", flush=True)
+                    continue
                 log = log_path(cfg.runs, k)
                 fh = open(log, "w")
                 argv = job_argv(job)
@@ -210,10 +215,8 @@ def run_jobs(cfg: Config, plan: Plan, ledger_path: str) -> list:
                 seconds, job = time.time() - t0, plan.jobs[k]
                 ok = proc.returncode == 0 and job.check()
                 (done_keys.add if ok else failed.append)(k)
-                redo = redo_after(plan, k, done_keys) if ok else []  # its new artefact may make a done job stale
-                if redo:
-                    queued = set(pending) | set(redo)
-                    pending = [j for j in plan.jobs if j in queued]  # back in the queue, in plan order
+                if ok:  # its new artefact may make a done job stale
+                    pending = requeue(plan, pending, redo_after(plan, k, done_keys))
                 n_done += 1
                 record(ledger_path, "jobs", {k: {"command": job.command, "experiment": job.experiment,
                                                  "seconds": round(seconds, 1), "returncode": proc.returncode,
@@ -254,6 +257,12 @@ def start_order(plan, ready, waiting):
     them side by side, not with one long job and an idle core), then in plan order. Without the first
     rule `--seeds 3` would train every head before the first evaluation."""
     return sorted(ready, key=lambda k: (bool(plan.jobs[k].artefact), -waiting[k], -plan.jobs[k].cost))  # stable
+
+
+def requeue(plan, pending, redo):
+    """pending with the jobs of redo back in the queue, in plan order."""
+    queued = set(pending) | set(redo)
+    return [j for j in plan.jobs if j in queued]
 
 
 def redo_after(plan, key, done_keys):

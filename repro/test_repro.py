@@ -314,6 +314,21 @@ def test_experiments_redo_a_done_job_whose_input_was_just_redone():
     assert done == {"gif", "eval of eval"}                              # rechecked when "eval" is redone
 
 
+def test_experiments_skip_a_job_made_since_the_run_started(tmp_path):
+    """The jobs still to run are found once, at the start. A job whose artefact appears meanwhile (an eval run
+    by hand while its head trained) is checked again when its turn comes, and skipped: its command here would
+    fail if it ran."""
+    head_pt, eval_json, train_and_eval = tmp_path / "head.pt", tmp_path / "eval.json", tmp_path / "train.py"
+    train_and_eval.write_text(f"open({str(head_pt)!r}, 'w').close()\n"           # the head's own artefact ...
+                              f"open({str(eval_json)!r}, 'w').close()\n")        # ... and the eval made by hand
+    plan = jobs.Plan(jobs.Config(runs=str(tmp_path)))
+    plan.add(jobs.Job("head", [str(train_and_eval)], "main", [], head_pt.exists))
+    plan.add(jobs.Job("eval", [str(tmp_path / "missing.py")], "main", ["head"], eval_json.exists))
+    ledger = str(tmp_path / "experiments.json")
+    assert experiments.run_jobs(jobs.Config(runs=str(tmp_path), jobs=1, threads=1), plan, ledger) == []
+    assert list(jobs.read_json(ledger)["jobs"]) == ["head"]                   # "eval" never ran
+
+
 def test_paired_sign_test_counts_only_the_discordant_episodes():
     ep = lambda won: {"episodes": [{"seed": 1_000_000 + i, "success": won(i)} for i in range(20)],
                       "success_rate": sum(map(won, range(20))) / 20}
