@@ -667,11 +667,11 @@ def wall_times(doc, ledger) -> list:
     rows = []
     for exp in EXPERIMENTS:
         row = [exp]
-        for task in TASKS:
+        for task in TASKS + VARIANT_TASKS:
             sec, done, untimed = experiment_time(doc.R, ledger, exp, task)
             row.append("—" if not done else f"{sec / 60:.1f} min" + (f" (+{untimed} jobs not timed)" if untimed else ""))
         rows.append(row)
-    md.append(table(["experiment"] + [TASK_TITLE[t] for t in TASKS], rows))
+    md.append(table(["experiment"] + [TASK_TITLE[t] for t in TASKS + VARIANT_TASKS], rows))
     if ledger.get("invocations"):
         md.append("\nRuns of `python -m repro.experiments` (elapsed wall time):\n")
         md += [f"- `python -m repro.experiments {' '.join(s['argv'])}`: {s['wall_seconds'] / 60:.1f} min, "
