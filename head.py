@@ -76,6 +76,9 @@ class Config:
     zero_unsupervised: bool = field(default=False, metadata={"help": "our variant: tokens without a loss (no-PTP past "
                                                                       "tokens) get no input (the paper's code feeds them "
                                                                       "the noised true actions)"})
+    hide_past_proprio: bool = field(default=False, metadata={"help": "diagnostic: zero the proprio of every past "
+                                                                      "observation token, so that the memory must "
+                                                                      "come from the frames"})
     # ---- model: a compact one, sized to a CPU; defaults in policy.DenoiserConfig
     width: int = field(default=policy.DenoiserConfig.width, metadata={"help": "D: transformer width"})
     layers: int = field(default=policy.DenoiserConfig.layers, metadata={"help": "transformer decoder blocks"})
@@ -114,6 +117,7 @@ def variant_name(cfg):  # h16_ptp_s0, h16_noptp_s0, h16_reg_ptp_c8_s0, h16_ptp_s
     extra += "_pa" if getattr(cfg, "past_actions", False) else ""
     extra += "_nomask" if getattr(cfg, "no_obs_mask", False) else ""
     extra += "_zeroin" if getattr(cfg, "zero_unsupervised", False) and 0 <= c < To - 1 else ""
+    extra += "_hideprop" if getattr(cfg, "hide_past_proprio", False) else ""
     return f"h{To}_{'reg_' if cfg.regression else ''}{kind}{extra}_s{cfg.seed}{'_nocache' if cfg.no_cache else ''}"
 
 
@@ -181,8 +185,10 @@ def main(cfg):
         frames_fn, obs_dim = obs_fn, obs_dim + actions.shape[1]
         obs_fn = lambda oi: with_past_actions(frames_fn(oi), actions[oi[:, :-1]], ~win["obs_pad"][oi[:, -1], :-1])
 
+    E = obs_dim - proprio.shape[1] - (actions.shape[1] if cfg.past_actions else 0)  # features: (E, P[, A])
     mcfg = policy.DenoiserConfig(obs_dim, actions.shape[1], To, To + F, cfg.width, cfg.layers, cfg.heads, c,
-                                 cfg.regression, obs_mask=not cfg.no_obs_mask, zero_unsupervised=cfg.zero_unsupervised)
+                                 cfg.regression, obs_mask=not cfg.no_obs_mask, zero_unsupervised=cfg.zero_unsupervised,
+                                 hidden_past=(E, E + proprio.shape[1]) if cfg.hide_past_proprio else ())
     torch.manual_seed(cfg.seed)
     model, sched = policy.Denoiser(mcfg).to(device), diffusion.DiffusionSchedule()
     n_params = sum(p.numel() for p in model.parameters())

@@ -43,6 +43,8 @@ class DenoiserConfig:
     regression: bool = field(default=False, metadata={"help": "predict actions in one pass instead of epsilon"})
     obs_mask: bool = field(default=True, metadata={"help": "action token i reads observation tokens 0..i only"})
     zero_unsupervised: bool = field(default=False, metadata={"help": "tokens without a loss get no input"})
+    hidden_past: tuple = field(default=(), metadata={"help": "diagnostic: (lo, hi) features zeroed in every past "
+                                                            "observation token, e.g. the proprio's"})
 
 
 def token_loss_mask(To, F, c):
@@ -115,7 +117,14 @@ class Denoiser(nn.Module):
                              persistent=False)  # (H, 1+To) or None
 
     def encode_obs(self, obs):
-        """obs (B, To, E+P) -> the observation part of the memory (B, To, D); once per policy query."""
+        """obs (B, To, E+P) -> the observation part of the memory (B, To, D); once per policy query.
+        With hidden_past, features lo:hi of the past tokens are zeroed here, so training and every
+        query alike see the past without them (the current token keeps them)."""
+        if self.cfg.hidden_past:
+            lo, hi = self.cfg.hidden_past
+            keep = torch.ones_like(obs[:1])
+            keep[:, :-1, lo:hi] = 0
+            obs = obs * keep
         return self.obs_in(obs) + self.obs_pos
 
     def forward(self, noisy, t, obs_memory):

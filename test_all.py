@@ -601,6 +601,24 @@ def test_obs_mask_hides_later_frames_from_past_tokens(regression):
         assert (diff[j:] > 1e-4).all(), diff
 
 
+def test_hidden_past_features_reach_no_token_and_the_current_frame_keeps_them():
+    """hidden_past = (lo, hi) (head.py --hide-past-proprio): features lo:hi of the past observation tokens
+    change no output at all; the same features of the current token, or another feature of a past
+    token, still do."""
+    To, lo, hi = 4, 4, 6
+    obs = torch.randn(3, To, 6, generator=torch.Generator().manual_seed(1))
+    noisy, t = torch.randn(3, 8, 2, generator=torch.Generator().manual_seed(2)), torch.tensor([5, 50, 99])
+    model = small_model(To=To, hidden_past=(lo, hi))
+    out = lambda o: model(noisy, t, model.encode_obs(o))  # (3, H, A)
+    for token, feats, reaches in ((0, slice(lo, hi), False), (To - 2, slice(lo, hi), False),
+                                  (To - 1, slice(lo, hi), True), (0, slice(0, lo), True)):
+        moved = obs.clone()
+        moved[:, token, feats] += 1.0
+        assert ((out(moved) - out(obs)).abs().max() > 1e-4) == reaches, (token, feats)
+    assert head.variant_name(replace(head.Config(history=16, future=16, past_tokens=0),
+                                     hide_past_proprio=True)) == "h16_noptp_hideprop_s0"
+
+
 # --------------------------------------------------------------------------- sampling and verify
 def test_batched_sampling_equals_one_candidate_at_a_time():
     model, sched, g = small_model(), diffusion.DiffusionSchedule(), torch.Generator().manual_seed(7)
@@ -1546,6 +1564,15 @@ def test_past_action_tokens_carry_the_executed_actions(tmp_path, monkeypatch):
             assert torch.equal(extra[j], want), (n, j)
         assert torch.equal(extra[3], torch.zeros(3))
 
+
+def test_hide_past_proprio_hides_the_proprio_columns_and_nothing_else(tmp_path):
+    """--hide-past-proprio names the proprio's columns of an observation token: after the E embedding
+    features, before the actions that --past-actions appends."""
+    runs, task = fake_runs(tmp_path)
+    head.main(head.Config(task=task, runs=runs, history=4, steps=2, batch_size=4, width=16, layers=1, heads=2,
+                          past_actions=True, hide_past_proprio=True))
+    _, _, ckpt = head.load_head(f"{runs}/{task}/head_h4_ptp_pa_hideprop_s0.pt")
+    assert tuple(ckpt["model_config"]["hidden_past"]) == (8, 8 + 2)      # E = 8, P = 2, then A = 3
 
 def test_past_action_head_evaluates(tiny_runs):
     head.main(head.Config(task="lh_aloha", runs=tiny_runs, history=4, steps=2, batch_size=8, past_actions=True,

@@ -9,7 +9,8 @@ rewrites the report. A training job killed mid-run continues from its resumable 
     experiment      what it trains / evaluates (per task)                           paper
     main            diffusion & regression x {PTP, no-PTP, no-history}, B=1, chunk 8  Table 1
     history         PTP heads at history 2, 4, 8, 16                                  Fig. 6
-    diagnostic      h16 heads (PTP, no-PTP) with the history shuffled / truncated     (ours)
+    diagnostic      h16 heads (PTP, no-PTP) with the history shuffled / truncated,    (ours)
+                    and both trained with the past proprio hidden
     verify          B = 1, 3, 5, 10, PTP pick vs random pick: closed loop (chunk 1,   Fig. 7
                     DDIM-10 for its cost) for the PTP head with and without the
                     observation mask, and an under-trained (1,000-step) head at chunk 8

@@ -126,7 +126,8 @@ def head_file(runs, task, name):
 
 
 def head_args(task, history, steps, seed=0, past_tokens=-1, regression=False, no_cache=False, past_actions=False,
-              name="", lr=head.Config.lr, batch=head.Config.batch_size, no_obs_mask=False, zero_unsupervised=False):
+              name="", lr=head.Config.lr, batch=head.Config.batch_size, no_obs_mask=False, zero_unsupervised=False,
+              hide_past_proprio=False):
     argv = ["head.py", "--task", task, "--history", str(history)]
     argv += ["--past-tokens", str(past_tokens)] if past_tokens >= 0 else []
     argv += ["--regression"] if regression else []
@@ -138,10 +139,11 @@ def head_args(task, history, steps, seed=0, past_tokens=-1, regression=False, no
     argv += ["--past-actions"] if past_actions else []
     argv += ["--no-obs-mask"] if no_obs_mask else []
     argv += ["--zero-unsupervised"] if zero_unsupervised else []
+    argv += ["--hide-past-proprio"] if hide_past_proprio else []
     argv += ["--name", name] if name else []
     cfg = head.Config(task=task, history=history, seed=seed, past_tokens=past_tokens, regression=regression,
                       steps=steps, no_cache=no_cache, past_actions=past_actions, lr=lr, batch_size=batch,
-                      no_obs_mask=no_obs_mask, zero_unsupervised=zero_unsupervised)
+                      no_obs_mask=no_obs_mask, zero_unsupervised=zero_unsupervised, hide_past_proprio=hide_past_proprio)
     c = history - 1 if past_tokens < 0 else past_tokens
     resolved = replace(cfg, past_tokens=c, future=data.FUTURE_TOKENS[history])
     return argv, name or head.variant_name(resolved), resolved
@@ -301,6 +303,8 @@ def build_plan(cfg: Config, experiments, tasks) -> Plan:
                     for mode in ("none", "shuffle", "truncate"):
                         p.eval(task, exp, h, corrupt=mode)
                 p.eval(task, exp, p.head(task, exp, 2))
+                for c in (-1, 0):  # both trained with the past proprio hidden: the memory must come from the frames
+                    p.eval(task, exp, p.head(task, exp, 16, past_tokens=c, hide_past_proprio=True))
             elif exp == "verify":
                 heads = {"h16_ptp_s0": ptp16, "h16_ptp_nomask_s0": p.head(task, exp, 16, no_obs_mask=True),
                          UNDER_TRAINED: p.head(task, exp, 16, steps=UNDER_TRAINED_STEPS, name=UNDER_TRAINED)}

@@ -613,6 +613,36 @@ def diagnostic_section(doc) -> list:
     md += paired
     plots.bars(doc.fig("diagnostic"), "History diagnostic (B=1, chunk 8)", groups)
     md.append("\n![diagnostic](fig_diagnostic.png)\n")
+    return md + hidden_proprio_lines(doc)
+
+
+def hidden_proprio_lines(doc) -> list:
+    """Section 7, second part: the h16 heads trained with `--hide-past-proprio`, against each other and against
+    their intact twins. The past proprio states where the cube or nut started outright; without it the
+    memory must come from the frames' embeddings."""
+    md = ["\nThe same two heads trained with `head.py --hide-past-proprio` (a diagnostic): every past observation "
+          "token has its proprio zeroed, in training and at test time, so the memory must come from the frames. "
+          "B = 1, chunk 8.\n"]
+    rows, paired, outcomes = [], [], {}
+    for task in TASKS:
+        got = {(kind, how): doc.R.get(task=task, exp=exp, name=f"h16_{kind}{suffix}_s0", samples=1, chunk=8)
+               for kind in ("ptp", "noptp") for how, exp, suffix in (("intact", "main", ""),
+                                                                      ("hidden", "diagnostic", "_hideprop"))}
+        if not any(got[k, "hidden"] for k in ("ptp", "noptp")):
+            continue
+        rows.append([TASK_TITLE[task]] + [cell(got[k]) for k in got])
+        paired += [f"- {TASK_TITLE[task]}, {label}: {paired_line([(got[a], got[b])])}\n" for label, a, b in (
+            ("PTP against no-PTP, past proprio hidden", ("ptp", "hidden"), ("noptp", "hidden")),
+            ("PTP, intact against hidden", ("ptp", "intact"), ("ptp", "hidden")),
+            ("no-PTP, intact against hidden", ("noptp", "intact"), ("noptp", "hidden")))]
+        outcomes[task] = {f"{'PTP' if k == 'ptp' else 'no-PTP'}, {how}": [got[k, how]] for k, how in got}
+    if not rows:
+        return md + ["\n— (`python -m repro.experiments --only diagnostic`)\n"]
+    md.append(table(["task", "PTP intact", "PTP past proprio hidden", "no-PTP intact", "no-PTP past proprio hidden"],
+                    rows))
+    md.append("\nPaired by held-out seed:\n\n" + "".join(paired))
+    md += [f"\nHow the episodes ended, {TASK_TITLE[task]}:\n\n" + outcome_table(o, first="head") + "\n"
+           for task, o in outcomes.items()]
     return md
 
 
