@@ -350,6 +350,21 @@ def variant_section(doc) -> list:
     return md
 
 
+MECHANISM_COLUMNS = ["past", "random past", "chunk", "chunk, past given", "reliance"]
+
+
+def mechanism_cells(doc, task, name) -> list:
+    """A head's entry in runs/<task>/mechanism.json as MECHANISM_COLUMNS cells; dashes unless it was measured on
+    the head file that is there now."""
+    r = ((read_json(os.path.join(doc.cfg.runs, task, "mechanism.json")) or {}).get("results", {})).get(name)
+    path = os.path.join(doc.cfg.runs, task, f"head_{name}.pt")
+    if not (r and os.path.exists(path) and r.get("head_hash") == cli.file_hash(path)):
+        return ["—"] * len(MECHANISM_COLUMNS)
+    fmt = lambda v: "—" if v is None else f"{v:.4f}"
+    return [fmt(r[k]) if k in r else "—" for k in ("past_mse", "random_past_mse", "chunk_mse", "chunk_mse_past_given",
+                                                    "reliance")]
+
+
 def mechanism_section(doc) -> list:
     """The past slots and the executed chunk of each main-table head (seed 0), from runs/<task>/mechanism.json."""
     md = ["\n## The mechanism: what the past slots hold, and the executed chunk\n\nOn held-out expert "
@@ -360,19 +375,10 @@ def mechanism_section(doc) -> list:
           "given the true past actions noised to each denoising step (the no-PTP training input). `reliance`: "
           "the current and future tokens' training loss with pure noise in the past slots, over the loss with "
           "the noised true past (1: the past inputs are ignored).\n"]
-    fmt = lambda v: "—" if v is None else f"{v:.4f}"
     for task in TASKS + VARIANT_TASKS:
-        got = (read_json(os.path.join(doc.cfg.runs, task, "mechanism.json")) or {}).get("results", {})
-        rows = []
-        for label, kw in MAIN:
-            name = plan_name(doc.plan, task, "main", kw, 0)
-            r, path = got.get(name), os.path.join(doc.cfg.runs, task, f"head_{name}.pt")
-            r = r if r and os.path.exists(path) and r.get("head_hash") == cli.file_hash(path) else None  # current only
-            rows.append([label] + ([fmt(r["past_mse"]), fmt(r["random_past_mse"]), fmt(r["chunk_mse"]),
-                                    fmt(r.get("chunk_mse_past_given")), fmt(r.get("reliance"))] if r else ["—"] * 5))
+        rows = [[label] + mechanism_cells(doc, task, plan_name(doc.plan, task, "main", kw, 0)) for label, kw in MAIN]
         if any(row[1] != "—" for row in rows):
-            md.append(f"**{TASK_TITLE[task]}**:\n\n" + table(["head", "past", "random past", "chunk",
-                                                                "chunk, past given", "reliance"], rows) + "\n")
+            md.append(f"**{TASK_TITLE[task]}**:\n\n" + table(["head"] + MECHANISM_COLUMNS, rows) + "\n")
         else:
             md.append(f"**{TASK_TITLE[task]}**: — (`python -m repro.mechanism --task {task}`)\n")
         md.append(past_given_line(doc, task))
@@ -474,28 +480,28 @@ def verification_section(doc) -> list:
           f"`--no-obs-mask` (our variant: each past token also reads the frames after its time), in the same "
           f"closed loop; and an under-trained head ({UNDER_TRAINED_STEPS} steps instead of "
           f"{doc.cfg.head_steps}) at chunk 8 with the default sampler. B = 1 is plain sampling.\n"]
-    pooled = {c: [] for c in VERIFY_COMPARISONS}
+    pooled = {(s[0], c): [] for s in verify_settings() for c in VERIFY_COMPARISONS}
     for task in TASKS:
         lines, pairs = verification_task(doc, task)
         md += lines
-        for c in VERIFY_COMPARISONS:
-            pooled[c] += pairs[c]
-    md.append("All tasks pooled (this treats the same held-out seeds at several B as independent episodes, which "
-              "they are not quite: read it as a summary, not an exact test):\n\n"
-              + "".join(f"- {c}: {paired_line(pooled[c])}\n" for c in VERIFY_COMPARISONS))
+        for key in pooled:
+            pooled[key] += pairs[key]
+    md.append("Each setting, all tasks pooled (this treats the same held-out seeds at several B as independent "
+              "episodes, which they are not quite: read it as a summary, not an exact test):\n\n"
+              + "".join(f"- {setting}: {c}: {paired_line(pairs)}\n" for (setting, c), pairs in pooled.items()))
     return md
 
 
 def verification_task(doc, task):
-    """One task's verification table, pairs, outcomes and figure -> (markdown lines, {comparison: pairs})."""
-    rows, series, outcomes, pairs, lines = [], {}, {}, {c: [] for c in VERIFY_COMPARISONS}, []
+    """One task's verification table, pairs, outcomes and figure -> (markdown lines, {(setting, comparison): pairs})."""
+    rows, series, outcomes, pairs, lines = [], {}, {}, {}, []
     picked = {}  # head name -> its PTP pick at each B: the mask's own comparison, at the same B
     for setting, name, chunk, sampler, budgets in verify_settings():
         got = {sel: [doc.R.get(task=task, exp="verify", name=name, chunk=chunk, samples=b, sampler=sampler,
                                select="ptp" if b == 1 else sel) for b in budgets] for sel in ("ptp", "random")}
         picked[name] = got["ptp"]
         for c, pair in verify_pairs(got, budgets).items():
-            pairs[c] += pair
+            pairs[setting, c] = pair
             lines.append(f"- {setting}: {c}: {paired_line(pair)}\n")
         outcomes[f"{setting}, B=1"] = got["ptp"][:1]   # which failures a pick removes: memory or manipulation
         outcomes.update({f"{setting}, {sel} pick, B = {', '.join(map(str, budgets[1:]))}": got[sel][1:]
@@ -643,6 +649,12 @@ def hidden_proprio_lines(doc) -> list:
     md.append("\nPaired by held-out seed:\n\n" + "".join(paired))
     md += [f"\nHow the episodes ended, {TASK_TITLE[task]}:\n\n" + outcome_table(o, first="head") + "\n"
            for task, o in outcomes.items()]
+    heads = [(f"{'PTP' if k == 'ptp' else 'no-PTP'}, {how}", f"h16_{k}{suffix}_s0") for k in ("ptp", "noptp")
+             for how, suffix in (("intact", ""), ("past proprio hidden", "_hideprop"))]
+    md.append("\nThe mechanism of the four heads (`python -m repro.mechanism --task T`, as in its section above):\n\n"
+              + table(["task", "head"] + MECHANISM_COLUMNS,
+                      [[TASK_TITLE[task], label] + mechanism_cells(doc, task, name) for task in outcomes
+                       for label, name in heads]) + "\n")
     return md
 
 
