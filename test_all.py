@@ -7,9 +7,11 @@ import json
 import math
 import os
 import signal
+import struct
 import subprocess
 import sys
 import time
+import zipfile
 from dataclasses import replace
 
 os.environ.setdefault("MUJOCO_GL", "egl")  # as sim.py does, but mujoco is imported here first: without it, a shell
@@ -959,8 +961,12 @@ def damage(path, how):
     b = bytearray(open(path, "rb").read())
     if how == "truncate":
         b = b[:len(b) // 2]
-    else:  # flip one byte in the middle: inside the tensors / images, where a zip's structure still parses
-        b[len(b) // 2] ^= 0xFF
+    else:  # flip one byte in the middle of the largest member's data (the tensors, the images), where the
+        # zip's structure still parses; PITFALL: the file's middle byte may be record padding no CRC covers
+        with zipfile.ZipFile(path) as zf:
+            member = max(zf.infolist(), key=lambda i: i.compress_size)
+        name_len, extra_len = struct.unpack("<HH", b[member.header_offset + 26:member.header_offset + 30])
+        b[member.header_offset + 30 + name_len + extra_len + member.compress_size // 2] ^= 0xFF
     open(path, "wb").write(bytes(b))
 
 

@@ -526,8 +526,8 @@ def test_experiments_tiny_main_table_and_report(tiny_table, capsys):
     assert sum(int(x) for x in ptp_ends.strip("| ").split(" | ")[2:] if x) == 2
     assert os.path.exists(os.path.join(docs, "fig_main.png"))
     timed = next(l for l in md.splitlines() if l.startswith("| main | "))      # wall time: only what ran counts
-    assert timed.endswith(" min | — | — |") and "not timed" not in timed, timed
-    assert next(l for l in md.splitlines() if l.startswith("| history | ")) == "| history | — | — | — |"
+    assert timed.endswith(" min | — | — | — |") and "not timed" not in timed, timed  # lh_aloha's column first
+    assert next(l for l in md.splitlines() if l.startswith("| history | ")) == "| history | — | — | — | — |"
     ledger = json.load(open(os.path.join(runs, "experiments.json")))
     assert len(ledger["jobs"]) == planned and all(j["returncode"] == 0 for j in ledger["jobs"].values())
     def dry_run(*argv):  # in this process: the plan is what is tested, not another interpreter's start
