@@ -181,14 +181,14 @@ def main(cfg):
             emb, cache_hash, src_hash = torch.from_numpy(z["emb"]), cli.file_hash(cache_path), str(z["encoder_hash"])
         feats = torch.cat([emb.float().to(device), proprio], dim=-1)  # (N, E+P): one row per demo frame
         obs_fn, obs_dim = (lambda oi: feats[oi]), feats.shape[1]  # (B, To) -> (B, To, E+P)
+    proprio_cols = (obs_dim - proprio.shape[1], obs_dim)  # a frame's features are (E, P): the proprio is last
     if cfg.past_actions:  # oi[:, -1] is the sample's own frame, so obs_pad[oi[:, -1]] is its padding
         frames_fn, obs_dim = obs_fn, obs_dim + actions.shape[1]
         obs_fn = lambda oi: with_past_actions(frames_fn(oi), actions[oi[:, :-1]], ~win["obs_pad"][oi[:, -1], :-1])
 
-    E = obs_dim - proprio.shape[1] - (actions.shape[1] if cfg.past_actions else 0)  # features: (E, P[, A])
     mcfg = policy.DenoiserConfig(obs_dim, actions.shape[1], To, To + F, cfg.width, cfg.layers, cfg.heads, c,
                                  cfg.regression, obs_mask=not cfg.no_obs_mask, zero_unsupervised=cfg.zero_unsupervised,
-                                 hidden_past=(E, E + proprio.shape[1]) if cfg.hide_past_proprio else ())
+                                 hidden_past=proprio_cols if cfg.hide_past_proprio else ())
     torch.manual_seed(cfg.seed)
     model, sched = policy.Denoiser(mcfg).to(device), diffusion.DiffusionSchedule()
     n_params = sum(p.numel() for p in model.parameters())

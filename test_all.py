@@ -1580,6 +1580,7 @@ def test_hide_past_proprio_hides_the_proprio_columns_and_nothing_else(tmp_path):
     _, _, ckpt = head.load_head(f"{runs}/{task}/head_h4_ptp_pa_hideprop_s0.pt")
     assert tuple(ckpt["model_config"]["hidden_past"]) == (8, 8 + 2)      # E = 8, P = 2, then A = 3
 
+
 def test_past_action_head_evaluates(tiny_runs):
     head.main(head.Config(task="lh_aloha", runs=tiny_runs, history=4, steps=2, batch_size=8, past_actions=True,
                           width=16, layers=1, heads=2))

@@ -629,32 +629,31 @@ def hidden_proprio_lines(doc) -> list:
     md = ["\nThe same two heads trained with `head.py --hide-past-proprio` (a diagnostic): every past observation "
           "token has its proprio zeroed, in training and at test time, so the memory must come from the frames. "
           "B = 1, chunk 8.\n"]
+    hid = "past proprio hidden"
+    heads = {(kind, how): (f"h16_{kind}{suffix}_s0", exp) for kind in ("ptp", "noptp")
+             for how, exp, suffix in (("intact", "main", ""), (hid, "diagnostic", "_hideprop"))}
+    label = lambda kind, how: f"{'PTP' if kind == 'ptp' else 'no-PTP'}, {how}"
     rows, paired, outcomes = [], [], {}
     for task in TASKS:
-        got = {(kind, how): doc.R.get(task=task, exp=exp, name=f"h16_{kind}{suffix}_s0", samples=1, chunk=8)
-               for kind in ("ptp", "noptp") for how, exp, suffix in (("intact", "main", ""),
-                                                                      ("hidden", "diagnostic", "_hideprop"))}
-        if not any(got[k, "hidden"] for k in ("ptp", "noptp")):
+        got = {k: doc.R.get(task=task, exp=exp, name=name, samples=1, chunk=8) for k, (name, exp) in heads.items()}
+        if not any(got[k, hid] for k in ("ptp", "noptp")):
             continue
-        rows.append([TASK_TITLE[task]] + [cell(got[k]) for k in got])
-        paired += [f"- {TASK_TITLE[task]}, {label}: {paired_line([(got[a], got[b])])}\n" for label, a, b in (
-            ("PTP against no-PTP, past proprio hidden", ("ptp", "hidden"), ("noptp", "hidden")),
-            ("PTP, intact against hidden", ("ptp", "intact"), ("ptp", "hidden")),
-            ("no-PTP, intact against hidden", ("noptp", "intact"), ("noptp", "hidden")))]
-        outcomes[task] = {f"{'PTP' if k == 'ptp' else 'no-PTP'}, {how}": [got[k, how]] for k, how in got}
+        rows.append([TASK_TITLE[task]] + [cell(got[k]) for k in heads])
+        paired += [f"- {TASK_TITLE[task]}, {text}: {paired_line([(got[a], got[b])])}\n" for text, a, b in (
+            (f"PTP against no-PTP, {hid}", ("ptp", hid), ("noptp", hid)),
+            ("PTP, intact against hidden", ("ptp", "intact"), ("ptp", hid)),
+            ("no-PTP, intact against hidden", ("noptp", "intact"), ("noptp", hid)))]
+        outcomes[task] = {label(*k): [got[k]] for k in heads}
     if not rows:
         return md + ["\n— (`python -m repro.experiments --only diagnostic`)\n"]
-    md.append(table(["task", "PTP intact", "PTP past proprio hidden", "no-PTP intact", "no-PTP past proprio hidden"],
-                    rows))
+    md.append(table(["task"] + [label(*k).replace(",", "") for k in heads], rows))
     md.append("\nPaired by held-out seed:\n\n" + "".join(paired))
     md += [f"\nHow the episodes ended, {TASK_TITLE[task]}:\n\n" + outcome_table(o, first="head") + "\n"
            for task, o in outcomes.items()]
-    heads = [(f"{'PTP' if k == 'ptp' else 'no-PTP'}, {how}", f"h16_{k}{suffix}_s0") for k in ("ptp", "noptp")
-             for how, suffix in (("intact", ""), ("past proprio hidden", "_hideprop"))]
     md.append("\nThe mechanism of the four heads (`python -m repro.mechanism --task T`, as in its section above):\n\n"
               + table(["task", "head"] + MECHANISM_COLUMNS,
-                      [[TASK_TITLE[task], label] + mechanism_cells(doc, task, name) for task in outcomes
-                       for label, name in heads]) + "\n")
+                      [[TASK_TITLE[task], label(*k)] + mechanism_cells(doc, task, name) for task in outcomes
+                       for k, (name, _) in heads.items()]) + "\n")
     return md
 
 
