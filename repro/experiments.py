@@ -28,6 +28,7 @@ Run from the repository root:
     python -m repro.experiments --only main --task lh_square  # one task
     python -m repro.experiments --only main --seeds 3 --family diffusion   # + seeds 1, 2 of the diffusion rows
     python -m repro.experiments --only main --seeds 3 --rows h16_ptp,h16_noptp   # + seeds 1, 2 of two rows
+    python -m repro.experiments --only diagnostic --seeds 3   # + seeds 1, 2 of the hidden-proprio pair
     python -m repro.experiments                               # everything (see README for the times)
     python -m repro.experiments --report                      # only rewrite docs/results.md and its figures
     python -m repro.experiments --dry-run                     # list the jobs still to run, run nothing

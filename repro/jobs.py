@@ -55,7 +55,8 @@ class Config:
     only: str = field(default="", metadata={"help": f"comma-separated experiments (default all): {', '.join(EXPERIMENTS)}"})
     task: str = field(default="", metadata={"help": f"comma-separated tasks (default all): {', '.join(TASKS)}; "
                                                   f"or, for the main table only, {', '.join(VARIANT_TASKS)}"})
-    seeds: int = field(default=1, metadata={"help": "training seeds of the main table's heads (paper: 3)"})
+    seeds: int = field(default=1, metadata={"help": "training seeds of the main table's heads, of the budget rows "
+                                                    "and of the diagnostic's hidden-proprio pair (paper: 3)"})
     family: str = field(default="", metadata={"help": "main table: train only the 'diffusion' or the 'regression' "
                                                       "rows (default both)"})
     rows: str = field(default="", metadata={"help": "main table: train only these comma-separated rows, by their "
@@ -303,8 +304,9 @@ def build_plan(cfg: Config, experiments, tasks) -> Plan:
                     for mode in ("none", "shuffle", "truncate"):
                         p.eval(task, exp, h, corrupt=mode)
                 p.eval(task, exp, p.head(task, exp, 2))
-                for c in (-1, 0):  # both trained with the past proprio hidden: the memory must come from the frames
-                    p.eval(task, exp, p.head(task, exp, 16, past_tokens=c, hide_past_proprio=True))
+                for seed in range(cfg.seeds):  # --seeds as in main, for the pair trained with the past proprio
+                    for c in (-1, 0):          # hidden: the memory must come from the frames
+                        p.eval(task, exp, p.head(task, exp, 16, past_tokens=c, hide_past_proprio=True, seed=seed))
             elif exp == "verify":
                 heads = {"h16_ptp_s0": ptp16, "h16_ptp_nomask_s0": p.head(task, exp, 16, no_obs_mask=True),
                          UNDER_TRAINED: p.head(task, exp, 16, steps=UNDER_TRAINED_STEPS, name=UNDER_TRAINED)}
