@@ -52,7 +52,7 @@ import cli
 import train
 from repro import report
 from repro.jobs import (EXPERIMENTS, MAIN, TASKS, VARIANT_TASKS, Config, Job, Plan, build_plan, canonical_runs,
-                        check_plan_flags, main_row_name, read_json)
+                        check_plan_flags, main_row_name, parse_list, read_json)
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))  # the repository: where the stage scripts are
 
@@ -288,14 +288,6 @@ def dependents(plan, key):
                 out.add(other)
                 todo.append(other)
     return out
-
-
-def parse_list(value, allowed, flag, default=None):
-    items = [v for v in value.split(",") if v] or list(allowed if default is None else default)
-    for v in items:
-        if v not in allowed:
-            raise cli.UserError(f"{flag}: unknown {v!r}; choose from {', '.join(allowed)}")
-    return items
 
 
 def main(cfg: Config):

@@ -351,6 +351,15 @@ def canonical_runs(folder):
     return os.path.abspath(folder) if rel == ".." or rel.startswith(".." + os.sep) else rel
 
 
+def parse_list(value, allowed, flag, default=None):
+    """A comma-separated flag -> its items, each one of allowed (empty: default, else all of allowed)."""
+    items = [v for v in value.split(",") if v] or list(allowed if default is None else default)
+    for v in items:
+        if v not in allowed:
+            raise cli.UserError(f"{flag}: unknown {v!r}; choose from {', '.join(allowed)}")
+    return items
+
+
 def check_plan_flags(cfg):
     """The flags that shape the plan, checked before anything is read or run (experiments.py and report.py)."""
     cli.check_range("--seeds", cfg.seeds, 1, 10)

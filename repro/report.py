@@ -9,6 +9,7 @@ paired counts the README quotes beside its tables. From the repository root:
 
     python -m repro.report                   # rewrite docs/results.md from what exists under runs/
     python -m repro.report --runs runs_b64 --head-batch 64 --docs /tmp/docs_b64   # another run's report
+    python -m repro.report --only diagnostic  # rewrite section 7 alone, keep the others as they stand
     python -m repro.report --pairs runs/lh_square/eval_h16_ptp_s0_1.json:runs/lh_square/eval_h16_noptp_s0_1.json
 """
 from __future__ import annotations
@@ -17,6 +18,7 @@ import collections
 import math
 import os
 import platform
+import re
 import sys
 import time
 from dataclasses import dataclass, field, replace
@@ -248,9 +250,13 @@ def check_docs_writable(cfg):
 def write_all(cfg) -> str:
     """The report of every experiment and task, at least the paper's REPORT_SEEDS head seeds (what is missing
     says so), from what exists under cfg.runs -> the path of results.md."""
-    full = build_plan(replace(cfg, seeds=max(cfg.seeds, REPORT_SEEDS), family="", rows=""), EXPERIMENTS,
+    return write(cfg, full_plan(cfg), os.path.join(cfg.runs, "experiments.json"))
+
+
+def full_plan(cfg):
+    """Every experiment's jobs on every task, at least REPORT_SEEDS head seeds: what the report can show."""
+    return build_plan(replace(cfg, seeds=max(cfg.seeds, REPORT_SEEDS), family="", rows=""), EXPERIMENTS,
                       TASKS + VARIANT_TASKS)
-    return write(cfg, full, os.path.join(cfg.runs, "experiments.json"))
 
 
 def write(cfg, plan, ledger_path) -> str:
@@ -258,13 +264,48 @@ def write(cfg, plan, ledger_path) -> str:
     doc = Doc(Results(plan), plan, docs_dir(cfg))
     ledger = read_json(ledger_path) or {}
     md = header(doc)
-    for section in (main_table, variant_section, mechanism_section, predictability_section, history_section, verification_section, caching_section,
-                    ablations_section, diagnostic_section, budget_section):
+    for _, section, _ in SECTIONS:
         md += section(doc)
-    md += wall_times(doc, ledger)
-    md.append("\n## Every command\n\n```\n" + "\n".join(j.command for j in plan.jobs.values()) + "\n```\n")
+    md += wall_times(doc, ledger) + every_command(plan)
     path = os.path.join(doc.out, "results.md")
     cli.atomic_write_bytes(path, "\n".join(md).encode())
+    return path
+
+
+def every_command(plan) -> list:
+    return ["\n## Every command\n\n```\n" + "\n".join(j.command for j in plan.jobs.values()) + "\n```\n"]
+
+
+def rewrite_sections(cfg, only) -> str:
+    """Rewrite the sections of the experiments in `only` (and the list of commands, which the plan alone
+    makes) inside the existing results.md, and keep every other section as it stands: after rerunning one
+    experiment on a machine that lacks the others' artefacts. The header says which sections were rewritten
+    when. -> the file's path."""
+    path = os.path.join(docs_dir(cfg), "results.md")
+    try:
+        old = open(path).read()
+    except OSError:
+        raise cli.UserError(f"--only: {path} does not exist; run `python -m repro.report` without --only first")
+    blocks = re.split(r"(?m)^(?=## )", old)  # [header, "## 1. ...", "## 1b. ...", ...]
+    plan = full_plan(cfg)
+    doc = Doc(Results(plan), plan, docs_dir(cfg))
+    new = {heading: "\n".join(section(doc)).lstrip("\n") + "\n" for exp, section, heading in SECTIONS
+           if exp in only}
+    new["## Every command"] = "\n".join(every_command(plan)).lstrip("\n")
+    for heading, text in new.items():
+        at = [i for i, b in enumerate(blocks) if b.startswith(heading)]
+        if len(at) != 1:
+            raise cli.UserError(f"--only: {path} has no single section '{heading}' to rewrite; run "
+                                f"`python -m repro.report` without --only to write the whole document")
+        blocks[at[0]] = text
+    command = f"`python -m repro.report --only {','.join(only)}`"
+    titles = " and ".join(f"'{text.splitlines()[0][3:]}'" for text in new.values())
+    note = (f"{command} rewrote {titles} on {time.strftime('%Y-%m-%d %H:%M')} ({platform.machine()}, "
+            f"{os.cpu_count()} cores) from the artefacts then under `{cfg.runs}/`; the other sections are as the "
+            f"header's run wrote them.\n")
+    kept = [line for line in blocks[0].splitlines(keepends=True) if not line.startswith(command)]  # its last note
+    blocks[0] = "".join(kept).rstrip("\n") + "\n\n" + note + "\n"
+    cli.atomic_write_bytes(path, "".join(blocks).encode())
     return path
 
 
@@ -624,36 +665,39 @@ def diagnostic_section(doc) -> list:
 
 def hidden_proprio_lines(doc) -> list:
     """Section 7, second part: the h16 heads trained with `--hide-past-proprio`, against each other and against
-    their intact twins. The past proprio states where the cube or nut started outright; without it the
-    memory must come from the frames' embeddings."""
+    their intact twins (the main table's heads), every head seed that exists. The past proprio states where the
+    cube or nut started outright; without it the memory must come from the frames' embeddings."""
     md = ["\nThe same two heads trained with `head.py --hide-past-proprio` (a diagnostic): every past observation "
           "token has its proprio zeroed, in training and at test time, so the memory must come from the frames. "
-          "B = 1, chunk 8.\n"]
+          "B = 1, chunk 8; head seeds 1 and 2 come from `--seeds 3` (the intact ones from the main table's).\n"]
     hid = "past proprio hidden"
-    heads = {(kind, how): (f"h16_{kind}{suffix}_s0", exp) for kind in ("ptp", "noptp")
-             for how, exp, suffix in (("intact", "main", ""), (hid, "diagnostic", "_hideprop"))}
+    kinds = [(kind, how, exp, suffix) for kind in ("ptp", "noptp")
+             for how, exp, suffix in (("intact", "main", ""), (hid, "diagnostic", "_hideprop"))]
+    name = lambda kind, suffix, s: f"h16_{kind}{suffix}_s{s}"
     label = lambda kind, how: f"{'PTP' if kind == 'ptp' else 'no-PTP'}, {how}"
-    rows, paired, outcomes = [], [], {}
+    rows, paired, outcomes, mech = [], [], {}, []
     for task in TASKS:
-        got = {k: doc.R.get(task=task, exp=exp, name=name, samples=1, chunk=8) for k, (name, exp) in heads.items()}
-        if not any(got[k, hid] for k in ("ptp", "noptp")):
+        got = {(kind, how): [doc.R.get(task=task, exp=exp, name=name(kind, suffix, s), samples=1, chunk=8)
+                             for s in range(doc.cfg.seeds)] for kind, how, exp, suffix in kinds}
+        if not any(got["ptp", hid] + got["noptp", hid]):
             continue
-        rows.append([TASK_TITLE[task]] + [cell(got[k]) for k in heads])
-        paired += [f"- {TASK_TITLE[task]}, {text}: {paired_line([(got[a], got[b])])}\n" for text, a, b in (
-            (f"PTP against no-PTP, {hid}", ("ptp", hid), ("noptp", hid)),
-            ("PTP, intact against hidden", ("ptp", "intact"), ("ptp", hid)),
-            ("no-PTP, intact against hidden", ("noptp", "intact"), ("noptp", hid)))]
-        outcomes[task] = {label(*k): [got[k]] for k in heads}
+        rows.append([TASK_TITLE[task]] + [seeds_cell(v) for v in got.values()])
+        paired += [f"- {TASK_TITLE[task]}, {text}, seed by seed: {paired_line(zip(got[a], got[b]))}\n"
+                   for text, a, b in ((f"PTP against no-PTP, {hid}", ("ptp", hid), ("noptp", hid)),
+                                      ("PTP, intact against hidden", ("ptp", "intact"), ("ptp", hid)),
+                                      ("no-PTP, intact against hidden", ("noptp", "intact"), ("noptp", hid)))]
+        outcomes[task] = {label(*k): v for k, v in got.items()}
+        mech += [[TASK_TITLE[task], label(kind, how), s] + mechanism_cells(doc, task, name(kind, suffix, s))
+                 for s in range(doc.cfg.seeds) if got["ptp", hid][s] or got["noptp", hid][s]
+                 for kind, how, _, suffix in kinds]  # the seeds whose hidden pair was run
     if not rows:
         return md + ["\n— (`python -m repro.experiments --only diagnostic`)\n"]
-    md.append(table(["task"] + [label(*k).replace(",", "") for k in heads], rows))
-    md.append("\nPaired by held-out seed:\n\n" + "".join(paired))
-    md += [f"\nHow the episodes ended, {TASK_TITLE[task]}:\n\n" + outcome_table(o, first="head") + "\n"
-           for task, o in outcomes.items()]
-    md.append("\nThe mechanism of the four heads (`python -m repro.mechanism --task T`, as in its section above):\n\n"
-              + table(["task", "head"] + MECHANISM_COLUMNS,
-                      [[TASK_TITLE[task], label(*k)] + mechanism_cells(doc, task, name) for task in outcomes
-                       for k, (name, _) in heads.items()]) + "\n")
+    md.append(table(["task"] + [label(k, h).replace(",", "") for k, h, _, _ in kinds], rows))
+    md.append("\nPaired by held-out seed, each head seed's two heads:\n\n" + "".join(paired))
+    md += [f"\nHow the episodes ended, {TASK_TITLE[task]}, every head seed pooled:\n\n"
+           + outcome_table(o, first="head") + "\n" for task, o in outcomes.items()]
+    md.append("\nThe mechanism of these heads (`python -m repro.mechanism --task T`, as in its section above):\n\n"
+              + table(["task", "head", "seed"] + MECHANISM_COLUMNS, mech) + "\n")
     return md
 
 
@@ -697,6 +741,14 @@ def budget_task(doc, task, recipes, show) -> list:
         md.append(f"- {a} at {show(ra)} against {b} at {show(rb)}, seed by seed: "
                   f"{paired_line(zip(got[a, ra], got[b, rb]))}")
     return md + [""]
+
+
+SECTIONS = (  # (the experiment that makes it, its writer, how its heading starts), in the document's order
+    ("main", main_table, "## 1. "), ("main", variant_section, "## 1b. "), ("main", mechanism_section, "## The mechanism"),
+    ("predictability", predictability_section, "## 2. "), ("history", history_section, "## 3. "),
+    ("verify", verification_section, "## 4. "), ("caching", caching_section, "## 5. "),
+    ("ablations", ablations_section, "## 6. "), ("diagnostic", diagnostic_section, "## 7. "),
+    ("budget", budget_section, "## 8. "))
 
 
 def wall_times(doc, ledger) -> list:
@@ -748,6 +800,10 @@ class Config:
     head_batch: int = field(default=jobs.Config.head_batch, metadata={"help": "samples per step of every head"})
     encoder_steps: int = field(default=jobs.Config.encoder_steps, metadata={"help": "optimiser steps of every "
                                                                                     "encoder"})
+    only: str = field(default="", metadata={"help": f"comma-separated experiments ({', '.join(EXPERIMENTS)}) "
+                                                    f"whose sections to rewrite in the existing results.md, "
+                                                    f"keeping the others as they stand (empty: "
+                                                    f"the whole document)"})
     pairs: str = field(default="", metadata={"help": f"comma-separated A:B pairs of infer.py eval JSONs to "
                                                      f"compare instead, e.g. {PAIRS_EXAMPLE}"})
 
@@ -759,8 +815,9 @@ def main(cfg: Config):
                            gifs=cfg.gifs, head_steps=cfg.head_steps, head_batch=cfg.head_batch,
                            encoder_steps=cfg.encoder_steps)
     check_plan_flags(plan_cfg)
+    only = jobs.parse_list(cfg.only, EXPERIMENTS, "--only") if cfg.only else []
     check_docs_writable(plan_cfg)
-    path = write_all(plan_cfg)
+    path = rewrite_sections(plan_cfg, only) if only else write_all(plan_cfg)
     print(f"report -> {os.path.relpath(path)}")
     return path
 

@@ -198,7 +198,7 @@ def test_experiments_plan_pairs_every_policy_and_shares_jobs(monkeypatch):
         assert argv[argv.index("--episodes") + 1] == "50" and "--seed" not in argv
         assert e["head_key"] in plan.jobs[e["key"]].deps
     with pytest.raises(cli.UserError, match="--only"):
-        experiments.parse_list("main,nope", jobs.EXPERIMENTS, "--only")
+        jobs.parse_list("main,nope", jobs.EXPERIMENTS, "--only")
     rows = jobs.build_plan(jobs.Config(seeds=3, rows="h16_ptp,h16_reg_noptp"), ["main"], ["lh_square"])
     assert [e["name"] for e in rows.evals] == [f"h16_{k}_s{s}" for s in range(3) for k in ("ptp", "reg_noptp")]
     assert [jobs.main_row_name("x", kw) for _, kw in jobs.MAIN] == [
@@ -547,6 +547,33 @@ def test_experiments_tiny_main_table_and_report(tiny_table, capsys):
     # --head-batch reaches every head's command and check: every head is due again
     out = dry_run(*args, "--head-batch", "5")
     assert f"{n} to run" in out and out.count("--batch-size 5") == n, out[-2000:]
+
+
+def test_report_only_rewrites_the_named_sections(tiny_table, tmp_path):
+    """--only diagnostic on a machine without the other experiments' artefacts: section 7 and the command list
+    are rewritten, every other section and figure stays byte for byte, and the header says what was rewritten."""
+    (runs, _), args = tiny_table, tiny_table_args(tiny_table[0])
+    docs, empty = str(tmp_path / "docs"), str(tmp_path / "runs")
+    os.makedirs(empty)
+    report.main(report.Config(runs=runs, docs=docs, episodes=2, head_steps=3, encoder_steps=3))  # the tiny table's
+    before, fig = open(os.path.join(docs, "results.md")).read(), open(os.path.join(docs, "fig_main.png"), "rb").read()
+    for _ in range(2):  # twice: the header keeps one note for the same --only
+        report.main(report.Config(runs=empty, docs=docs, episodes=2, head_steps=3, encoder_steps=3, only="diagnostic"))
+    after = open(os.path.join(docs, "results.md")).read()
+    block = lambda md, h: md[md.index(h):md.index("\n## ", md.index(h) + 1)]
+    assert block(after, "## 1. ") == block(before, "## 1. ") and "/2, CI" in block(after, "## 1. ")
+    assert block(after, "## Wall time") == block(before, "## Wall time")
+    assert block(after, "## 7. ") != block(before, "## 7. ") and "/2, CI" not in block(after, "## 7. ")
+    assert after.count("`python -m repro.report --only diagnostic` rewrote '7. ") == 1
+    assert f"--runs {empty}" in after[after.index("## Every command"):]
+    assert open(os.path.join(docs, "fig_main.png"), "rb").read() == fig
+    with pytest.raises(cli.UserError, match="--only: unknown 'nope'"):
+        report.main(report.Config(runs=empty, docs=docs, only="nope"))
+    with pytest.raises(cli.UserError, match="without --only"):
+        report.main(report.Config(runs=empty, docs=str(tmp_path), only="main"))
+    open(os.path.join(docs, "results.md"), "w").write(before.replace("## 7. ", "## 9. "))
+    with pytest.raises(cli.UserError, match="no single section '## 7. '"):
+        report.main(report.Config(runs=empty, docs=docs, only="diagnostic"))
 
 
 def test_report_shows_the_mean_and_spread_of_several_seeds():
