@@ -1255,6 +1255,8 @@ def test_encoder_interrupt_then_resume_is_bit_identical(tmp_path, monkeypatch):
     assert_same_weights(state_of(f"{runs_a}/{task}/encoder.pt", "encoder"),
                         state_of(f"{runs_b}/{task}/encoder.pt", "encoder"))
     assert not os.path.exists(f"{runs_b}/{task}/encoder.resume.pt")
+    # the one thing a seed does not pin: the thread count orders the float sums, so the checkpoint records it
+    assert torch.load(f"{runs_b}/{task}/encoder.pt", weights_only=False)["torch_threads"] == torch.get_num_threads()
 
 
 def test_nan_loss_stops_and_keeps_the_good_checkpoint(tmp_path, monkeypatch):

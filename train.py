@@ -215,7 +215,9 @@ def load_resume(path, run_config):
 
 
 def save_final(ckpt, path, resume_path):
-    """Write the finished checkpoint, then drop the resumable state it supersedes (in that order)."""
-    cli.atomic_save(ckpt, path)
+    """Write the finished checkpoint, then drop the resumable state it supersedes (in that order). It records the
+    torch threads of the run that finished it: another thread count sums floats in another order, so the same
+    seed gives other weights."""
+    cli.atomic_save({**ckpt, "torch_threads": torch.get_num_threads()}, path)
     if os.path.exists(resume_path):
         os.remove(resume_path)
