@@ -638,7 +638,9 @@ def diagnostic_section(doc) -> list:
     """Section 7: the h16 heads with their history intact, shuffled or truncated, beside the no-history head."""
     md = ["\n## 7. Does the policy use its history? (ours)\n\nThe h16 heads evaluated with their past frames "
           "shuffled, or truncated to the last two (`infer.py --corrupt-history`), beside the no-history "
-          "head. A policy that relies on its memory should fall towards the no-history level.\n"]
+          "head. A policy that relies on its memory should fall towards the no-history level; it can fall below it, "
+          "since both corruptions leave the training distribution (a truncated history looks like an episode's "
+          "first steps at every step).\n"]
     rows, groups, paired = [], {}, []
     modes = (("none", "intact"), ("shuffle", "shuffled"), ("truncate", "truncated"))
     for task in TASKS:
