@@ -446,15 +446,18 @@ def verify_gain_lines(doc) -> list:
             table(["task", "head", "B", "picked", "random", "best", "r"], rows) + "\n"]
 
 
-def past_given_line(doc, task) -> str:
-    """The paper's no-PTP head evaluated with `infer.py --past-given` against its plain evaluation, if run."""
-    name = plan_name(doc.plan, task, "main", dict(MAIN)["Diffusion no-PTP"], 0)
-    path, plain = os.path.join(doc.cfg.runs, task, f"head_{name}.pt"), doc.R.get(task=task, exp="main", name=name)
+def past_given_line(doc, task, name="", exp="main") -> str:
+    """A no-PTP head (default: the main table's) evaluated with `infer.py --past-given` against its plain
+    evaluation, if run: success that comes back when the past slots get the executed actions is the
+    train/test gap's."""
+    label = f"`{name}`" if name else "The paper's no-PTP head"
+    name = name or plan_name(doc.plan, task, "main", dict(MAIN)["Diffusion no-PTP"], 0)
+    path, plain = os.path.join(doc.cfg.runs, task, f"head_{name}.pt"), doc.R.get(task=task, exp=exp, name=name)
     given = read_json(os.path.join(doc.cfg.runs, task, f"eval_{name}_1_pastgiven.json"))
     if not (given and plain and os.path.exists(path) and given.get("head_hash") == cli.file_hash(path)):
         return ""
     cmd = f"python infer.py --task {task} --head {path} --samples 1 --past-given"
-    return (f"The paper's no-PTP head with its past slots given the executed actions (`{cmd}`): "
+    return (f"{label} with its past slots given the executed actions (`{cmd}`): "
             f"{cell(given)}, against {cell(plain)} without; given against plain, "
             f"{paired_line([(given, plain)])}.\n")
 
@@ -700,7 +703,9 @@ def hidden_proprio_lines(doc) -> list:
            + outcome_table(o, first="head") + "\n" for task, o in outcomes.items()]
     md.append("\nThe mechanism of these heads (`python -m repro.mechanism --task T`, as in its section above):\n\n"
               + table(["task", "head", "seed"] + MECHANISM_COLUMNS, mech) + "\n")
-    return md
+    given = [past_given_line(doc, task, name("noptp", "_hideprop", s), "diagnostic") for task in outcomes
+             for s in range(doc.cfg.seeds)]
+    return md + ["\n" + line for line in given if line]
 
 
 def budget_section(doc) -> list:

@@ -576,6 +576,42 @@ def test_report_only_rewrites_the_named_sections(tiny_table, tmp_path):
         report.main(report.Config(runs=empty, docs=docs, only="diagnostic"))
 
 
+def test_report_hidden_proprio_part_pools_every_head_seed(tmp_path, monkeypatch):
+    """Section 7's hidden-proprio part: a cell per head over its seeds, pairs seed by seed (PTP s against
+    no-PTP s), outcomes pooled, and a hidden no-PTP head's --past-given eval beside its plain one."""
+    runs = str(tmp_path)
+    plan = report.full_plan(jobs.Config(runs=runs))
+    monkeypatch.setattr(report.Results, "current", lambda self, key: True)  # every artefact counts as current
+    wins = {"h16_ptp_hideprop": [1, 1, 1, 0], "h16_noptp_hideprop": [0, 0, 1, 1], "h16_ptp": [1, 1, 1, 1],
+            "h16_noptp": [1, 1, 0, 1]}                                          # 4 episodes each, every seed
+    def write_eval(stem, w):
+        eps = [{"seed": i, "success": x, "outcome": "success" if x else "never lifted"} for i, x in enumerate(w)]
+        json.dump({"success_rate": float(np.mean(w)), "ci95": infer.wilson(sum(w), len(w)), "episodes": eps},
+                  open(stem + ".json", "w"))
+    os.makedirs(os.path.join(runs, "lh_square"))
+    for e in plan.evals:
+        kind = e["name"].rsplit("_s", 1)[0]
+        if e["task"] == "lh_square" and kind in wins and e["corrupt"] == "none" and e["samples"] == 1 \
+                and e["chunk"] == 8 and e["exp"] in ("main", "diagnostic") and e["sampler"] == "ddpm":
+            write_eval(e["stem"], wins[kind])
+    head_path = os.path.join(runs, "lh_square", "head_h16_noptp_hideprop_s1.pt")
+    open(head_path, "wb").write(b"a head")
+    write_eval(os.path.join(runs, "lh_square", "eval_h16_noptp_hideprop_s1_1_pastgiven"), [1, 1, 1, 1])
+    given = json.load(open(os.path.join(runs, "lh_square", "eval_h16_noptp_hideprop_s1_1_pastgiven.json")))
+    json.dump({**given, "head_hash": cli.file_hash(head_path)},
+              open(os.path.join(runs, "lh_square", "eval_h16_noptp_hideprop_s1_1_pastgiven.json"), "w"))
+    md = "\n".join(report.hidden_proprio_lines(report.Doc(report.Results(plan), plan, str(tmp_path))))
+    row = next(l for l in md.splitlines() if l.startswith("| LH Square |"))
+    assert row.count("(3 seeds: ") == 4 and "| 0.75 ± 0.00 (3 seeds" in row and "| 0.50 ± 0.00" in row, row
+    assert not any(l.startswith(("| LH ALOHA |", "| Square |")) for l in md.splitlines())  # not run: no row
+    # per seed, PTP hidden wins episodes 0, 1 and loses 3: 3 seeds pooled -> 6:3
+    assert "PTP against no-PTP, past proprio hidden, seed by seed: 3 paired evals, mean gain +25.0 pts, " \
+           "discordant episodes 6:3" in md
+    assert "| no-PTP, past proprio hidden | 12 | 6 | 6 |" in md                 # 3 seeds x 4 episodes pooled
+    assert "`h16_noptp_hideprop_s1` with its past slots given the executed actions" in md
+    assert "discordant episodes 2:0" in md and md.count("with its past slots given") == 1  # seed 1 only
+
+
 def test_report_shows_the_mean_and_spread_of_several_seeds():
     ev = lambda wins: {"success_rate": np.mean(wins), "ci95": infer.wilson(sum(wins), len(wins)),
                        "episodes": [{"seed": i, "success": w} for i, w in enumerate(wins)]}
