@@ -695,6 +695,7 @@ def hidden_proprio_lines(doc) -> list:
         mech += [[TASK_TITLE[task], label(kind, how), s] + mechanism_cells(doc, task, name(kind, suffix, s))
                  for s in range(doc.cfg.seeds) if got["ptp", hid][s] or got["noptp", hid][s]
                  for kind, how, _, suffix in kinds]  # the seeds whose hidden pair was run
+    mech = [row for row in mech if set(row[3:]) != {"—"}]  # a head not measured (or not trained) has no row
     if not rows:
         return md + ["\n— (`python -m repro.experiments --only diagnostic`)\n"]
     md.append(table(["task"] + [label(k, h).replace(",", "") for k, h, _, _ in kinds], rows))
@@ -702,7 +703,7 @@ def hidden_proprio_lines(doc) -> list:
     md += [f"\nHow the episodes ended, {TASK_TITLE[task]}, every head seed pooled:\n\n"
            + outcome_table(o, first="head") + "\n" for task, o in outcomes.items()]
     md.append("\nThe mechanism of these heads (`python -m repro.mechanism --task T`, as in its section above):\n\n"
-              + table(["task", "head", "seed"] + MECHANISM_COLUMNS, mech) + "\n")
+              + (table(["task", "head", "seed"] + MECHANISM_COLUMNS, mech) if mech else "—") + "\n")
     given = [past_given_line(doc, task, name("noptp", "_hideprop", s), "diagnostic") for task in outcomes
              for s in range(doc.cfg.seeds)]
     return md + ["\n" + line for line in given if line]
