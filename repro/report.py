@@ -302,7 +302,7 @@ def rewrite_sections(cfg, only) -> str:
     titles = " and ".join(f"'{text.splitlines()[0][3:]}'" for text in new.values())
     note = (f"{command} rewrote {titles} on {time.strftime('%Y-%m-%d %H:%M')} ({platform.machine()}, "
             f"{os.cpu_count()} cores) from the artefacts then under `{cfg.runs}/`; the other sections are as the "
-            f"header's run wrote them.\n")
+            f"header's run wrote them. {encoders_line(cfg.runs)}\n")
     kept = [line for line in blocks[0].splitlines(keepends=True) if not line.startswith(command)]  # its last note
     blocks[0] = "".join(kept).rstrip("\n") + "\n\n" + note + "\n"
     cli.atomic_write_bytes(path, "".join(blocks).encode())
@@ -315,7 +315,21 @@ def header(doc) -> list:
             f"({platform.machine()}, {os.cpu_count()} cores, torch {torch.__version__}). Every number below is "
             f"read from a current artefact under `{cfg.runs}/`; `—` means not run yet (`python -m repro.experiments "
             f"--dry-run` lists what is missing). Success rates are over {cfg.episodes} held-out episodes, seeds "
-            f"1,000,000 + i, the SAME seeds for every policy of a task (paired); CI = 95% Wilson interval.\n"]
+            f"1,000,000 + i, the SAME seeds for every policy of a task (paired); CI = 95% Wilson interval. "
+            f"{encoders_line(cfg.runs)}\n"]
+
+
+def encoders_line(runs) -> str:
+    """Which encoder each task's heads sit on (its hash, and the torch threads that trained it): two runs of
+    the same command at other thread counts give other encoders, and the heads' results move with them."""
+    got = []
+    for task in TASKS + VARIANT_TASKS:
+        path = os.path.join(runs, task, "encoder.pt")
+        if os.path.exists(path):
+            n = (jobs._load(path) or {}).get("torch_threads")
+            threads = f"{n} torch thread{'s' * (n != 1)}" if n else "threads not recorded"
+            got.append(f"{task} `{cli.file_hash(path)}` ({threads})")
+    return f"Encoders (file hash): {', '.join(got)}." if got else "No encoder trained yet."
 
 
 def main_results(doc, tasks=TASKS) -> dict:

@@ -556,6 +556,9 @@ def test_report_only_rewrites_the_named_sections(tiny_table, tmp_path):
     docs, empty = str(tmp_path / "docs"), str(tmp_path / "runs")
     os.makedirs(empty)
     report.main(report.Config(runs=runs, docs=docs, episodes=2, head_steps=3, encoder_steps=3))  # the tiny table's
+    enc = os.path.join(runs, "lh_aloha", "encoder.pt")                     # the header names the encoder
+    assert re.search(rf"Encoders \(file hash\): lh_aloha `{cli.file_hash(enc)}` \(\d+ torch threads?\)\.",
+                     open(os.path.join(docs, "results.md")).read())
     before, fig = open(os.path.join(docs, "results.md")).read(), open(os.path.join(docs, "fig_main.png"), "rb").read()
     for _ in range(2):  # twice: the header keeps one note for the same --only
         report.main(report.Config(runs=empty, docs=docs, episodes=2, head_steps=3, encoder_steps=3, only="diagnostic"))
@@ -565,6 +568,7 @@ def test_report_only_rewrites_the_named_sections(tiny_table, tmp_path):
     assert block(after, "## Wall time") == block(before, "## Wall time")
     assert block(after, "## 7. ") != block(before, "## 7. ") and "/2, CI" not in block(after, "## 7. ")
     assert after.count("`python -m repro.report --only diagnostic` rewrote '7. ") == 1
+    assert "wrote them. No encoder trained yet." in after                      # the rewrite's own runs/
     assert f"--runs {empty}" in after[after.index("## Every command"):]
     assert open(os.path.join(docs, "fig_main.png"), "rb").read() == fig
     with pytest.raises(cli.UserError, match="--only: unknown 'nope'"):
