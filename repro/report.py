@@ -287,17 +287,20 @@ def rewrite_sections(cfg, only) -> str:
     except OSError:
         raise cli.UserError(f"--only: {path} does not exist; run `python -m repro.report` without --only first")
     blocks = re.split(r"(?m)^(?=## )", old)  # [header, "## 1. ...", "## 1b. ...", ...]
-    plan = full_plan(cfg)
-    doc = Doc(Results(plan), plan, docs_dir(cfg))
-    new = {heading: "\n".join(section(doc)).lstrip("\n") + "\n" for exp, section, heading in SECTIONS
-           if exp in only}
-    new["## Every command"] = "\n".join(every_command(plan)).lstrip("\n")
-    for heading, text in new.items():
+    chosen = [(section, heading) for exp, section, heading in SECTIONS if exp in only]
+    where = {}
+    for heading in [h for _, h in chosen] + ["## Every command"]:  # all found before any figure is redrawn
         at = [i for i, b in enumerate(blocks) if b.startswith(heading)]
         if len(at) != 1:
             raise cli.UserError(f"--only: {path} has no single section '{heading}' to rewrite; run "
                                 f"`python -m repro.report` without --only to write the whole document")
-        blocks[at[0]] = text
+        where[heading] = at[0]
+    plan = full_plan(cfg)
+    doc = Doc(Results(plan), plan, docs_dir(cfg))
+    new = {heading: "\n".join(section(doc)).lstrip("\n") + "\n" for section, heading in chosen}
+    new["## Every command"] = "\n".join(every_command(plan)).lstrip("\n")
+    for heading, text in new.items():
+        blocks[where[heading]] = text
     command = f"`python -m repro.report --only {','.join(only)}`"
     titles = " and ".join(f"'{text.splitlines()[0][3:]}'" for text in new.values())
     note = (f"{command} rewrote {titles} on {time.strftime('%Y-%m-%d %H:%M')} ({platform.machine()}, "

@@ -576,8 +576,10 @@ def test_report_only_rewrites_the_named_sections(tiny_table, tmp_path):
     with pytest.raises(cli.UserError, match="without --only"):
         report.main(report.Config(runs=empty, docs=str(tmp_path), only="main"))
     open(os.path.join(docs, "results.md"), "w").write(before.replace("## 7. ", "## 9. "))
+    os.remove(os.path.join(docs, "fig_diagnostic.png"))
     with pytest.raises(cli.UserError, match="no single section '## 7. '"):
         report.main(report.Config(runs=empty, docs=docs, only="diagnostic"))
+    assert not os.path.exists(os.path.join(docs, "fig_diagnostic.png"))           # refused before any figure
 
 
 def test_report_hidden_proprio_part_pools_every_head_seed(tmp_path, monkeypatch):
@@ -588,10 +590,10 @@ def test_report_hidden_proprio_part_pools_every_head_seed(tmp_path, monkeypatch)
     monkeypatch.setattr(report.Results, "current", lambda self, key: True)  # every artefact counts as current
     wins = {"h16_ptp_hideprop": [1, 1, 1, 0], "h16_noptp_hideprop": [0, 0, 1, 1], "h16_ptp": [1, 1, 1, 1],
             "h16_noptp": [1, 1, 0, 1]}                                          # 4 episodes each, every seed
-    def write_eval(stem, w):
+    def write_eval(stem, w, **extra):
         eps = [{"seed": i, "success": x, "outcome": "success" if x else "never lifted"} for i, x in enumerate(w)]
-        json.dump({"success_rate": float(np.mean(w)), "ci95": infer.wilson(sum(w), len(w)), "episodes": eps},
-                  open(stem + ".json", "w"))
+        json.dump({"success_rate": float(np.mean(w)), "ci95": infer.wilson(sum(w), len(w)), "episodes": eps,
+                   **extra}, open(stem + ".json", "w"))
     os.makedirs(os.path.join(runs, "lh_square"))
     for e in plan.evals:
         kind = e["name"].rsplit("_s", 1)[0]
@@ -600,10 +602,8 @@ def test_report_hidden_proprio_part_pools_every_head_seed(tmp_path, monkeypatch)
             write_eval(e["stem"], wins[kind])
     head_path = os.path.join(runs, "lh_square", "head_h16_noptp_hideprop_s1.pt")
     open(head_path, "wb").write(b"a head")
-    write_eval(os.path.join(runs, "lh_square", "eval_h16_noptp_hideprop_s1_1_pastgiven"), [1, 1, 1, 1])
-    given = json.load(open(os.path.join(runs, "lh_square", "eval_h16_noptp_hideprop_s1_1_pastgiven.json")))
-    json.dump({**given, "head_hash": cli.file_hash(head_path)},
-              open(os.path.join(runs, "lh_square", "eval_h16_noptp_hideprop_s1_1_pastgiven.json"), "w"))
+    write_eval(os.path.join(runs, "lh_square", "eval_h16_noptp_hideprop_s1_1_pastgiven"), [1, 1, 1, 1],
+               head_hash=cli.file_hash(head_path))
     md = "\n".join(report.hidden_proprio_lines(report.Doc(report.Results(plan), plan, str(tmp_path))))
     row = next(l for l in md.splitlines() if l.startswith("| LH Square |"))
     assert row.count("(3 seeds: ") == 4 and "| 0.75 ± 0.00 (3 seeds" in row and "| 0.50 ± 0.00" in row, row
