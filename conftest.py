@@ -38,7 +38,7 @@ def tiny_runs_steps(runs):
         ["cache.py", "--task", "lh_aloha", "--runs", runs],
         ["head.py", "--task", "lh_aloha", "--history", "4", "--steps", "4", "--batch-size", "8", *TINY_HEAD,
          "--runs", runs],
-        ["infer.py", "--task", "lh_aloha", "--head", os.path.join(runs, "lh_aloha", "head_h4_ptp_s0.pt"),
+        ["infer.py", "--task", "lh_aloha", "--head", os.path.join(runs, "lh_aloha", "head_h4_ptp_w16_l1_nh2_s0.pt"),
          "--episodes", "2", "--samples", "3", "--gifs", "1", "--gif-size", "32", "--runs", runs],
     ]
 

@@ -156,6 +156,20 @@ def load_demos(path: str, images: bool = False, task: str | None = None) -> dict
     return out
 
 
+def first_episodes(demos: dict, n: int) -> dict:
+    """The first n episodes of a demos dict (n = 0: all of them), sliced frame for frame: a smaller dataset
+    as if only n demos had been collected (the paper's LH ALOHA has 50). Its hash stays the file's."""
+    ends = demos["episode_ends"]
+    if n == 0 or n == len(ends):
+        return demos
+    if n > len(ends):
+        raise cli.UserError(f"--episodes {n}: the demos hold only {len(ends)} episodes; pass at most {len(ends)}, "
+                            f"or 0 for all")
+    frames = int(ends[n - 1])
+    sliced = {k: v[:frames] for k, v in demos.items() if k in ("image", "proprio", "action")}
+    return {**demos, **sliced, "episode_ends": ends[:n], "seeds": demos["seeds"][:n]}
+
+
 def write_gif(path: str, frames, fps: int = 10):
     """Frames (T, S, S, 3) uint8 -> an animated GIF, written atomically."""
     from PIL import Image

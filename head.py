@@ -16,6 +16,7 @@ Writes  runs/<task>/head_<name>.pt     name = h16_ptp_s0, h16_noptp_s0, h2_ptp_s
     python head.py --history 2                     # no-history baseline
     python head.py --history 16 --regression       # regression PTP baseline
     python head.py --history 16 --resume           # continue an interrupted run (ends bit-identical)
+    python head.py --history 16 --width 128 --layers 4 --episodes 50   # nearer the paper: a larger decoder, 50 demos
 
 Letters: B batch, To observation steps, s subsample stride, F future tokens, H = To + F action tokens,
 A action dim, E+P features of one observation step.
@@ -79,6 +80,8 @@ class Config:
     hide_past_proprio: bool = field(default=False, metadata={"help": "diagnostic: zero the proprio of every past "
                                                                       "observation token, so that the memory must "
                                                                       "come from the frames"})
+    episodes: int = field(default=0, metadata={"help": "train on the first N demo episodes only (0: all; the "
+                                                        "paper's LH ALOHA has 50)"})
     # ---- model: a compact one, sized to a CPU; defaults in policy.DenoiserConfig
     width: int = field(default=policy.DenoiserConfig.width, metadata={"help": "D: transformer width"})
     layers: int = field(default=policy.DenoiserConfig.layers, metadata={"help": "transformer decoder blocks"})
@@ -118,6 +121,10 @@ def variant_name(cfg):  # h16_ptp_s0, h16_noptp_s0, h16_reg_ptp_c8_s0, h16_ptp_s
     extra += "_nomask" if getattr(cfg, "no_obs_mask", False) else ""
     extra += "_zeroin" if getattr(cfg, "zero_unsupervised", False) and 0 <= c < To - 1 else ""
     extra += "_hideprop" if getattr(cfg, "hide_past_proprio", False) else ""
+    for flag, short in (("width", "w"), ("layers", "l"), ("heads", "nh")):  # a larger decoder: h16_ptp_w128_l4_s0
+        value = getattr(cfg, flag, None)
+        extra += "" if value in (None, getattr(Config, flag)) else f"_{short}{value}"
+    extra += f"_e{cfg.episodes}" if getattr(cfg, "episodes", 0) else ""
     return f"h{To}_{'reg_' if cfg.regression else ''}{kind}{extra}_s{cfg.seed}{'_nocache' if cfg.no_cache else ''}"
 
 
@@ -145,7 +152,7 @@ def check_config(cfg):
     cli.check_range("--lr", cfg.lr, 1e-8, 1.0)
     cli.check_range("--grad-clip", cfg.grad_clip, 1e-8)
     cli.check_range("--ema-power", cfg.ema_power, 1e-3, 1.0)
-    for flag in ("weight_decay", "warmup", "save_every", "seed"):
+    for flag in ("weight_decay", "warmup", "save_every", "seed", "episodes"):
         cli.check_range("--" + flag.replace("_", "-"), getattr(cfg, flag), 0)
     if cfg.name and not re.fullmatch(r"[A-Za-z0-9][A-Za-z0-9_.-]*", cfg.name):
         raise cli.UserError(f"--name {cfg.name!r}: use letters, digits, '_', '-' and '.' only (it names a file)")
@@ -161,6 +168,7 @@ def main(cfg):
     task_dir, name = data.task_dir(cfg.runs, cfg.task), cfg.name or variant_name(cfg)
     cfg = replace(cfg, name=name)  # infer.py checks a head file's name against this
     demos = data.load_demos(data.demos_path(cfg.runs, cfg.task), images=cfg.no_cache, task=cfg.task)
+    demos = data.first_episodes(demos, cfg.episodes)  # the cache keeps every frame: its first rows are these
     data.check_window(To, cfg.subsample, demos["episode_ends"], "lower --subsample or --history")
     cli.check_writable(task_dir)  # now, not after the training
     # (N, A), (N, P) in [-1, 1]; window indices and masks (N, To) / (N, H), one sample per frame
@@ -179,6 +187,7 @@ def main(cfg):
         cache_path = cache.ensure_cache(cfg.runs, cfg.task, device)  # (re)built if missing or stale
         with np.load(cache_path) as z:
             emb, cache_hash, src_hash = torch.from_numpy(z["emb"]), cli.file_hash(cache_path), str(z["encoder_hash"])
+        emb = emb[:len(proprio)]  # (N, E): with --episodes, the first episodes' frames
         feats = torch.cat([emb.float().to(device), proprio], dim=-1)  # (N, E+P): one row per demo frame
         obs_fn, obs_dim = (lambda oi: feats[oi]), feats.shape[1]  # (B, To) -> (B, To, E+P)
     proprio_cols = (obs_dim - proprio.shape[1], obs_dim)  # a frame's features are (E, P): the proprio is last

@@ -31,7 +31,7 @@ import infer
 import policy
 import sim
 import train
-from conftest import run_script
+from conftest import TINY_HEAD, run_script
 
 
 # ==============================================================================================
@@ -779,7 +779,7 @@ def test_main_end_to_end_and_no_cache_matches_cache(tmp_path):
     runs, task = fake_runs(tmp_path)
     base = dict(task=task, runs=runs, history=4, steps=8, batch_size=16, log_every=2, width=16, layers=1, heads=2)
     head.main(head.Config(**base))
-    model, sched, ckpt = head.load_head(f"{runs}/{task}/head_h4_ptp_s0.pt")
+    model, sched, ckpt = head.load_head(f"{runs}/{task}/head_h4_ptp_w16_l1_nh2_s0.pt")
     assert ckpt["config"]["future"] == 16 and ckpt["config"]["past_tokens"] == 3 and ckpt["step"] == 8
     assert ckpt["model_config"]["obs_dim"] == 8 + 2 and ckpt["model_config"]["horizon"] == 20
     assert len(ckpt["curve"]) == 4 and ckpt["cache_hash"] == cli.file_hash(f"{runs}/{task}/cache.npz")
@@ -790,10 +790,10 @@ def test_main_end_to_end_and_no_cache_matches_cache(tmp_path):
     assert cand.shape == (2, 3, 20, 3) and cand.isfinite().all() and cand.abs().max() <= 1
     # the frozen encoder in the loop sees the same inputs as the cache: the same losses
     head.main(head.Config(**base, no_cache=True))
-    ckpt2 = torch.load(f"{runs}/{task}/head_h4_ptp_s0_nocache.pt", weights_only=True)
+    ckpt2 = torch.load(f"{runs}/{task}/head_h4_ptp_w16_l1_nh2_s0_nocache.pt", weights_only=True)
     assert np.allclose([l for _, l, _ in ckpt2["curve"]], [l for _, l, _ in ckpt["curve"]], atol=1e-5)
     head.main(head.Config(**base, past_tokens=0, regression=True))
-    assert torch.load(f"{runs}/{task}/head_h4_reg_noptp_s0.pt", weights_only=True)["model_config"]["regression"]
+    assert torch.load(f"{runs}/{task}/head_h4_reg_noptp_w16_l1_nh2_s0.pt", weights_only=True)["model_config"]["regression"]
 
 
 @pytest.mark.parametrize("kw", [dict(history=16, past_tokens=16), dict(history=3), dict(history=1)])
@@ -810,6 +810,29 @@ def test_variant_names():
     assert head.variant_name(C(history=16, future=16, past_tokens=15, regression=True)) == "h16_reg_ptp_s0"
     assert head.variant_name(C(history=16, future=16, past_tokens=8)) == "h16_ptp_c8_s0"
     assert head.variant_name(C(history=16, future=16, past_tokens=15, no_cache=True, seed=2)) == "h16_ptp_s2_nocache"
+    # a decoder of another size, or fewer demos, never takes the default head's file
+    assert head.variant_name(C(history=16, future=16, past_tokens=0, width=128, layers=4, episodes=50)) \
+        == "h16_noptp_w128_l4_e50_s0"
+    assert head.variant_name(C(history=16, future=16, past_tokens=15, heads=8, episodes=50)) == "h16_ptp_nh8_e50_s0"
+
+
+def test_head_episodes_trains_on_the_first_demos_only(tmp_path):
+    """--episodes N: the dataset, its scaling statistics and the cache rows of the first N episodes, as if only
+    those had been collected; more than there are is a one-line error."""
+    runs, task = fake_runs(tmp_path, n_episodes=6, L=30)
+    demos = data.load_demos(os.path.join(runs, task, "demos.npz"))
+    first = data.first_episodes(demos, 2)
+    assert list(first["episode_ends"]) == [30, 60] and len(first["action"]) == len(first["proprio"]) == 60
+    assert data.first_episodes(demos, 0) is demos and data.first_episodes(demos, 6) is demos
+    base = dict(task=task, runs=runs, history=4, steps=2, batch_size=8, width=16, layers=1, heads=2)
+    head.main(head.Config(episodes=2, **base))
+    ck = torch.load(f"{runs}/{task}/head_h4_ptp_w16_l1_nh2_e2_s0.pt", weights_only=True)
+    want = data.minmax_stats(demos["action"][:60])
+    assert np.allclose(ck["stats"]["action"]["min"], want["min"]) and np.allclose(ck["stats"]["action"]["max"], want["max"])
+    assert not np.allclose(ck["stats"]["action"]["min"], data.minmax_stats(demos["action"])["min"])
+    assert ck["config"]["episodes"] == 2 and ck["demos_hash"] == demos["hash"]
+    with pytest.raises(cli.UserError, match="--episodes 7: the demos hold only 6 episodes"):
+        head.main(head.Config(episodes=7, **base))
 
 
 # ==============================================================================================
@@ -825,18 +848,18 @@ def test_tiny_end_to_end_artefacts(tiny_runs):
     z = np.load(os.path.join(d, "cache.npz"))
     assert z["emb"].shape == (len(demos["image"]), enc.cfg.emb_dim)
     assert str(z["encoder_hash"]) == cli.file_hash(os.path.join(d, "encoder.pt"))
-    h = torch.load(os.path.join(d, "head_h4_ptp_s0.pt"), weights_only=True)
+    h = torch.load(os.path.join(d, "head_h4_ptp_w16_l1_nh2_s0.pt"), weights_only=True)
     assert h["config"]["history"] == 4 and h["config"]["past_tokens"] == 3
     assert h["model_config"]["horizon"] == 4 + data.FUTURE_TOKENS[4]
     assert h["cache_hash"] == cli.file_hash(os.path.join(d, "cache.npz"))
-    ev = json.load(open(os.path.join(d, "eval_h4_ptp_s0_3_n2.json")))
+    ev = json.load(open(os.path.join(d, "eval_h4_ptp_w16_l1_nh2_s0_3_n2.json")))
     assert [e["seed"] for e in ev["episodes"]] == [data.EVAL_SEED_BASE, data.EVAL_SEED_BASE + 1]
     assert all(1 <= e["steps"] <= 160 for e in ev["episodes"])
     lo, hi = ev["ci95"]
     assert 0 <= lo <= ev["success_rate"] <= hi <= 1
-    roll = np.load(os.path.join(d, "eval_h4_ptp_s0_3_n2.npz"))
+    roll = np.load(os.path.join(d, "eval_h4_ptp_w16_l1_nh2_s0_3_n2.npz"))
     assert roll["episode_ends"][-1] == len(roll["action"]) == sum(e["steps"] for e in ev["episodes"])
-    assert any(f.startswith("eval_h4_ptp_s0_3_n2_ep0_") and f.endswith(".gif") for f in os.listdir(d))
+    assert any(f.startswith("eval_h4_ptp_w16_l1_nh2_s0_3_n2_ep0_") and f.endswith(".gif") for f in os.listdir(d))
 
 
 def test_cache_equals_encoder_on_the_same_frames(tiny_runs):
@@ -856,16 +879,16 @@ def test_same_seed_same_rollouts_and_each_episode_its_own_draws(tiny_runs):
     sampler, draws fresh noise at every step). And each episode draws from its own generators: episode 0 of
     the 2-episode run is the 1-episode run's (up to float rounding of the larger batch); with one shared
     generator it would not be."""
-    head = os.path.join(tiny_runs, "lh_aloha", "head_h4_ptp_s0.pt")
+    head = os.path.join(tiny_runs, "lh_aloha", "head_h4_ptp_w16_l1_nh2_s0.pt")
     cfg = infer.Config(task="lh_aloha", runs=tiny_runs, head=head, episodes=2, samples=3, chunk=16, gifs=0, seed=5)
     a = infer.evaluate(cfg, quiet=True)
-    roll = np.load(infer.output_stem(cfg, "h4_ptp_s0") + ".npz")
+    roll = np.load(infer.output_stem(cfg, "h4_ptp_w16_l1_nh2_s0") + ".npz")
     b = infer.evaluate(cfg, quiet=True)
     assert a["episodes"] == b["episodes"] and a["rollouts_hash"] == b["rollouts_hash"]
     assert roll["action"].shape[1] == 8
     one = replace(cfg, episodes=1)
     c = infer.evaluate(one, quiet=True)
-    first = np.load(infer.output_stem(one, "h4_ptp_s0") + ".npz")["action"]
+    first = np.load(infer.output_stem(one, "h4_ptp_w16_l1_nh2_s0") + ".npz")["action"]
     assert c["episodes"][0] == a["episodes"][0]
     assert np.abs(first - roll["action"][:roll["episode_ends"][0]]).max() < 1e-3  # one shared generator: ~1
 
@@ -975,7 +998,7 @@ def bad_runs(tiny_runs, tmp_path_factory):
     """Copies of the tiny runs folder, each with one thing wrong (the fixture's own files stay intact)."""
     root = tmp_path_factory.mktemp("bad")
     src = os.path.join(tiny_runs, "lh_aloha")
-    keep = ["demos.npz", "encoder.pt", "cache.npz", "head_h4_ptp_s0.pt"]
+    keep = ["demos.npz", "encoder.pt", "cache.npz", "head_h4_ptp_w16_l1_nh2_s0.pt"]
 
     def variant(name, files=keep):
         d = root / name / "lh_aloha"
@@ -995,13 +1018,13 @@ def bad_runs(tiny_runs, tmp_path_factory):
     ck["encoder"]["proj.bias"] += 1.0
     cli.atomic_save(ck, str(d / "encoder.pt"))
     d = variant("renamed")                         # an h4 head copied over the default h16 head's name
-    shutil.copy2(d / "head_h4_ptp_s0.pt", d / "head_h16_ptp_s0.pt")
+    shutil.copy2(d / "head_h4_ptp_w16_l1_nh2_s0.pt", d / "head_h16_ptp_s0.pt")
     other = root / "other"
     other.mkdir()
     for how in ("truncate", "flip"):
-        shutil.copy2(os.path.join(src, "head_h4_ptp_s0.pt"), other / f"head_{how}.pt")
+        shutil.copy2(os.path.join(src, "head_h4_ptp_w16_l1_nh2_s0.pt"), other / f"head_{how}.pt")
         damage(str(other / f"head_{how}.pt"), how)
-    ck = torch.load(os.path.join(src, "head_h4_ptp_s0.pt"), weights_only=True)
+    ck = torch.load(os.path.join(src, "head_h4_ptp_w16_l1_nh2_s0.pt"), weights_only=True)
     ck["config"]["task"] = "lh_square"
     torch.save(ck, other / "head_lh_square.pt")
     (root / "a_file").write_text("a regular file: nothing can be created below it")
@@ -1044,6 +1067,8 @@ BAD_INPUT = [  # (script, arguments, runs variant, words the one-line error must
     ("head.py", "--history 4 --width 30", "ok", "multiple of --heads"),
     ("head.py", "--history 4 --name ../x", "ok", "--name"),
     ("head.py", "--history 4 --seed -1", "ok", "--seed must be >= 0"),
+    ("head.py", "--history 4 --episodes -1", "ok", "--episodes must be >= 0"),
+    ("head.py", "--history 4 --episodes 999", "ok", "--episodes 999: the demos hold only"),
     ("head.py", "--history 4 --resume", "ok", "no interrupted run"),
     ("head.py", "--task lh_square --history 4", "ok", "make them with: python data.py --task lh_square"),
     ("head.py", "--history 4", "no_encoder", "make it with: python encoder.py --task lh_aloha"),
@@ -1054,8 +1079,8 @@ BAD_INPUT = [  # (script, arguments, runs variant, words the one-line error must
     ("infer.py", "--task nope", "ok", "unknown --task"),
     ("infer.py", "--samples 0", "ok", "--samples"),
     ("infer.py", "--episodes 0", "ok", "--episodes"),
-    ("infer.py", "--chunk 0 --history 4", "ok", "--chunk"),
-    ("infer.py", "--chunk 18 --history 4", "ok", "between 1 and 17"),
+    ("infer.py", "--chunk 0 --history 4 --head {runs}/lh_aloha/head_h4_ptp_w16_l1_nh2_s0.pt", "ok", "--chunk"),
+    ("infer.py", "--chunk 18 --history 4 --head {runs}/lh_aloha/head_h4_ptp_w16_l1_nh2_s0.pt", "ok", "between 1 and 17"),
     ("infer.py", "--denoise-steps 0", "ok", "--denoise-steps"),
     ("infer.py", "--gifs -1", "ok", "--gifs"),
     ("infer.py", "--history 1", "ok", "--history"),
@@ -1063,13 +1088,13 @@ BAD_INPUT = [  # (script, arguments, runs variant, words the one-line error must
     ("infer.py", "--past-given --samples 3", "ok", "pass --samples 1, not --samples 3"),
     ("infer.py", "", "ok", "make it with: python head.py --task lh_aloha --history 16"),
     ("infer.py", "--head {root}/other/head_lh_square.pt", "ok", "a head for task 'lh_square', not --task 'lh_aloha'"),
-    ("infer.py", "--history 2 --head {runs}/lh_aloha/head_h4_ptp_s0.pt", "ok", "--history 4, not --history 2"),
-    ("infer.py", "", "renamed", "trained as 'h4_ptp_s0'"),
+    ("infer.py", "--history 2 --head {runs}/lh_aloha/head_h4_ptp_w16_l1_nh2_s0.pt", "ok", "--history 4, not --history 2"),
+    ("infer.py", "", "renamed", "trained as 'h4_ptp_w16_l1_nh2_s0'"),
     ("infer.py", "--head {root}/other/head_truncate.pt", "ok", "damaged"),
     ("infer.py", "--head {root}/other/head_flip.pt", "ok", "damaged"),
     ("infer.py", "--head {runs}/lh_aloha/encoder.pt", "ok", "not a valid head checkpoint (it lacks model)"),
-    ("infer.py", "--history 4", "new_encoder", "another encoder"),
-    ("infer.py", "--history 4", "enc_truncated", "damaged"),
+    ("infer.py", "--history 4 --head {runs}/lh_aloha/head_h4_ptp_w16_l1_nh2_s0.pt", "new_encoder", "another encoder"),
+    ("infer.py", "--history 4 --head {runs}/lh_aloha/head_h4_ptp_w16_l1_nh2_s0.pt", "enc_truncated", "damaged"),
 ]
 
 
@@ -1115,7 +1140,8 @@ def test_unwritable_runs_folder_fails_before_any_work(bad_runs, tmp_path):
     shutil.copytree(bad_runs / "ok", runs)
     d = os.path.join(runs, "lh_aloha")
     cases = [["data.py", "--episodes", "1"], ["encoder.py", "--steps", "2"], ["cache.py"],
-             ["head.py", "--history", "4", "--steps", "2"], ["infer.py", "--history", "4", "--episodes", "1"]]
+             ["head.py", "--history", "4", "--steps", "2"], ["infer.py", "--history", "4", "--episodes", "1", "--head",
+              os.path.join(runs, "lh_aloha", "head_h4_ptp_w16_l1_nh2_s0.pt")]]
     before = snapshot(d)
     with unwritable(d):
         results = run_cli_cases([[os.path.join(HERE, c[0]), "--runs", runs] + c[1:] for c in cases])
@@ -1184,10 +1210,10 @@ def test_head_interrupt_then_resume_is_bit_identical(tmp_path, monkeypatch):
     base = dict(history=4, steps=12, batch_size=16, log_every=3, width=16, layers=1, heads=2)
     runs_a, task = fake_runs(tmp_path / "a")
     head.main(head.Config(task=task, runs=runs_a, **base))                 # straight through
-    straight = torch.load(f"{runs_a}/{task}/head_h4_ptp_s0.pt", weights_only=True)
+    straight = torch.load(f"{runs_a}/{task}/head_h4_ptp_w16_l1_nh2_s0.pt", weights_only=True)
 
     runs_b, _ = fake_runs(tmp_path / "b")
-    final, resume = f"{runs_b}/{task}/head_h4_ptp_s0.pt", f"{runs_b}/{task}/head_h4_ptp_s0.resume.pt"
+    final, resume = f"{runs_b}/{task}/head_h4_ptp_w16_l1_nh2_s0.pt", f"{runs_b}/{task}/head_h4_ptp_w16_l1_nh2_s0.resume.pt"
     handler = signal.getsignal(signal.SIGINT)
     sigint_at_call(monkeypatch, 6)                                           # Ctrl-C during step 6
     with pytest.raises(cli.Interrupted, match="at step 6 of 12.*--resume"):
@@ -1213,9 +1239,9 @@ def test_head_interrupt_then_resume_is_bit_identical(tmp_path, monkeypatch):
     with pytest.raises(RuntimeError):
         head.main(head.Config(task=task, runs=runs_c, **base, save_every=4))
     monkeypatch.undo()
-    assert state_of(f"{runs_c}/{task}/head_h4_ptp_s0.resume.pt", "step") == 4
+    assert state_of(f"{runs_c}/{task}/head_h4_ptp_w16_l1_nh2_s0.resume.pt", "step") == 4
     head.main(head.Config(task=task, runs=runs_c, **base, save_every=4, resume=True))
-    assert_same_weights(straight["model"], state_of(f"{runs_c}/{task}/head_h4_ptp_s0.pt", "model"))
+    assert_same_weights(straight["model"], state_of(f"{runs_c}/{task}/head_h4_ptp_w16_l1_nh2_s0.pt", "model"))
 
 
 def test_foreach_update_is_bit_identical_to_loops():
@@ -1264,7 +1290,7 @@ def test_nan_loss_stops_and_keeps_the_good_checkpoint(tmp_path, monkeypatch):
     cfg = head.Config(task=task, runs=runs, history=4, steps=6, batch_size=16, width=16, layers=1, heads=2,
                       save_every=2)
     head.main(cfg)
-    path = f"{runs}/{task}/head_h4_ptp_s0.pt"
+    path = f"{runs}/{task}/head_h4_ptp_w16_l1_nh2_s0.pt"
     before = snapshot(f"{runs}/{task}")
     real = policy.ptp_loss
     calls = []
@@ -1277,7 +1303,7 @@ def test_nan_loss_stops_and_keeps_the_good_checkpoint(tmp_path, monkeypatch):
         head.main(cfg)
     after = snapshot(f"{runs}/{task}")
     assert after[os.path.basename(path)] == before[os.path.basename(path)]  # the good head, untouched
-    resume = torch.load(f"{runs}/{task}/head_h4_ptp_s0.resume.pt", weights_only=True)
+    resume = torch.load(f"{runs}/{task}/head_h4_ptp_w16_l1_nh2_s0.resume.pt", weights_only=True)
     assert resume["step"] == 4 and all(v.isfinite().all() for v in resume["model"].values())  # last good state
 
 
@@ -1287,7 +1313,7 @@ def test_same_seed_same_head_weights(tmp_path):
     for run, seed in (("a", 0), ("b", 0), ("c", 1)):
         runs, task = fake_runs(tmp_path / run)
         head.main(head.Config(task=task, runs=runs, seed=seed, **base))
-        weights.append(state_of(f"{runs}/{task}/head_h4_ptp_s{seed}.pt", "model"))
+        weights.append(state_of(f"{runs}/{task}/head_h4_ptp_w16_l1_nh2_s{seed}.pt", "model"))
     assert_same_weights(weights[0], weights[1])
     assert not all(torch.equal(weights[0][k], weights[2][k]) for k in weights[0])
 
@@ -1298,7 +1324,7 @@ def test_ctrl_c_through_the_cli_saves_a_resumable_state(bad_runs, tmp_path):
     d = os.path.join(runs, "lh_aloha")
     before = snapshot(d)
     p = subprocess.Popen([sys.executable, os.path.join(HERE, "head.py"), "--runs", runs, "--history", "4",
-                          "--steps", "100000", "--batch-size", "4", "--log-every", "5"], cwd=HERE,
+                          "--steps", "100000", "--batch-size", "4", "--log-every", "5", *TINY_HEAD], cwd=HERE,
                          stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
                          env={**os.environ, "OMP_NUM_THREADS": "1", "PYTHONUNBUFFERED": "1"})
     for line in p.stdout:  # wait until training really runs
@@ -1309,9 +1335,9 @@ def test_ctrl_c_through_the_cli_saves_a_resumable_state(bad_runs, tmp_path):
     last = err.replace("\r", "\n").strip().splitlines()[-1]
     assert p.returncode == 130 and "Traceback" not in err, err[-2000:]
     assert last.startswith("error: interrupted at step") and "--resume" in last
-    st = cli.load_torch(os.path.join(d, "head_h4_ptp_s0.resume.pt"), "resume", "-")
+    st = cli.load_torch(os.path.join(d, "head_h4_ptp_w16_l1_nh2_s0.resume.pt"), "resume", "-")
     assert st["step"] >= 5 and st["config"]["steps"] == 100000
-    assert snapshot(d)["head_h4_ptp_s0.pt"] == before["head_h4_ptp_s0.pt"]   # the finished head, untouched
+    assert snapshot(d)["head_h4_ptp_w16_l1_nh2_s0.pt"] == before["head_h4_ptp_w16_l1_nh2_s0.pt"]   # the finished head, untouched
 
 
 def test_eval_names_keep_results_apart():
@@ -1331,10 +1357,10 @@ def test_eval_names_keep_results_apart():
 
 def test_eval_records_what_it_evaluated(tiny_runs):
     d = os.path.join(tiny_runs, "lh_aloha")
-    ev = json.load(open(os.path.join(d, "eval_h4_ptp_s0_3_n2.json")))
-    assert ev["head_hash"] == cli.file_hash(os.path.join(d, "head_h4_ptp_s0.pt"))
+    ev = json.load(open(os.path.join(d, "eval_h4_ptp_w16_l1_nh2_s0_3_n2.json")))
+    assert ev["head_hash"] == cli.file_hash(os.path.join(d, "head_h4_ptp_w16_l1_nh2_s0.pt"))
     assert ev["encoder_hash"] == cli.file_hash(os.path.join(d, "encoder.pt"))
-    assert ev["rollouts_hash"] == cli.file_hash(os.path.join(d, "eval_h4_ptp_s0_3_n2.npz"))
+    assert ev["rollouts_hash"] == cli.file_hash(os.path.join(d, "eval_h4_ptp_w16_l1_nh2_s0_3_n2.npz"))
 
 
 def test_damaged_cache_is_rebuilt(tmp_path, bad_runs, capsys):
@@ -1374,7 +1400,7 @@ def test_history_buffer_equals_reencoding_each_window(tiny_runs, monkeypatch):
     monkeypatch.setattr(policy, "sample_actions", lambda m, sc, tokens, *a, **kw:
                         queries.append(tokens.clone()) or sample_actions(m, sc, tokens, *a, **kw))
     chunk = 4
-    cfg = infer.Config(task="lh_aloha", runs=tiny_runs, head=os.path.join(d, "head_h4_ptp_s0.pt"), episodes=1,
+    cfg = infer.Config(task="lh_aloha", runs=tiny_runs, head=os.path.join(d, "head_h4_ptp_w16_l1_nh2_s0.pt"), episodes=1,
                        samples=2, chunk=chunk, gifs=0, seed=11, method="ddim", denoise_steps=2)  # any sampler will do
     infer.evaluate(cfg, quiet=True)
     enc, _ = load_encoder(os.path.join(d, "encoder.pt"))
@@ -1561,7 +1587,7 @@ def test_past_action_tokens_carry_the_executed_actions(tmp_path, monkeypatch):
     monkeypatch.setattr(train, "fit", spy)
     head.main(head.Config(task=task, runs=runs, history=4, steps=2, batch_size=4, width=16, layers=1, heads=2,
                           past_actions=True))
-    _, _, ckpt = head.load_head(f"{runs}/{task}/head_h4_ptp_pa_s0.pt")
+    _, _, ckpt = head.load_head(f"{runs}/{task}/head_h4_ptp_pa_w16_l1_nh2_s0.pt")
     assert ckpt["model_config"]["obs_dim"] == 8 + 2 + 3 and ckpt["config"]["past_actions"]
     win, actions = seen["win"], seen["actions"]
     for n in (0, 4, 9, 30 + 7):                                        # samples near and far from a start
@@ -1579,14 +1605,14 @@ def test_hide_past_proprio_hides_the_proprio_columns_and_nothing_else(tmp_path):
     runs, task = fake_runs(tmp_path)
     head.main(head.Config(task=task, runs=runs, history=4, steps=2, batch_size=4, width=16, layers=1, heads=2,
                           past_actions=True, hide_past_proprio=True))
-    _, _, ckpt = head.load_head(f"{runs}/{task}/head_h4_ptp_pa_hideprop_s0.pt")
+    _, _, ckpt = head.load_head(f"{runs}/{task}/head_h4_ptp_pa_hideprop_w16_l1_nh2_s0.pt")
     assert tuple(ckpt["model_config"]["hidden_past"]) == (8, 8 + 2)      # E = 8, P = 2, then A = 3
 
 
 def test_past_action_head_evaluates(tiny_runs):
     head.main(head.Config(task="lh_aloha", runs=tiny_runs, history=4, steps=2, batch_size=8, past_actions=True,
                           width=16, layers=1, heads=2))
-    path = os.path.join(tiny_runs, "lh_aloha", "head_h4_ptp_pa_s0.pt")
+    path = os.path.join(tiny_runs, "lh_aloha", "head_h4_ptp_pa_w16_l1_nh2_s0.pt")
     res = infer.evaluate(infer.Config(task="lh_aloha", runs=tiny_runs, head=path, episodes=1, samples=2, gifs=0,
                                       method="ddim", denoise_steps=2), quiet=True)
     assert res["head_config"]["past_actions"] and len(res["episodes"]) == 1

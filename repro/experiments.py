@@ -20,6 +20,9 @@ rewrites the report. A training job killed mid-run continues from its resumable 
                     as inputs with and without PTP (A.3)
     budget          the diffusion rows of the main table again at lr 1e-3 x 6000 and   (ours)
                     x 12000 steps, on the two long-horizon tasks
+    scale           h16 PTP and no-PTP with a larger decoder (width 128, 4 layers) on  (ours)
+                    the paper's demo count (50 for lh_aloha), and the default decoder
+                    on 50 demos, on the two long-horizon tasks
 
 Run from the repository root:
 
@@ -29,6 +32,7 @@ Run from the repository root:
     python -m repro.experiments --only main --seeds 3 --family diffusion   # + seeds 1, 2 of the diffusion rows
     python -m repro.experiments --only main --seeds 3 --rows h16_ptp,h16_noptp   # + seeds 1, 2 of two rows
     python -m repro.experiments --only diagnostic --seeds 3   # + seeds 1, 2 of the hidden-proprio pair
+    python -m repro.experiments --only scale --task lh_aloha  # the larger decoder on 50 demos
     python -m repro.experiments                               # everything (see README for the times)
     python -m repro.experiments --report                      # only rewrite docs/results.md and its figures
     python -m repro.experiments --dry-run                     # list the jobs still to run, run nothing

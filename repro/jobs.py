@@ -25,7 +25,8 @@ import predictability
 
 UNCACHED_STEP_COST = 15  # an h16 --no-cache step costs about 15 cached ones (bench.py measures it): so start_order
 #                          starts the long uncached heads first, not last beside an idle core
-EXPERIMENTS = ("main", "history", "diagnostic", "verify", "predictability", "caching", "ablations", "budget")
+EXPERIMENTS = ("main", "history", "diagnostic", "verify", "predictability", "caching", "ablations", "budget",
+               "scale")
 TASKS = ("lh_aloha", "lh_square", "square")
 VARIANT_TASKS = ("lh_aloha_region",)  # run when named with --task, and for the main table only: the paper code's
                                      # lh_aloha, beside the paper's three tasks, not one of them
@@ -47,6 +48,9 @@ ABLATION_RUNS = "ablation_encoder_noptp"  # runs/<this>/<task>/: an encoder trai
 BUDGETS = ((1e-3, 6000), (1e-3, 12000))  # budget: other (lr, steps) recipes for each diffusion row: a lower lr
                                      # at more steps, to see whether longer training changes the ranking
 BUDGET_TASKS = ("lh_aloha", "lh_square")  # where the 0.90 bar applies
+SCALE_DECODER = {"width": 128, "layers": 4}  # scale: 5x head.py's decoder in parameters, as large as 2 cores
+                                     # train in about an hour; the paper's code has width 256 x 8 layers (9M)
+SCALE_DEMOS = {"lh_aloha": 50, "lh_square": 0}  # the paper's demo counts (LH ALOHA 50, LH Square 100 = all of ours)
 
 
 @dataclass
@@ -56,7 +60,7 @@ class Config:
     task: str = field(default="", metadata={"help": f"comma-separated tasks (default all): {', '.join(TASKS)}; "
                                                   f"or, for the main table only, {', '.join(VARIANT_TASKS)}"})
     seeds: int = field(default=1, metadata={"help": "training seeds of the main table's heads, of the budget rows "
-                                                    "and of the diagnostic's hidden-proprio pair (paper: 3)"})
+                                                    "of the diagnostic's hidden-proprio pair and of the scale pairs (paper: 3)"})
     family: str = field(default="", metadata={"help": "main table: train only the 'diffusion' or the 'regression' "
                                                       "rows (default both)"})
     rows: str = field(default="", metadata={"help": "main table: train only these comma-separated rows, by their "
@@ -128,7 +132,7 @@ def head_file(runs, task, name):
 
 def head_args(task, history, steps, seed=0, past_tokens=-1, regression=False, no_cache=False, past_actions=False,
               name="", lr=head.Config.lr, batch=head.Config.batch_size, no_obs_mask=False, zero_unsupervised=False,
-              hide_past_proprio=False):
+              hide_past_proprio=False, width=head.Config.width, layers=head.Config.layers, episodes=0):
     argv = ["head.py", "--task", task, "--history", str(history)]
     argv += ["--past-tokens", str(past_tokens)] if past_tokens >= 0 else []
     argv += ["--regression"] if regression else []
@@ -141,10 +145,14 @@ def head_args(task, history, steps, seed=0, past_tokens=-1, regression=False, no
     argv += ["--no-obs-mask"] if no_obs_mask else []
     argv += ["--zero-unsupervised"] if zero_unsupervised else []
     argv += ["--hide-past-proprio"] if hide_past_proprio else []
+    argv += ["--width", str(width)] if width != head.Config.width else []
+    argv += ["--layers", str(layers)] if layers != head.Config.layers else []
+    argv += ["--episodes", str(episodes)] if episodes else []
     argv += ["--name", name] if name else []
     cfg = head.Config(task=task, history=history, seed=seed, past_tokens=past_tokens, regression=regression,
                       steps=steps, no_cache=no_cache, past_actions=past_actions, lr=lr, batch_size=batch,
-                      no_obs_mask=no_obs_mask, zero_unsupervised=zero_unsupervised, hide_past_proprio=hide_past_proprio)
+                      no_obs_mask=no_obs_mask, zero_unsupervised=zero_unsupervised, hide_past_proprio=hide_past_proprio,
+                      width=width, layers=layers, episodes=episodes)
     c = history - 1 if past_tokens < 0 else past_tokens
     resolved = replace(cfg, past_tokens=c, future=data.FUTURE_TOKENS[history])
     return argv, name or head.variant_name(resolved), resolved
@@ -207,7 +215,7 @@ class Plan:
             if not ck or not os.path.exists(enc) or ck.get("encoder_hash") != cli.file_hash(enc):
                 return False
             return same_config(ck["config"], want)
-        cost = want.steps * want.batch_size * (want.history + want.future)
+        cost = want.steps * want.batch_size * (want.history + want.future) * want.width ** 2 * want.layers
         cost *= UNCACHED_STEP_COST if want.no_cache else 1
         return self.add(Job(f"{runs}/{task} head {name}", argv + ["--runs", runs], exp, deps, check, path, cost)), name
 
@@ -285,9 +293,9 @@ def build_plan(cfg: Config, experiments, tasks) -> Plan:
         if exp not in experiments:
             continue
         for task in tasks:
-            if exp == "budget" and task not in BUDGET_TASKS or exp != "main" and task in VARIANT_TASKS:
+            if exp in ("budget", "scale") and task not in BUDGET_TASKS or exp != "main" and task in VARIANT_TASKS:
                 continue
-            ptp16 = None if exp == "main" else p.head(task, exp, 16)  # main adds it as its first row, or not at all
+            ptp16 = None if exp in ("main", "scale") else p.head(task, exp, 16)  # main adds it as its first row
             if exp == "main":                                         # with --family regression
                 for seed in range(cfg.seeds):
                     for label, kw in MAIN:
@@ -340,7 +348,21 @@ def build_plan(cfg: Config, experiments, tasks) -> Plan:
                         for i, (lr, steps) in enumerate(budget_recipes(cfg.head_steps)):
                             name = budget_name(task, kw, seed, lr, steps, cfg.head_steps) if i else ""  # 0: main's
                             p.eval(task, exp, p.head(task, exp, steps=steps, lr=lr, seed=seed, name=name, **kw))
+            elif exp == "scale":  # the PTP / no-PTP pair nearer the paper's size, each setting of scale_settings
+                for seed in range(cfg.seeds):
+                    for _, kw in scale_settings(task):
+                        for c in (-1, 0):
+                            p.eval(task, exp, p.head(task, exp, 16, past_tokens=c, seed=seed, **kw))
     return p
+
+
+def scale_settings(task):
+    """[(label, head_args keywords)] of the scale experiment: the larger decoder on the paper's demo count, and,
+    where that count is not ours, the default decoder on it too, which tells the two changes apart."""
+    n = SCALE_DEMOS[task]
+    out = [(f"width {SCALE_DECODER['width']}, {SCALE_DECODER['layers']} layers, {n or 'all'} demos",
+            {**SCALE_DECODER, "episodes": n})]
+    return out + ([(f"width {head.Config.width}, {head.Config.layers} layers, {n} demos", {"episodes": n})] if n else [])
 
 
 def canonical_runs(folder):

@@ -27,13 +27,15 @@ import numpy as np
 import torch
 
 import cli
+import data
 import head
 import infer
 from repro import jobs, plots
 from repro.jobs import (ABLATION_RUNS, BUDGET_TASKS, CACHED_STEPS, CLOSED_LOOP_SAMPLER,
                         DEFAULT_SAMPLER, EXPERIMENTS, MAIN, REPORT_SEEDS, SAMPLES, TASKS, UNCACHED_STEPS,
-                        UNDER_TRAINED_STEPS, VARIANT_TASKS, VERIFY_SETTINGS, budget_name, budget_recipes, build_plan,
-                        canonical_runs, check_plan_flags, head_args, read_json)
+                        SCALE_DECODER, UNDER_TRAINED_STEPS, VARIANT_TASKS, VERIFY_SETTINGS, budget_name, budget_recipes,
+                        build_plan, canonical_runs, check_plan_flags, head_args, head_file, read_json,
+                        scale_settings)
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))  # the repository: docs/ lives there
 
@@ -288,19 +290,21 @@ def rewrite_sections(cfg, only) -> str:
         raise cli.UserError(f"--only: {path} does not exist; run `python -m repro.report` without --only first")
     blocks = re.split(r"(?m)^(?=## )", old)  # [header, "## 1. ...", "## 1b. ...", ...]
     chosen = [(section, heading) for exp, section, heading in SECTIONS if exp in only]
-    where = {}
-    for heading in [h for _, h in chosen] + ["## Every command"]:  # all found before any figure is redrawn
+    order = [h for _, _, h in SECTIONS] + ["## Wall time", "## Every command"]  # the document's
+    for heading in ["## Every command"] + [h for _, h in chosen]:  # all checked before any figure is redrawn
         at = [i for i, b in enumerate(blocks) if b.startswith(heading)]
-        if len(at) != 1:
+        if len(at) > 1 or not at and heading == "## Every command":
             raise cli.UserError(f"--only: {path} has no single section '{heading}' to rewrite; run "
                                 f"`python -m repro.report` without --only to write the whole document")
-        where[heading] = at[0]
+        if not at:  # a section the document predates: an empty block where it belongs, before the next one it has
+            later = order[order.index(heading) + 1:]
+            blocks.insert(next(i for i, b in enumerate(blocks) if any(b.startswith(h) for h in later)), heading)
     plan = full_plan(cfg)
     doc = Doc(Results(plan), plan, docs_dir(cfg))
     new = {heading: "\n".join(section(doc)).lstrip("\n") + "\n" for section, heading in chosen}
     new["## Every command"] = "\n".join(every_command(plan)).lstrip("\n")
     for heading, text in new.items():
-        blocks[where[heading]] = text
+        blocks[next(i for i, b in enumerate(blocks) if b.startswith(heading))] = text
     command = f"`python -m repro.report --only {','.join(only)}`"
     titles = " and ".join(f"'{text.splitlines()[0][3:]}'" for text in new.values())
     note = (f"{command} rewrote {titles} on {time.strftime('%Y-%m-%d %H:%M')} ({platform.machine()}, "
@@ -768,12 +772,53 @@ def budget_task(doc, task, recipes, show) -> list:
     return md + [""]
 
 
+def scale_section(doc) -> list:
+    """Section 9: the PTP / no-PTP pair with a larger decoder on the paper's demo count (jobs.scale_settings),
+    beside the main table's pair, with each head's mechanism: does a larger model lean more on its past slots?"""
+    md = [f"\n## 9. Decoder size and demo count (ours): nearer the paper's setting\n\nThe paper's code trains a "
+          f"width-256, 8-layer decoder (9M parameters) on 50 LH ALOHA demos (100 for LH Square) for about 10^5 "
+          f"steps; the main table's is width {head.Config.width} x {head.Config.layers} layers on "
+          f"{data.DataConfig.episodes}. Here the PTP / no-PTP pair is trained again at width "
+          f"{SCALE_DECODER['width']} x {SCALE_DECODER['layers']} layers on the paper's demo count (`--episodes N` "
+          f"keeps the first N demos; the encoder and the cache stay the task's), and, where that count is not "
+          f"ours, at the default size on it too. The same recipe, the same 50 held-out episodes, B = 1, chunk 8. "
+          f"If a larger no-PTP head leaned more on what its past slots hold in training (`reliance`), its "
+          f"train/test gap would cost it more.\n"]
+    main_label = f"width {head.Config.width}, {head.Config.layers} layers, {data.DataConfig.episodes} demos (main table)"
+    for task in BUDGET_TASKS:
+        settings = [(main_label, {}, "main")] + [(label, kw, "scale") for label, kw in scale_settings(task)]
+        rows, got = [], {}
+        for label, kw, exp in settings:
+            for c, kind in ((-1, "PTP"), (0, "no-PTP")):
+                names = [head_args(task, 16, doc.cfg.head_steps, seed=s, past_tokens=c, **kw)[1]
+                         for s in range(doc.cfg.seeds)]
+                got[label, kind] = evals = [doc.R.get(task=task, exp=exp, name=n, samples=1, chunk=8) for n in names]
+                path = head_file(doc.cfg.runs, task, names[0])
+                ck = jobs._load(path) if evals[0] else None
+                size = f"{sum(v.numel() for v in ck['model'].values()) / 1e6:.2f}M" if ck else "—"
+                minutes = f"{ck['train_seconds'] / 60:.0f}" if ck and ck.get("train_seconds") else "—"
+                rows.append([label, kind, size, minutes, seeds_cell(evals)] + mechanism_cells(doc, task, names[0]))
+        if not any(v for (label, _), evals in got.items() if label != main_label for v in evals):
+            md.append(f"**{TASK_TITLE[task]}**: — (`python -m repro.experiments --only scale --task {task}`)\n")
+            continue
+        md += [f"**{TASK_TITLE[task]}** (size, training minutes and mechanism: head seed 0; `python -m "
+               f"repro.mechanism --task {task} --heads NAME`):\n",
+               table(["setting", "head", "parameters", "training minutes", "success"] + MECHANISM_COLUMNS, rows) + "\n"]
+        md += [f"- {label}, PTP against no-PTP, seed by seed: {paired_line(zip(got[label, 'PTP'], got[label, 'no-PTP']))}"
+               for label, _, _ in settings]
+        md += [f"- {kind}, {label} against the main table's, seed by seed: "
+               f"{paired_line(zip(got[label, kind], got[main_label, kind]))}"
+               for label, _, _ in settings[1:] for kind in ("PTP", "no-PTP")]
+        md.append("")
+    return md
+
+
 SECTIONS = (  # (the experiment that makes it, its writer, how its heading starts), in the document's order
     ("main", main_table, "## 1. "), ("main", variant_section, "## 1b. "), ("main", mechanism_section, "## The mechanism"),
     ("predictability", predictability_section, "## 2. "), ("history", history_section, "## 3. "),
     ("verify", verification_section, "## 4. "), ("caching", caching_section, "## 5. "),
     ("ablations", ablations_section, "## 6. "), ("diagnostic", diagnostic_section, "## 7. "),
-    ("budget", budget_section, "## 8. "))
+    ("budget", budget_section, "## 8. "), ("scale", scale_section, "## 9. "))
 
 
 def wall_times(doc, ledger) -> list:

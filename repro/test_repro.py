@@ -192,7 +192,7 @@ def test_experiments_plan_pairs_every_policy_and_shares_jobs(monkeypatch):
     plan = jobs.build_plan(cfg, jobs.EXPERIMENTS, jobs.TASKS)
     assert len({e["key"] for e in plan.evals}) == sum(1 for j in plan.jobs.values() if j.argv[0] == "infer.py")
     users = {e["exp"] for e in plan.evals if e["head_key"] == "runs/lh_aloha head h16_ptp_s0"}
-    assert users == set(jobs.EXPERIMENTS)                          # all 8 use it; it is trained once
+    assert users == set(jobs.EXPERIMENTS) - {"scale"}              # all but scale use it; it is trained once
     for e in plan.evals:                                                 # every eval: the same held-out seeds
         argv = plan.jobs[e["key"]].argv
         assert argv[argv.index("--episodes") + 1] == "50" and "--seed" not in argv
@@ -242,6 +242,16 @@ def test_experiments_plan_pairs_every_policy_and_shares_jobs(monkeypatch):
         suffix = next((x for x in want if x and e["name"].endswith(x)), "")
         assert (flag("--steps"), flag("--lr")) == want[suffix], (e["name"], argv)
         assert (e["key"] in main_keys) == (suffix == "")                  # the main recipe's evals are main's own
+    # scale: the pair with the larger decoder on the paper's demo count, and the default decoder on it where it is
+    # not ours; each command parses back to the head it names
+    scale = {(e["task"], e["name"]) for e in plan.evals if e["exp"] == "scale"}
+    assert scale == {("lh_aloha", n) for n in ("h16_ptp_w128_l4_e50_s0", "h16_noptp_w128_l4_e50_s0", "h16_ptp_e50_s0",
+                                               "h16_noptp_e50_s0")} | {("lh_square", "h16_ptp_w128_l4_s0"),
+                                                                       ("lh_square", "h16_noptp_w128_l4_s0")}
+    for e in (e for e in plan.evals if e["exp"] == "scale"):
+        argv = plan.jobs[e["head_key"]].argv
+        got = cli.parse_config(head.Config, argv[1:])
+        assert head.variant_name(replace(got, past_tokens=15 if got.past_tokens < 0 else 0, future=16)) == e["name"], argv
     plan2 = jobs.build_plan(jobs.Config(seeds=2), ["budget"], ["lh_aloha"])  # a row's seeds in turn
     assert [e["name"] for e in plan2.evals][:6] == ["h16_ptp_s0", "h16_ptp_s0_lr1e-3_6000steps",
                                                     "h16_ptp_s0_lr1e-3_12000steps", "h16_ptp_s1",
@@ -575,11 +585,17 @@ def test_report_only_rewrites_the_named_sections(tiny_table, tmp_path):
         report.main(report.Config(runs=empty, docs=docs, only="nope"))
     with pytest.raises(cli.UserError, match="without --only"):
         report.main(report.Config(runs=empty, docs=str(tmp_path), only="main"))
-    open(os.path.join(docs, "results.md"), "w").write(before.replace("## 7. ", "## 9. "))
+    seven = block(before, "## 7. ")
+    open(os.path.join(docs, "results.md"), "w").write(before.replace(seven, seven + seven))  # two sections 7
     os.remove(os.path.join(docs, "fig_diagnostic.png"))
     with pytest.raises(cli.UserError, match="no single section '## 7. '"):
         report.main(report.Config(runs=empty, docs=docs, only="diagnostic"))
     assert not os.path.exists(os.path.join(docs, "fig_diagnostic.png"))           # refused before any figure
+    open(os.path.join(docs, "results.md"), "w").write(before.replace(seven, ""))  # a document without section 7
+    report.main(report.Config(runs=empty, docs=docs, episodes=2, head_steps=3, encoder_steps=3, only="diagnostic"))
+    added = open(os.path.join(docs, "results.md")).read()
+    assert added.index("## 6. ") < added.index("## 7. ") < added.index("## 8. ")  # put back where it belongs
+    assert block(added, "## 7. ") == block(after, "## 7. ") and block(added, "## 1. ") == block(before, "## 1. ")
 
 
 def test_report_hidden_proprio_part_pools_every_head_seed(tmp_path, monkeypatch):
@@ -614,6 +630,30 @@ def test_report_hidden_proprio_part_pools_every_head_seed(tmp_path, monkeypatch)
     assert "| no-PTP, past proprio hidden | 12 | 6 | 6 |" in md                 # 3 seeds x 4 episodes pooled
     assert "`h16_noptp_hideprop_s1` with its past slots given the executed actions" in md
     assert "discordant episodes 2:0" in md and md.count("with its past slots given") == 1  # seed 1 only
+
+
+def test_report_scale_section_sets_each_setting_beside_the_main_pair(tmp_path, monkeypatch):
+    """Section 9: per task, the main table's pair and each scale setting's pair, PTP against no-PTP and each
+    against the main table's; a task with no scale head run says which command runs it."""
+    runs = str(tmp_path)
+    plan = report.full_plan(jobs.Config(runs=runs))
+    monkeypatch.setattr(report.Results, "current", lambda self, key: True)  # every artefact counts as current
+    wins = {"h16_ptp_s0": [1, 1, 1, 0], "h16_noptp_s0": [1, 0, 1, 1], "h16_ptp_w128_l4_e50_s0": [1, 1, 1, 1],
+            "h16_noptp_w128_l4_e50_s0": [0, 0, 1, 0]}
+    os.makedirs(os.path.join(runs, "lh_aloha"))
+    for e in plan.evals:
+        if e["task"] == "lh_aloha" and e["name"] in wins and e["runs"] == runs and e["corrupt"] == "none" \
+                and e["samples"] == 1 and e["chunk"] == 8 and e["sampler"] == "ddpm":
+            w = wins[e["name"]]
+            json.dump({"success_rate": float(np.mean(w)), "ci95": infer.wilson(sum(w), len(w)),
+                       "episodes": [{"seed": i, "success": x} for i, x in enumerate(w)]}, open(e["stem"] + ".json", "w"))
+    md = "\n".join(report.scale_section(report.Doc(report.Results(plan), plan, runs)))
+    big = "width 128, 4 layers, 50 demos"
+    assert f"| {big} | no-PTP | — | — | 0.25 (1/4" in md and f"| {big} | PTP | — | — | 1.00 (4/4" in md
+    assert f"- {big}, PTP against no-PTP, seed by seed: 1 paired eval, mean gain +75.0 pts, discordant episodes 3:0" in md
+    assert f"- no-PTP, {big} against the main table's, seed by seed: 1 paired eval, mean gain -50.0 pts" in md
+    assert "| width 64, 3 layers, 50 demos | PTP | — | — | — |" in md               # not run: dashes
+    assert "**LH Square**: — (`python -m repro.experiments --only scale --task lh_square`)" in md
 
 
 def test_report_shows_the_mean_and_spread_of_several_seeds():
@@ -658,7 +698,7 @@ def test_mechanism_end_to_end(tiny_runs):
     r = run_script("-m", "repro.mechanism", "--task", "lh_aloha", "--runs", tiny_runs, "--episodes", "1",
                    "--every", "25")
     assert r.returncode == 0, r.stderr[-2000:]
-    got = json.load(open(os.path.join(tiny_runs, "lh_aloha", "mechanism.json")))["results"]["h4_ptp_s0"]
+    got = json.load(open(os.path.join(tiny_runs, "lh_aloha", "mechanism.json")))["results"]["h4_ptp_w16_l1_nh2_s0"]
     for k in ("past_mse", "random_past_mse", "chunk_mse", "chunk_mse_past_given", "reliance"):
         assert math.isfinite(got[k]) and got[k] > 0, (k, got)
     v = got["verify"]  # the best of B can only beat the mean candidate, which the verified pick may or may not
