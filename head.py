@@ -82,6 +82,8 @@ class Config:
                                                                       "come from the frames"})
     episodes: int = field(default=0, metadata={"help": "train on the first N demo episodes only (0: all; the "
                                                         "paper's LH ALOHA has 50)"})
+    nuisance: int = field(default=0, metadata={"help": "a richer observation: N task-free features per frame "
+                                                        "(data.episode_nuisance), in training and at test time"})
     # ---- model: a compact one, sized to a CPU; defaults in policy.DenoiserConfig
     width: int = field(default=policy.DenoiserConfig.width, metadata={"help": "D: transformer width"})
     layers: int = field(default=policy.DenoiserConfig.layers, metadata={"help": "transformer decoder blocks"})
@@ -125,6 +127,7 @@ def variant_name(cfg):  # h16_ptp_s0, h16_noptp_s0, h16_reg_ptp_c8_s0, h16_ptp_s
         value = getattr(cfg, flag, None)
         extra += "" if value in (None, getattr(Config, flag)) else f"_{short}{value}"
     extra += f"_e{cfg.episodes}" if getattr(cfg, "episodes", 0) else ""
+    extra += f"_nz{cfg.nuisance}" if getattr(cfg, "nuisance", 0) else ""
     return f"h{To}_{'reg_' if cfg.regression else ''}{kind}{extra}_s{cfg.seed}{'_nocache' if cfg.no_cache else ''}"
 
 
@@ -152,7 +155,7 @@ def check_config(cfg):
     cli.check_range("--lr", cfg.lr, 1e-8, 1.0)
     cli.check_range("--grad-clip", cfg.grad_clip, 1e-8)
     cli.check_range("--ema-power", cfg.ema_power, 1e-3, 1.0)
-    for flag in ("weight_decay", "warmup", "save_every", "seed", "episodes"):
+    for flag in ("weight_decay", "warmup", "save_every", "seed", "episodes", "nuisance"):
         cli.check_range("--" + flag.replace("_", "-"), getattr(cfg, flag), 0)
     if cfg.name and not re.fullmatch(r"[A-Za-z0-9][A-Za-z0-9_.-]*", cfg.name):
         raise cli.UserError(f"--name {cfg.name!r}: use letters, digits, '_', '-' and '.' only (it names a file)")
@@ -171,8 +174,9 @@ def main(cfg):
     demos = data.first_episodes(demos, cfg.episodes)  # the cache keeps every frame: its first rows are these
     data.check_window(To, cfg.subsample, demos["episode_ends"], "lower --subsample or --history")
     cli.check_writable(task_dir)  # now, not after the training
-    # (N, A), (N, P) in [-1, 1]; window indices and masks (N, To) / (N, H), one sample per frame
+    # (N, A), (N, P) in [-1, 1]; window indices and masks (N, To) / (N, H), one sample per frame; (N, n) nuisance
     actions, proprio, win, stats = data.training_tensors(demos, To, cfg.subsample, F, device)
+    nuis = torch.from_numpy(data.nuisance_frames(demos["seeds"], demos["episode_ends"], cfg.nuisance)).to(device)
     if cfg.no_cache:  # the frozen encoder in the loop: the cache's inputs, recomputed for every batch
         enc_path = os.path.join(task_dir, "encoder.pt")
         enc, _ = encoder.load_encoder(enc_path, device, cfg.task, demos_hash=demos["hash"])
@@ -181,16 +185,16 @@ def main(cfg):
         @torch.no_grad()
         def obs_fn(oi):  # oi (B, To)
             emb = enc(images[oi.flatten().cpu()].to(device)).view(*oi.shape, -1)  # (B, To, E)
-            return torch.cat([emb, proprio[oi]], dim=-1)  # (B, To, E+P)
+            return torch.cat([emb, nuis[oi], proprio[oi]], dim=-1)  # (B, To, E+n+P)
         obs_dim = obs_fn(torch.zeros(1, 1, dtype=torch.long, device=device)).shape[-1]
     else:
         cache_path = cache.ensure_cache(cfg.runs, cfg.task, device)  # (re)built if missing or stale
         with np.load(cache_path) as z:
             emb, cache_hash, src_hash = torch.from_numpy(z["emb"]), cli.file_hash(cache_path), str(z["encoder_hash"])
         emb = emb[:len(proprio)]  # (N, E): with --episodes, the first episodes' frames
-        feats = torch.cat([emb.float().to(device), proprio], dim=-1)  # (N, E+P): one row per demo frame
-        obs_fn, obs_dim = (lambda oi: feats[oi]), feats.shape[1]  # (B, To) -> (B, To, E+P)
-    proprio_cols = (obs_dim - proprio.shape[1], obs_dim)  # a frame's features are (E, P): the proprio is last
+        feats = torch.cat([emb.float().to(device), nuis, proprio], dim=-1)  # (N, E+n+P): one row per demo frame
+        obs_fn, obs_dim = (lambda oi: feats[oi]), feats.shape[1]  # (B, To) -> (B, To, E+n+P)
+    proprio_cols = (obs_dim - proprio.shape[1], obs_dim)  # a frame's features are (E, n, P): the proprio is last
     if cfg.past_actions:  # oi[:, -1] is the sample's own frame, so obs_pad[oi[:, -1]] is its padding
         frames_fn, obs_dim = obs_fn, obs_dim + actions.shape[1]
         obs_fn = lambda oi: with_past_actions(frames_fn(oi), actions[oi[:, :-1]], ~win["obs_pad"][oi[:, -1], :-1])

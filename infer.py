@@ -244,6 +244,8 @@ def rollout(cfg: Config, pool, seeds, model, sched, enc, ckpt, device, desc="eva
     E, P, A = enc.cfg.emb_dim, len(obs[0]["proprio"]), model.cfg.action_dim
     emb = torch.zeros(N, T + 1, E, device=device)      # history buffer: one embedding per step and episode
     prop = torch.zeros(N, T + 1, P, device=device)     # normalised proprio, same layout
+    nuis = torch.from_numpy(np.stack([data.episode_nuisance(sd, T + 1, hc.get("nuisance", 0)) for sd in seeds])
+                            ).to(device)               # head.py --nuisance: (N, T+1, n), n = 0 without it
     done_act = torch.zeros(N, T, A, device=device)     # normalised actions actually executed
     chosen = torch.zeros(N, cfg.chunk, A, device=device)
     live = np.ones(N, bool)
@@ -267,7 +269,8 @@ def rollout(cfg: Config, pool, seeds, model, sched, enc, ckpt, device, desc="eva
             ct = times.clamp(min=0)                                     # before the start: the first frame
             valid = (times[:-1] >= 0).expand(len(idx), -1)             # (n, To-1) past tokens that exist
             seen, valid = corrupt(ct, valid, cfg.corrupt_history, s, [pick_gen[i] for i in idx])  # (n, To)
-            tokens = torch.cat([emb[ti[:, None], seen], prop[ti[:, None], seen]], dim=-1)   # (n, To, E+P)
+            tokens = torch.cat([emb[ti[:, None], seen], nuis[ti[:, None], seen], prop[ti[:, None], seen]],
+                               dim=-1)                                                    # (n, To, E+n+P)
             if hc.get("past_actions"):                                  # paper A.3: + the executed actions
                 tokens = head.with_past_actions(tokens, done_act[ti[:, None], seen[:, :-1]], valid)
             q0 = time.perf_counter()

@@ -1609,6 +1609,44 @@ def test_hide_past_proprio_hides_the_proprio_columns_and_nothing_else(tmp_path):
     assert tuple(ckpt["model_config"]["hidden_past"]) == (8, 8 + 2)      # E = 8, P = 2, then A = 3
 
 
+def test_nuisance_features_are_the_episodes_own_and_agree_in_training_and_rollouts():
+    """data.episode_nuisance: a function of the episode's seed alone, whatever the length asked for (a demo's L
+    rows are a rollout's first L), unit scale, smooth over steps, and another seed gives another signal."""
+    a, b = data.episode_nuisance(5, 40, 64), data.episode_nuisance(5, 200, 64)
+    assert a.dtype == np.float32 and np.array_equal(a, b[:40])
+    assert not np.allclose(a, data.episode_nuisance(6, 40, 64))
+    assert 0.7 < b.std() < 1.3 and abs(b.mean()) < 0.2
+    assert np.corrcoef(b[1:].ravel(), b[:-1].ravel())[0, 1] > 0.8      # smooth: a step changes it a little
+    flat = data.nuisance_frames([3, 9], [30, 50], 4)                  # two episodes, 30 and 20 frames
+    assert np.array_equal(flat[:30], data.episode_nuisance(3, 30, 4)) and np.array_equal(flat[30:], data.episode_nuisance(9, 20, 4))
+    assert data.nuisance_frames([3, 9], [30, 50], 0).shape == (50, 0)
+
+
+def test_nuisance_head_reads_them_between_the_embedding_and_the_proprio(tmp_path, monkeypatch):
+    """--nuisance n: each frame's features are (E, n, P), the n from the frame's episode seed; the proprio stays
+    last, so --hide-past-proprio still names its columns."""
+    runs, task = fake_runs(tmp_path, n_episodes=6, L=30)
+    seen, real_fit = {}, train.fit
+    monkeypatch.setattr(train, "fit", lambda cfg, model, sched, loss_fn, obs_fn, *a, **kw: (
+        seen.update(obs_fn=obs_fn), real_fit(cfg, model, sched, loss_fn, obs_fn, *a, **kw))[1])
+    head.main(head.Config(task=task, runs=runs, history=4, steps=2, batch_size=4, width=16, layers=1, heads=2,
+                          nuisance=5, hide_past_proprio=True))
+    _, _, ckpt = head.load_head(f"{runs}/{task}/head_h4_ptp_hideprop_w16_l1_nh2_nz5_s0.pt")
+    assert ckpt["model_config"]["obs_dim"] == 8 + 5 + 2 and tuple(ckpt["model_config"]["hidden_past"]) == (13, 15)
+    seeds = data.load_demos(os.path.join(runs, task, "demos.npz"))["seeds"]
+    rows = seen["obs_fn"](torch.tensor([[31, 32, 33, 34]]))[0, :, 8:13]  # frames 1..4 of episode 1
+    assert torch.equal(rows, torch.from_numpy(data.episode_nuisance(int(seeds[1]), 5, 5)[1:5]))
+
+
+def test_nuisance_head_evaluates(tiny_runs):
+    head.main(head.Config(task="lh_aloha", runs=tiny_runs, history=4, steps=2, batch_size=8, nuisance=6,
+                          width=16, layers=1, heads=2))
+    path = os.path.join(tiny_runs, "lh_aloha", "head_h4_ptp_w16_l1_nh2_nz6_s0.pt")
+    res = infer.evaluate(infer.Config(task="lh_aloha", runs=tiny_runs, head=path, episodes=1, samples=2, gifs=0,
+                                      method="ddim", denoise_steps=2), quiet=True)
+    assert res["head_config"]["nuisance"] == 6 and len(res["episodes"]) == 1
+
+
 def test_past_action_head_evaluates(tiny_runs):
     head.main(head.Config(task="lh_aloha", runs=tiny_runs, history=4, steps=2, batch_size=8, past_actions=True,
                           width=16, layers=1, heads=2))

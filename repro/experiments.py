@@ -21,8 +21,8 @@ rewrites the report. A training job killed mid-run continues from its resumable 
     budget          the diffusion rows of the main table again at lr 1e-3 x 6000 and   (ours)
                     x 12000 steps, on the two long-horizon tasks
     scale           h16 PTP and no-PTP with a larger decoder (width 128, 4 layers) on  (ours)
-                    the paper's demo count (50 for lh_aloha), and the default decoder
-                    on 50 demos, on the two long-horizon tasks
+                    the paper's demo count (50 for lh_aloha), the default decoder on
+                    50 demos, and with 64 nuisance features per frame; two tasks
 
 Run from the repository root:
 

@@ -61,15 +61,16 @@ class Config:
 
 def held_out_demos(task, n, image_size):
     """n successful expert episodes from seeds HELD_OUT_SEED_BASE + i -> dict like a demos.npz."""
-    env, eps, seed = envs.make(task, image_size=image_size), [], HELD_OUT_SEED_BASE
+    env, eps, seeds, seed = envs.make(task, image_size=image_size), [], [], HELD_OUT_SEED_BASE
     while len(eps) < n:
         ok, arrays = envs.run_expert(env, seed)
-        seed += 1
         if ok:
             eps.append(arrays)
+            seeds.append(seed)
+        seed += 1
     env.close()
     out = {k: np.concatenate([e[k] for e in eps]) for k in ("image", "proprio", "action")}
-    out["episode_ends"] = np.cumsum([len(e["action"]) for e in eps])
+    out["episode_ends"], out["seeds"] = np.cumsum([len(e["action"]) for e in eps]), np.array(seeds)
     return out
 
 
@@ -112,7 +113,8 @@ def measure(path, demos, emb, cfg):
     win = {k: torch.from_numpy(v) for k, v in data.window_indices(demos["episode_ends"], To, s, F).items()}
     rows = torch.arange(0, len(act), cfg.every)
     oi, ai = win["obs_idx"][rows], win["act_idx"][rows]  # (n, To), (n, H)
-    obs = torch.cat([emb[oi], prop[oi]], dim=-1)  # (n, To, E+P)
+    nuis = torch.from_numpy(data.nuisance_frames(demos["seeds"], demos["episode_ends"], hc.get("nuisance", 0)))
+    obs = torch.cat([emb[oi], nuis[oi], prop[oi]], dim=-1)  # (n, To, E+n+P)
     if hc.get("past_actions"):
         obs = head.with_past_actions(obs, act[oi[:, :-1]], ~win["obs_pad"][rows, :-1])
     valid = ~win["act_pad_before"][rows]  # (n, H)

@@ -245,9 +245,8 @@ def test_experiments_plan_pairs_every_policy_and_shares_jobs(monkeypatch):
     # scale: the pair with the larger decoder on the paper's demo count, and the default decoder on it where it is
     # not ours; each command parses back to the head it names
     scale = {(e["task"], e["name"]) for e in plan.evals if e["exp"] == "scale"}
-    assert scale == {("lh_aloha", n) for n in ("h16_ptp_w128_l4_e50_s0", "h16_noptp_w128_l4_e50_s0", "h16_ptp_e50_s0",
-                                               "h16_noptp_e50_s0")} | {("lh_square", "h16_ptp_w128_l4_s0"),
-                                                                       ("lh_square", "h16_noptp_w128_l4_s0")}
+    assert scale == {("lh_aloha", f"h16_{k}_{v}_s0") for k in ("ptp", "noptp") for v in ("w128_l4_e50", "e50", "nz64")} \
+        | {("lh_square", f"h16_{k}_{v}_s0") for k in ("ptp", "noptp") for v in ("w128_l4", "nz64")}
     for e in (e for e in plan.evals if e["exp"] == "scale"):
         argv = plan.jobs[e["head_key"]].argv
         got = cli.parse_config(head.Config, argv[1:])
