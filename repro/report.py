@@ -787,7 +787,7 @@ def scale_section(doc) -> list:
           f"the default size on it. The same recipe, the same 50 held-out episodes, B = 1, chunk 8. If a no-PTP head "
           f"leaned more on what its past slots hold in training (`reliance`), its train/test gap would cost it "
           f"more.\n"]
-    main_label = f"width {head.Config.width}, {head.Config.layers} layers, {data.DataConfig.episodes} demos (main table)"
+    main_label = f"width {head.Config.width}, {head.Config.layers} layers, {data.DataConfig.episodes} demos (the default)"
     for task in BUDGET_TASKS:
         settings = [(main_label, {}, "main")] + [(label, kw, "scale") for label, kw in scale_settings(task)]
         rows, got = [], {}
@@ -809,7 +809,7 @@ def scale_section(doc) -> list:
                table(["setting", "head", "parameters", "training minutes", "success"] + MECHANISM_COLUMNS, rows) + "\n"]
         md += [f"- {label}, PTP against no-PTP, seed by seed: {paired_line(zip(got[label, 'PTP'], got[label, 'no-PTP']))}"
                for label, _, _ in settings]
-        md += [f"- {kind}, {label} against the main table's, seed by seed: "
+        md += [f"- {kind}, {label} against the default's, seed by seed: "
                f"{paired_line(zip(got[label, kind], got[main_label, kind]))}"
                for label, _, _ in settings[1:] for kind in ("PTP", "no-PTP")]
         md.append("")

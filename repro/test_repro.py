@@ -633,7 +633,7 @@ def test_report_hidden_proprio_part_pools_every_head_seed(tmp_path, monkeypatch)
 
 def test_report_scale_section_sets_each_setting_beside_the_main_pair(tmp_path, monkeypatch):
     """Section 9: per task, the main table's pair and each scale setting's pair, PTP against no-PTP and each
-    against the main table's; a task with no scale head run says which command runs it."""
+    against the default's; a task with no scale head run says which command runs it."""
     runs = str(tmp_path)
     plan = report.full_plan(jobs.Config(runs=runs))
     monkeypatch.setattr(report.Results, "current", lambda self, key: True)  # every artefact counts as current
@@ -650,7 +650,7 @@ def test_report_scale_section_sets_each_setting_beside_the_main_pair(tmp_path, m
     big = "width 128, 4 layers, 50 demos"
     assert f"| {big} | no-PTP | — | — | 0.25 (1/4" in md and f"| {big} | PTP | — | — | 1.00 (4/4" in md
     assert f"- {big}, PTP against no-PTP, seed by seed: 1 paired eval, mean gain +75.0 pts, discordant episodes 3:0" in md
-    assert f"- no-PTP, {big} against the main table's, seed by seed: 1 paired eval, mean gain -50.0 pts" in md
+    assert f"- no-PTP, {big} against the default's, seed by seed: 1 paired eval, mean gain -50.0 pts" in md
     assert "| width 64, 3 layers, 50 demos | PTP | — | — | — |" in md               # not run: dashes
     assert "**LH Square**: — (`python -m repro.experiments --only scale --task lh_square`)" in md
 
