@@ -828,7 +828,7 @@ def test_head_episodes_trains_on_the_first_demos_only(tmp_path):
     head.main(head.Config(episodes=2, **base))
     ck = torch.load(f"{runs}/{task}/head_h4_ptp_w16_l1_nh2_e2_s0.pt", weights_only=True)
     want = data.minmax_stats(demos["action"][:60])
-    assert np.allclose(ck["stats"]["action"]["min"], want["min"]) and np.allclose(ck["stats"]["action"]["max"], want["max"])
+    assert all(np.allclose(ck["stats"]["action"][k], want[k]) for k in ("min", "max"))
     assert not np.allclose(ck["stats"]["action"]["min"], data.minmax_stats(demos["action"])["min"])
     assert ck["config"]["episodes"] == 2 and ck["demos_hash"] == demos["hash"]
     with pytest.raises(cli.UserError, match="--episodes 7: the demos hold only 6 episodes"):
@@ -1618,7 +1618,8 @@ def test_nuisance_features_are_the_episodes_own_and_agree_in_training_and_rollou
     assert 0.7 < b.std() < 1.3 and abs(b.mean()) < 0.2
     assert np.corrcoef(b[1:].ravel(), b[:-1].ravel())[0, 1] > 0.8      # smooth: a step changes it a little
     flat = data.nuisance_frames([3, 9], [30, 50], 4)                  # two episodes, 30 and 20 frames
-    assert np.array_equal(flat[:30], data.episode_nuisance(3, 30, 4)) and np.array_equal(flat[30:], data.episode_nuisance(9, 20, 4))
+    assert np.array_equal(flat[:30], data.episode_nuisance(3, 30, 4))
+    assert np.array_equal(flat[30:], data.episode_nuisance(9, 20, 4))
     assert data.nuisance_frames([3, 9], [30, 50], 0).shape == (50, 0)
 
 

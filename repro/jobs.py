@@ -60,8 +60,9 @@ class Config:
     only: str = field(default="", metadata={"help": f"comma-separated experiments (default all): {', '.join(EXPERIMENTS)}"})
     task: str = field(default="", metadata={"help": f"comma-separated tasks (default all): {', '.join(TASKS)}; "
                                                   f"or, for the main table only, {', '.join(VARIANT_TASKS)}"})
-    seeds: int = field(default=1, metadata={"help": "training seeds of the main table's heads, of the budget rows "
-                                                    "of the diagnostic's hidden-proprio pair and of the scale pairs (paper: 3)"})
+    seeds: int = field(default=1, metadata={"help": "training seeds of the main table's heads, of the budget rows, "
+                                                    "of the diagnostic's hidden-proprio pair and of the scale pairs "
+                                                    "(paper: 3)"})
     family: str = field(default="", metadata={"help": "main table: train only the 'diffusion' or the 'regression' "
                                                       "rows (default both)"})
     rows: str = field(default="", metadata={"help": "main table: train only these comma-separated rows, by their "

@@ -31,11 +31,10 @@ import data
 import head
 import infer
 from repro import jobs, plots
-from repro.jobs import (ABLATION_RUNS, BUDGET_TASKS, CACHED_STEPS, CLOSED_LOOP_SAMPLER,
-                        DEFAULT_SAMPLER, EXPERIMENTS, MAIN, REPORT_SEEDS, SAMPLES, TASKS, UNCACHED_STEPS,
-                        SCALE_DECODER, SCALE_NUISANCE, UNDER_TRAINED_STEPS, VARIANT_TASKS, VERIFY_SETTINGS, budget_name, budget_recipes,
-                        build_plan, canonical_runs, check_plan_flags, head_args, head_file, read_json,
-                        scale_settings)
+from repro.jobs import (ABLATION_RUNS, BUDGET_TASKS, CACHED_STEPS, CLOSED_LOOP_SAMPLER, DEFAULT_SAMPLER, EXPERIMENTS,
+                        MAIN, REPORT_SEEDS, SAMPLES, SCALE_DECODER, SCALE_NUISANCE, TASKS, UNCACHED_STEPS,
+                        UNDER_TRAINED_STEPS, VARIANT_TASKS, VERIFY_SETTINGS, budget_name, budget_recipes, build_plan,
+                        canonical_runs, check_plan_flags, head_args, head_file, read_json, scale_settings)
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))  # the repository: docs/ lives there
 
@@ -787,7 +786,8 @@ def scale_section(doc) -> list:
           f"the default size on it. The same recipe, the same 50 held-out episodes, B = 1, chunk 8. If a no-PTP head "
           f"leaned more on what its past slots hold in training (`reliance`), its train/test gap would cost it "
           f"more.\n"]
-    main_label = f"width {head.Config.width}, {head.Config.layers} layers, {data.DataConfig.episodes} demos (the default)"
+    main_label = (f"width {head.Config.width}, {head.Config.layers} layers, {data.DataConfig.episodes} demos "
+                  f"(the default)")
     for task in BUDGET_TASKS:
         settings = [(main_label, {}, "main")] + [(label, kw, "scale") for label, kw in scale_settings(task)]
         rows, got = [], {}
@@ -807,8 +807,8 @@ def scale_section(doc) -> list:
         md += [f"**{TASK_TITLE[task]}** (size, training minutes and mechanism: head seed 0; `python -m "
                f"repro.mechanism --task {task} --heads NAME`):\n",
                table(["setting", "head", "parameters", "training minutes", "success"] + MECHANISM_COLUMNS, rows) + "\n"]
-        md += [f"- {label}, PTP against no-PTP, seed by seed: {paired_line(zip(got[label, 'PTP'], got[label, 'no-PTP']))}"
-               for label, _, _ in settings]
+        md += [f"- {label}, PTP against no-PTP, seed by seed: "
+               f"{paired_line(zip(got[label, 'PTP'], got[label, 'no-PTP']))}" for label, _, _ in settings]
         md += [f"- {kind}, {label} against the default's, seed by seed: "
                f"{paired_line(zip(got[label, kind], got[main_label, kind]))}"
                for label, _, _ in settings[1:] for kind in ("PTP", "no-PTP")]
