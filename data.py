@@ -128,8 +128,10 @@ def episode_nuisance(seed: int, T: int, dims: int, rho: float = 0.9) -> np.ndarr
     """A richer observation's extra features (head.py --nuisance): (T, dims) float32 that say nothing about the
     task, a smooth random signal of the episode's own seed (AR(1), stationary N(0, 1), correlation rho per step).
     Drawn a row at a time, so the first L rows are the same whatever T: training and rollouts agree."""
-    g = np.random.default_rng([NUISANCE_STREAM, seed])
     x = np.empty((T, dims), np.float32)
+    if dims == 0 or T == 0:  # no nuisance (the default): skip the T-step loop every training and rollout would pay
+        return x
+    g = np.random.default_rng([NUISANCE_STREAM, seed])
     x[0] = g.standard_normal(dims)
     for t in range(1, T):
         x[t] = rho * x[t - 1] + np.sqrt(1 - rho ** 2) * g.standard_normal(dims)

@@ -48,8 +48,8 @@ ABLATION_RUNS = "ablation_encoder_noptp"  # runs/<this>/<task>/: an encoder trai
 BUDGETS = ((1e-3, 6000), (1e-3, 12000))  # budget: other (lr, steps) recipes for each diffusion row: a lower lr
                                      # at more steps, to see whether longer training changes the ranking
 BUDGET_TASKS = ("lh_aloha", "lh_square")  # where the 0.90 bar applies
-SCALE_DECODER = {"width": 128, "layers": 4}  # scale: 5x head.py's decoder in parameters, as large as 2 cores
-                                     # train in about an hour; the paper's code has width 256 x 8 layers (9M)
+SCALE_DECODER = {"width": 128, "layers": 4}  # scale: 5x head.py's decoder in parameters, a step up a CPU can
+                                     # still train; the paper's code has width 256 x 8 layers (9M)
 SCALE_DEMOS = {"lh_aloha": 50, "lh_square": 0}  # the paper's demo counts (LH ALOHA 50, LH Square 100 = all of ours)
 SCALE_NUISANCE = 64                  # scale: a richer observation, 64 task-free features per frame (--nuisance)
 

@@ -793,7 +793,7 @@ def scale_section(doc) -> list:
         rows, got = [], {}
         for label, kw, exp in settings:
             for c, kind in ((-1, "PTP"), (0, "no-PTP")):
-                names = [head_args(task, 16, doc.cfg.head_steps, seed=s, past_tokens=c, **kw)[1]
+                names = [plan_name(doc.plan, task, exp, {"history": 16, "past_tokens": c, **kw}, s)
                          for s in range(doc.cfg.seeds)]
                 got[label, kind] = evals = [doc.R.get(task=task, exp=exp, name=n, samples=1, chunk=8) for n in names]
                 path = head_file(doc.cfg.runs, task, names[0])
@@ -847,7 +847,7 @@ def wall_times(doc, ledger) -> list:
 
 
 def plan_name(plan, task, exp, kw, seed):
-    """The head name the plan gave a main-table row at this seed."""
+    """The head name the plan gave a row (head_args keywords, history included) at this seed."""
     return head_args(task, steps=plan.cfg.head_steps, seed=seed, **kw)[1]
 
 
