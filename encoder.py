@@ -146,6 +146,8 @@ class Config:
     lr: float = field(default=1e-3, metadata={"help": "peak AdamW learning rate"})
     emb_dim: int = field(default=64, metadata={"help": "E: embedding size"})
     no_ptp: bool = field(default=False, metadata={"help": "ablation (paper A.1): train without the past token"})
+    dropout: float = field(default=policy.DenoiserConfig.dropout, metadata={"help": "dropout in the policy's "
+                                                                              "decoder blocks (the paper's code: 0.3)"})
     seed: int = field(default=0, metadata={"help": "seed for init, batches, crops and noise"})
     device: str = field(default="cpu", metadata={"help": "cpu or cuda"})
     save_every: int = field(default=train.Recipe.save_every, metadata={
@@ -183,6 +185,7 @@ def main(cfg: Config):
     cli.check_range("--lr", cfg.lr, 1e-8, 1.0)
     cli.check_range("--save-every", cfg.save_every, 0)
     cli.check_range("--seed", cfg.seed, 0)
+    cli.check_range("--dropout", cfg.dropout, 0.0, 0.9)
     device = cli.pick_device(cfg.device)
     path_demos = data.ensure_demos(cfg.runs, cfg.task)
     demos = data.load_demos(path_demos, images=True, task=cfg.task)
@@ -196,7 +199,8 @@ def main(cfg: Config):
     mcfg = EncoderModelConfig(image_size=S, crop=S - S // 16, emb_dim=cfg.emb_dim)
     enc = Encoder(mcfg).to(device)
     den = policy.Denoiser(policy.DenoiserConfig(obs_dim=cfg.emb_dim + proprio.shape[1], action_dim=actions.shape[1],
-                                                n_obs=To, horizon=To + F, past_tokens=0 if cfg.no_ptp else To - 1))
+                                                n_obs=To, horizon=To + F, past_tokens=0 if cfg.no_ptp else To - 1,
+                                                dropout=cfg.dropout))
     model = ShortContextPolicy(enc, den).to(device)
     crop_gen = torch.Generator(device).manual_seed(cfg.seed + 1)
 

@@ -88,6 +88,8 @@ class Config:
     width: int = field(default=policy.DenoiserConfig.width, metadata={"help": "D: transformer width"})
     layers: int = field(default=policy.DenoiserConfig.layers, metadata={"help": "transformer decoder blocks"})
     heads: int = field(default=policy.DenoiserConfig.heads, metadata={"help": "attention heads"})
+    dropout: float = field(default=policy.DenoiserConfig.dropout, metadata={"help": "dropout in every decoder "
+                                                                              "block (the paper's code: 0.3)"})
     # ---- optimisation: train.fit's loop, defaults in train.Recipe
     steps: int = field(default=train.Recipe.steps, metadata={"help": "optimiser steps"})
     batch_size: int = field(default=train.Recipe.batch_size, metadata={"help": "samples per step"})
@@ -126,6 +128,7 @@ def variant_name(cfg):  # h16_ptp_s0, h16_noptp_s0, h16_reg_ptp_c8_s0, h16_ptp_s
     for flag, short in (("width", "w"), ("layers", "l"), ("heads", "nh")):  # a larger decoder: h16_ptp_w128_l4_s0
         value = getattr(cfg, flag, None)
         extra += "" if value in (None, getattr(Config, flag)) else f"_{short}{value}"
+    extra += f"_do{cfg.dropout:g}" if getattr(cfg, "dropout", 0) else ""
     extra += f"_e{cfg.episodes}" if getattr(cfg, "episodes", 0) else ""
     extra += f"_nz{cfg.nuisance}" if getattr(cfg, "nuisance", 0) else ""
     return f"h{To}_{'reg_' if cfg.regression else ''}{kind}{extra}_s{cfg.seed}{'_nocache' if cfg.no_cache else ''}"
@@ -155,6 +158,7 @@ def check_config(cfg):
     cli.check_range("--lr", cfg.lr, 1e-8, 1.0)
     cli.check_range("--grad-clip", cfg.grad_clip, 1e-8)
     cli.check_range("--ema-power", cfg.ema_power, 1e-3, 1.0)
+    cli.check_range("--dropout", cfg.dropout, 0.0, 0.9)
     for flag in ("weight_decay", "warmup", "save_every", "seed", "episodes", "nuisance"):
         cli.check_range("--" + flag.replace("_", "-"), getattr(cfg, flag), 0)
     if cfg.name and not re.fullmatch(r"[A-Za-z0-9][A-Za-z0-9_.-]*", cfg.name):
@@ -201,7 +205,7 @@ def main(cfg):
 
     mcfg = policy.DenoiserConfig(obs_dim, actions.shape[1], To, To + F, cfg.width, cfg.layers, cfg.heads, c,
                                  cfg.regression, obs_mask=not cfg.no_obs_mask, zero_unsupervised=cfg.zero_unsupervised,
-                                 hidden_past=proprio_cols if cfg.hide_past_proprio else ())
+                                 hidden_past=proprio_cols if cfg.hide_past_proprio else (), dropout=cfg.dropout)
     torch.manual_seed(cfg.seed)
     model, sched = policy.Denoiser(mcfg).to(device), diffusion.DiffusionSchedule()
     n_params = sum(p.numel() for p in model.parameters())

@@ -45,6 +45,8 @@ class DenoiserConfig:
     zero_unsupervised: bool = field(default=False, metadata={"help": "tokens without a loss get no input"})
     hidden_past: tuple = field(default=(), metadata={"help": "diagnostic: (lo, hi) features zeroed in every past "
                                                             "observation token, e.g. the proprio's"})
+    dropout: float = field(default=0.0, metadata={"help": "dropout in every decoder block, where torch's "
+                                                          "TransformerDecoderLayer has it (the paper's code: 0.3)"})
 
 
 def token_loss_mask(To, F, c):
@@ -70,34 +72,39 @@ def sinusoidal(t, dim):  # transformer position encoding of the diffusion step, 
 
 
 class Attention(nn.Module):
-    def __init__(self, dim, heads):
+    def __init__(self, dim, heads, dropout=0.0):
         super().__init__()
         self.heads, self.q, self.kv = heads, nn.Linear(dim, dim), nn.Linear(dim, 2 * dim)
-        self.proj = nn.Linear(dim, dim)
+        self.proj, self.dropout = nn.Linear(dim, dim), dropout  # dropout on the attention weights
 
     def forward(self, x, context, causal=False, mask=None):
         """x (B, T, D), context (B, S, D); mask (T, S) bool, True = may attend (None: all)."""
         (B, T, D), S, h = x.shape, context.shape[1], self.heads
         q = self.q(x).view(B, T, h, D // h).transpose(1, 2)  # (B, h, T, D/h)
         k, v = self.kv(context).view(B, S, 2, h, D // h).permute(2, 0, 3, 1, 4)  # 2 x (B, h, S, D/h)
-        y = nn.functional.scaled_dot_product_attention(q, k, v, attn_mask=mask, is_causal=causal)  # (B, h, T, D/h)
+        p = self.dropout if self.training else 0.0
+        y = nn.functional.scaled_dot_product_attention(q, k, v, attn_mask=mask, dropout_p=p, is_causal=causal)
         return self.proj(y.transpose(1, 2).reshape(B, T, D))  # (B, T, D)
 
 
 class Block(nn.Module):
-    """Pre-norm decoder block: causal self-attention, (masked) cross-attention to the memory, MLP."""
+    """Pre-norm decoder block: causal self-attention, (masked) cross-attention to the memory, MLP. Dropout p
+    sits where torch's TransformerDecoderLayer puts it: on both attentions' weights, on each of the three
+    residual branches, and after the MLP's activation."""
 
-    def __init__(self, dim, heads):
+    def __init__(self, dim, heads, dropout=0.0):
         super().__init__()
         self.ln1, self.ln2, self.ln3 = nn.LayerNorm(dim), nn.LayerNorm(dim), nn.LayerNorm(dim)
-        self.self_attn, self.cross_attn = Attention(dim, heads), Attention(dim, heads)
+        self.self_attn, self.cross_attn = Attention(dim, heads, dropout), Attention(dim, heads, dropout)
         self.mlp = nn.Sequential(nn.Linear(dim, 4 * dim), nn.GELU(), nn.Linear(4 * dim, dim))
+        self.drop = nn.Dropout(dropout)  # one stateless module for all four places (mlp keeps its checkpoint keys)
 
     def forward(self, x, memory, memory_mask):
         h = self.ln1(x)
-        x = x + self.self_attn(h, h, causal=True)  # token j only sees tokens <= j
-        x = x + self.cross_attn(self.ln2(x), memory, mask=memory_mask)
-        return x + self.mlp(self.ln3(x))
+        x = x + self.drop(self.self_attn(h, h, causal=True))  # token j only sees tokens <= j
+        x = x + self.drop(self.cross_attn(self.ln2(x), memory, mask=memory_mask))
+        up, act, down = self.mlp
+        return x + self.drop(down(self.drop(act(up(self.ln3(x))))))
 
 
 class Denoiser(nn.Module):
@@ -109,7 +116,7 @@ class Denoiser(nn.Module):
         self.act_in, self.act_pos = nn.Linear(cfg.action_dim, D), nn.Parameter(0.02 * torch.randn(1, cfg.horizon, D))
         self.obs_in, self.obs_pos = nn.Linear(cfg.obs_dim, D), nn.Parameter(0.02 * torch.randn(1, cfg.n_obs, D))
         self.time_mlp = nn.Sequential(nn.Linear(D, 4 * D), nn.Mish(), nn.Linear(4 * D, D))
-        self.blocks = nn.ModuleList(Block(D, cfg.heads) for _ in range(cfg.layers))
+        self.blocks = nn.ModuleList(Block(D, cfg.heads, cfg.dropout) for _ in range(cfg.layers))
         self.ln_out, self.out = nn.LayerNorm(D), nn.Linear(D, cfg.action_dim)
         mask = token_loss_mask(cfg.n_obs, cfg.horizon - cfg.n_obs, cfg.past_tokens)  # (H,)
         self.register_buffer("supervised", mask, persistent=False)

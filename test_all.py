@@ -504,6 +504,26 @@ def test_causal_mask_future_tokens_never_change_past_outputs():
         assert not torch.allclose(out[:, j + 1:], ref[:, j + 1:], atol=1e-3)  # ... and does change later ones
 
 
+def test_dropout_acts_in_training_only():
+    """--dropout p: two training-mode calls draw two masks; in eval mode (the EMA weights that get sampled)
+    the block is the same function as without dropout, and p = 0 draws nothing from the global RNG."""
+    cfg = policy.DenoiserConfig(obs_dim=6, action_dim=2, n_obs=4, horizon=10, width=16, layers=2, heads=2)
+    torch.manual_seed(0)
+    plain = policy.Denoiser(cfg)
+    dropped = policy.Denoiser(replace(cfg, dropout=0.3))
+    dropped.load_state_dict(plain.state_dict())  # dropout adds no weights: the same keys
+    g = torch.Generator().manual_seed(1)
+    obs, noisy, t = torch.randn(3, 4, 6, generator=g), torch.randn(3, 10, 2, generator=g), torch.tensor([5, 50, 95])
+    a, b = (dropped(noisy, t, dropped.encode_obs(obs)) for _ in range(2))
+    assert not torch.allclose(a, b, atol=1e-3)
+    plain.train()
+    state = torch.get_rng_state()
+    ref = plain(noisy, t, plain.encode_obs(obs))
+    assert torch.equal(torch.get_rng_state(), state)
+    dropped.eval()
+    assert torch.allclose(dropped(noisy, t, dropped.encode_obs(obs)), ref, atol=1e-6)
+
+
 @pytest.mark.parametrize("To,F,c,expected", [
     (16, 16, 0, [0] * 15 + [1] * 17),
     (16, 16, 8, [0] * 7 + [1] * 8 + [1] * 17),
@@ -796,7 +816,7 @@ def test_main_end_to_end_and_no_cache_matches_cache(tmp_path):
     assert torch.load(f"{runs}/{task}/head_h4_reg_noptp_w16_l1_nh2_s0.pt", weights_only=True)["model_config"]["regression"]
 
 
-@pytest.mark.parametrize("kw", [dict(history=16, past_tokens=16), dict(history=3), dict(history=1)])
+@pytest.mark.parametrize("kw", [dict(history=16, past_tokens=16), dict(history=3), dict(history=1), dict(dropout=0.95)])
 def test_main_rejects_bad_flags(tmp_path, kw):
     with pytest.raises(cli.UserError):
         head.main(head.Config(runs=str(tmp_path), **kw))
@@ -814,6 +834,7 @@ def test_variant_names():
     assert head.variant_name(C(history=16, future=16, past_tokens=0, width=128, layers=4, episodes=50)) \
         == "h16_noptp_w128_l4_e50_s0"
     assert head.variant_name(C(history=16, future=16, past_tokens=15, heads=8, episodes=50)) == "h16_ptp_nh8_e50_s0"
+    assert head.variant_name(C(history=16, future=16, past_tokens=15, dropout=0.3)) == "h16_ptp_do0.3_s0"
 
 
 def test_head_episodes_trains_on_the_first_demos_only(tmp_path):
@@ -1207,13 +1228,15 @@ def assert_same_weights(a, b):
 
 
 def test_head_interrupt_then_resume_is_bit_identical(tmp_path, monkeypatch):
-    base = dict(history=4, steps=12, batch_size=16, log_every=3, width=16, layers=1, heads=2)
+    # with dropout, whose masks come from the global RNG: the resumable state must carry it too
+    base = dict(history=4, steps=12, batch_size=16, log_every=3, width=16, layers=1, heads=2, dropout=0.1)
     runs_a, task = fake_runs(tmp_path / "a")
     head.main(head.Config(task=task, runs=runs_a, **base))                 # straight through
-    straight = torch.load(f"{runs_a}/{task}/head_h4_ptp_w16_l1_nh2_s0.pt", weights_only=True)
+    straight = torch.load(f"{runs_a}/{task}/head_h4_ptp_w16_l1_nh2_do0.1_s0.pt", weights_only=True)
 
     runs_b, _ = fake_runs(tmp_path / "b")
-    final, resume = f"{runs_b}/{task}/head_h4_ptp_w16_l1_nh2_s0.pt", f"{runs_b}/{task}/head_h4_ptp_w16_l1_nh2_s0.resume.pt"
+    name = "head_h4_ptp_w16_l1_nh2_do0.1_s0"
+    final, resume = f"{runs_b}/{task}/{name}.pt", f"{runs_b}/{task}/{name}.resume.pt"
     handler = signal.getsignal(signal.SIGINT)
     sigint_at_call(monkeypatch, 6)                                           # Ctrl-C during step 6
     with pytest.raises(cli.Interrupted, match="at step 6 of 12.*--resume"):
@@ -1239,9 +1262,9 @@ def test_head_interrupt_then_resume_is_bit_identical(tmp_path, monkeypatch):
     with pytest.raises(RuntimeError):
         head.main(head.Config(task=task, runs=runs_c, **base, save_every=4))
     monkeypatch.undo()
-    assert state_of(f"{runs_c}/{task}/head_h4_ptp_w16_l1_nh2_s0.resume.pt", "step") == 4
+    assert state_of(f"{runs_c}/{task}/{name}.resume.pt", "step") == 4
     head.main(head.Config(task=task, runs=runs_c, **base, save_every=4, resume=True))
-    assert_same_weights(straight["model"], state_of(f"{runs_c}/{task}/head_h4_ptp_w16_l1_nh2_s0.pt", "model"))
+    assert_same_weights(straight["model"], state_of(f"{runs_c}/{task}/{name}.pt", "model"))
 
 
 def test_foreach_update_is_bit_identical_to_loops():

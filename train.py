@@ -126,6 +126,10 @@ def start_or_resume(cfg, resume_path, run_config, parts, rng, gens):
         rng.bit_generator.state = st["batch_rng"]
         for k, g in gens.items():
             g.set_state(st["generators"][k])
+        if "torch_rng" in st:  # the global RNG draws the dropout masks
+            torch.set_rng_state(st["torch_rng"])
+            if st.get("cuda_rng") is not None and torch.cuda.is_available():
+                torch.cuda.set_rng_state_all(st["cuda_rng"])
         print(f"resuming at step {st['step']} of {cfg.steps} from {resume_path}")
         return st["step"], [tuple(c) for c in st["curve"]], st["running"], st["seconds"]
     if resume_path and os.path.exists(resume_path):  # never silently overwrite an interrupted run's progress
@@ -170,6 +174,8 @@ def save_resume(path, run_config, done, parts, rng, gens, curve, running, second
     cli.atomic_save({"config": run_config, "step": done, **{k: obj.state_dict() for k, obj in parts.items()},
                      "batch_rng": rng.bit_generator.state, "curve": curve, "running": running,
                      "generators": {k: g.get_state() for k, g in gens.items()},
+                     "torch_rng": torch.get_rng_state(),
+                     "cuda_rng": torch.cuda.get_rng_state_all() if torch.cuda.is_available() else None,
                      "seconds": seconds}, path)
 
 

@@ -22,7 +22,8 @@ rewrites the report. A training job killed mid-run continues from its resumable 
                     x 12000 steps, on the two long-horizon tasks
     scale           h16 PTP and no-PTP with a larger decoder (width 128, 4 layers) on  (ours)
                     the paper's demo count (50 for lh_aloha), the default decoder on
-                    50 demos, and with 64 nuisance features per frame; two tasks
+                    50 demos, with 64 nuisance features per frame, and with the
+                    paper's dropout 0.3; two tasks
 
 Run from the repository root:
 

@@ -52,6 +52,7 @@ SCALE_DECODER = {"width": 128, "layers": 4}  # scale: 5x head.py's decoder in pa
                                      # still train; the paper's code has width 256 x 8 layers (9M)
 SCALE_DEMOS = {"lh_aloha": 50, "lh_square": 0}  # the paper's demo counts (LH ALOHA 50, LH Square 100 = all of ours)
 SCALE_NUISANCE = 64                  # scale: a richer observation, 64 task-free features per frame (--nuisance)
+SCALE_DROPOUT = 0.3                  # scale: the dropout of the paper's code in every decoder layer (p_drop_attn)
 
 
 @dataclass
@@ -134,7 +135,8 @@ def head_file(runs, task, name):
 
 def head_args(task, history, steps, seed=0, past_tokens=-1, regression=False, no_cache=False, past_actions=False,
               name="", lr=head.Config.lr, batch=head.Config.batch_size, no_obs_mask=False, zero_unsupervised=False,
-              hide_past_proprio=False, width=head.Config.width, layers=head.Config.layers, episodes=0, nuisance=0):
+              hide_past_proprio=False, width=head.Config.width, layers=head.Config.layers, episodes=0, nuisance=0,
+              dropout=head.Config.dropout):
     argv = ["head.py", "--task", task, "--history", str(history)]
     argv += ["--past-tokens", str(past_tokens)] if past_tokens >= 0 else []
     argv += ["--regression"] if regression else []
@@ -151,11 +153,12 @@ def head_args(task, history, steps, seed=0, past_tokens=-1, regression=False, no
     argv += ["--layers", str(layers)] if layers != head.Config.layers else []
     argv += ["--episodes", str(episodes)] if episodes else []
     argv += ["--nuisance", str(nuisance)] if nuisance else []
+    argv += ["--dropout", f"{dropout:g}"] if dropout != head.Config.dropout else []
     argv += ["--name", name] if name else []
     cfg = head.Config(task=task, history=history, seed=seed, past_tokens=past_tokens, regression=regression,
                       steps=steps, no_cache=no_cache, past_actions=past_actions, lr=lr, batch_size=batch,
                       no_obs_mask=no_obs_mask, zero_unsupervised=zero_unsupervised, hide_past_proprio=hide_past_proprio,
-                      width=width, layers=layers, episodes=episodes, nuisance=nuisance)
+                      width=width, layers=layers, episodes=episodes, nuisance=nuisance, dropout=dropout)
     c = history - 1 if past_tokens < 0 else past_tokens
     resolved = replace(cfg, past_tokens=c, future=data.FUTURE_TOKENS[history])
     return argv, name or head.variant_name(resolved), resolved
@@ -361,13 +364,15 @@ def build_plan(cfg: Config, experiments, tasks) -> Plan:
 
 def scale_settings(task):
     """[(label, head_args keywords)] of the scale experiment: the larger decoder on the paper's demo count; the
-    default decoder on all demos with SCALE_NUISANCE nuisance features per frame; and, where the paper's demo
-    count is not ours, the default decoder on it, which tells the larger decoder's two changes apart."""
+    default decoder on all demos with SCALE_NUISANCE nuisance features per frame; where the paper's demo count
+    is not ours, the default decoder on it, which tells the larger decoder's two changes apart; and the default
+    decoder with the paper's dropout."""
     n, size = SCALE_DEMOS[task], f"width {head.Config.width}, {head.Config.layers} layers"
     out = [(f"width {SCALE_DECODER['width']}, {SCALE_DECODER['layers']} layers, {n or 'all'} demos",
             {**SCALE_DECODER, "episodes": n})]
     out += [(f"{size}, all demos, {SCALE_NUISANCE} nuisance features", {"nuisance": SCALE_NUISANCE})]
-    return out + ([(f"{size}, {n} demos", {"episodes": n})] if n else [])
+    out += [(f"{size}, {n} demos", {"episodes": n})] if n else []
+    return out + [(f"{size}, all demos, dropout {SCALE_DROPOUT:g}", {"dropout": SCALE_DROPOUT})]
 
 
 def canonical_runs(folder):

@@ -32,7 +32,7 @@ import head
 import infer
 from repro import jobs, plots
 from repro.jobs import (ABLATION_RUNS, BUDGET_TASKS, CACHED_STEPS, CLOSED_LOOP_SAMPLER, DEFAULT_SAMPLER, EXPERIMENTS,
-                        MAIN, REPORT_SEEDS, SAMPLES, SCALE_DECODER, SCALE_NUISANCE, TASKS, UNCACHED_STEPS,
+                        MAIN, REPORT_SEEDS, SAMPLES, SCALE_DECODER, SCALE_DROPOUT, SCALE_NUISANCE, TASKS, UNCACHED_STEPS,
                         UNDER_TRAINED_STEPS, VARIANT_TASKS, VERIFY_SETTINGS, budget_name, budget_recipes, build_plan,
                         canonical_runs, check_plan_flags, head_args, head_file, read_json, scale_settings)
 
@@ -782,8 +782,9 @@ def scale_section(doc) -> list:
           f"{SCALE_DECODER['width']} x {SCALE_DECODER['layers']} layers on the paper's demo count (`head.py "
           f"--episodes N` keeps the first N demos; the encoder and the cache stay the task's); at the default size "
           f"with {SCALE_NUISANCE} nuisance features per frame (`--nuisance`: a smooth random signal of each "
-          f"episode's seed, which says nothing about the task); and, where the paper's demo count is not ours, at "
-          f"the default size on it. The same recipe, the same 50 held-out episodes, B = 1, chunk 8. If a no-PTP head "
+          f"episode's seed, which says nothing about the task); where the paper's demo count is not ours, at the "
+          f"default size on it; and at the default size with the dropout of the paper's code ({SCALE_DROPOUT:g} in "
+          f"every decoder layer, `--dropout`; the paper's text names none). The same recipe, the same 50 held-out episodes, B = 1, chunk 8. If a no-PTP head "
           f"leaned more on what its past slots hold in training (`reliance`), its train/test gap would cost it "
           f"more.\n"]
     main_label = (f"width {head.Config.width}, {head.Config.layers} layers, {data.DataConfig.episodes} demos "

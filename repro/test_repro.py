@@ -242,11 +242,11 @@ def test_experiments_plan_pairs_every_policy_and_shares_jobs(monkeypatch):
         suffix = next((x for x in want if x and e["name"].endswith(x)), "")
         assert (flag("--steps"), flag("--lr")) == want[suffix], (e["name"], argv)
         assert (e["key"] in main_keys) == (suffix == "")                  # the main recipe's evals are main's own
-    # scale: the pair with the larger decoder on the paper's demo count, and the default decoder on it where it is
-    # not ours; each command parses back to the head it names
+    # scale: the pair with the larger decoder on the paper's demo count, the default decoder on it where it is
+    # not ours, with nuisance features and with the paper's dropout; each command parses back to the head it names
     scale = {(e["task"], e["name"]) for e in plan.evals if e["exp"] == "scale"}
-    assert scale == {("lh_aloha", f"h16_{k}_{v}_s0") for k in ("ptp", "noptp") for v in ("w128_l4_e50", "e50", "nz64")} \
-        | {("lh_square", f"h16_{k}_{v}_s0") for k in ("ptp", "noptp") for v in ("w128_l4", "nz64")}
+    assert scale == {("lh_aloha", f"h16_{k}_{v}_s0") for k in ("ptp", "noptp") for v in ("w128_l4_e50", "e50", "nz64", "do0.3")} \
+        | {("lh_square", f"h16_{k}_{v}_s0") for k in ("ptp", "noptp") for v in ("w128_l4", "nz64", "do0.3")}
     for e in (e for e in plan.evals if e["exp"] == "scale"):
         argv = plan.jobs[e["head_key"]].argv
         got = cli.parse_config(head.Config, argv[1:])
@@ -652,6 +652,7 @@ def test_report_scale_section_sets_each_setting_beside_the_main_pair(tmp_path, m
     assert f"- {big}, PTP against no-PTP, seed by seed: 1 paired eval, mean gain +75.0 pts, discordant episodes 3:0" in md
     assert f"- no-PTP, {big} against the default's, seed by seed: 1 paired eval, mean gain -50.0 pts" in md
     assert "| width 64, 3 layers, 50 demos | PTP | — | — | — |" in md               # not run: dashes
+    assert "| width 64, 3 layers, all demos, dropout 0.3 | no-PTP | — | — | — |" in md
     assert "**LH Square**: — (`python -m repro.experiments --only scale --task lh_square`)" in md
 
 
