@@ -33,7 +33,8 @@ Run from the repository root:
     python -m repro.experiments --only main --seeds 3 --family diffusion   # + seeds 1, 2 of the diffusion rows
     python -m repro.experiments --only main --seeds 3 --rows h16_ptp,h16_noptp   # + seeds 1, 2 of two rows
     python -m repro.experiments --only diagnostic --seeds 3   # + seeds 1, 2 of the hidden-proprio pair
-    python -m repro.experiments --only scale --task lh_aloha  # the larger decoder on 50 demos
+    python -m repro.experiments --only scale --task lh_aloha  # the larger decoder on 50 demos, ...
+    python -m repro.experiments --only scale --task lh_square --seeds 3 --rows h16_ptp_nz64,h16_noptp_nz64
     python -m repro.experiments                               # everything (see README for the times)
     python -m repro.experiments --report                      # only rewrite docs/results.md and its figures
     python -m repro.experiments --dry-run                     # list the jobs still to run, run nothing
@@ -56,8 +57,8 @@ from dataclasses import replace
 import cli
 import train
 from repro import report
-from repro.jobs import (EXPERIMENTS, MAIN, TASKS, VARIANT_TASKS, Config, Job, Plan, build_plan, canonical_runs,
-                        check_plan_flags, main_row_name, parse_list, read_json)
+from repro.jobs import (BUDGET_TASKS, EXPERIMENTS, MAIN, TASKS, VARIANT_TASKS, Config, Job, Plan, build_plan,
+                        canonical_runs, check_plan_flags, main_row_name, parse_list, read_json, scale_rows)
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))  # the repository: where the stage scripts are
 
@@ -303,7 +304,9 @@ def main(cfg: Config):
         raise cli.UserError(f"--task {cfg.task}: runs the main table only; add --only main")
     if cfg.family not in ("", "diffusion", "regression"):
         raise cli.UserError(f"--family: expected diffusion or regression, got {cfg.family!r}")
-    parse_list(cfg.rows, [main_row_name(TASKS[0], kw) for _, kw in MAIN], "--rows")
+    rows = [main_row_name(TASKS[0], kw) for _, kw in MAIN] + [main_row_name(t, kw) for t in BUDGET_TASKS
+                                                               for kw in scale_rows(t)]
+    parse_list(cfg.rows, list(dict.fromkeys(rows)), "--rows")
     cli.check_range("--jobs", cfg.jobs, 1, 16)
     cli.check_range("--threads", cfg.threads, 0, 64)
     cli.check_writable(cfg.runs)

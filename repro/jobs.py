@@ -66,9 +66,9 @@ class Config:
                                                     "(paper: 3)"})
     family: str = field(default="", metadata={"help": "main table: train only the 'diffusion' or the 'regression' "
                                                       "rows (default both)"})
-    rows: str = field(default="", metadata={"help": "main table: train only these comma-separated rows, by their "
-                                                    "heads' names without the seed (e.g. h16_ptp,h16_noptp; "
-                                                    "default all)"})
+    rows: str = field(default="", metadata={"help": "main table and scale: train only these comma-separated rows, "
+                                                    "by their heads' names without the seed (e.g. h16_ptp,h16_noptp "
+                                                    "or h16_noptp_nz64; default all)"})
     episodes: int = field(default=50, metadata={"help": "held-out episodes per evaluation (the same seeds for all)"})
     gifs: int = field(default=8, metadata={"help": "GIFs of the first N episodes of each evaluation"})
     jobs: int = field(default=2, metadata={"help": "jobs run side by side (each gets cores/jobs threads)"})
@@ -356,10 +356,16 @@ def build_plan(cfg: Config, experiments, tasks) -> Plan:
                             p.eval(task, exp, p.head(task, exp, steps=steps, lr=lr, seed=seed, name=name, **kw))
             elif exp == "scale":  # the PTP / no-PTP pair nearer the paper's size, each setting of scale_settings
                 for seed in range(cfg.seeds):
-                    for _, kw in scale_settings(task):
-                        for c in (-1, 0):
-                            p.eval(task, exp, p.head(task, exp, 16, past_tokens=c, seed=seed, **kw))
+                    for kw in scale_rows(task, cfg.rows):
+                        p.eval(task, exp, p.head(task, exp, seed=seed, **kw))
     return p
+
+
+def scale_rows(task, rows=""):
+    """The head_args keywords of each scale head (PTP, then no-PTP, per setting); with rows (--rows), only those
+    whose name without the seed is listed (h16_noptp_nz64)."""
+    out = [{"history": 16, "past_tokens": c, **kw} for _, kw in scale_settings(task) for c in (-1, 0)]
+    return [kw for kw in out if not rows or main_row_name(task, kw) in rows.split(",")]
 
 
 def scale_settings(task):

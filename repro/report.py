@@ -774,7 +774,7 @@ def budget_task(doc, task, recipes, show) -> list:
 def scale_section(doc) -> list:
     """Section 9: the PTP / no-PTP pair with a larger decoder on the paper's demo count (jobs.scale_settings),
     beside the main table's pair, with each head's mechanism: does a larger model lean more on its past slots?"""
-    md = [f"\n## 9. Nearer the paper's setting (ours): decoder size, demo count, a richer observation\n\nThe "
+    md = [f"\n## 9. Nearer the paper's setting (ours): decoder size, demo count, a richer observation, dropout\n\nThe "
           f"paper's code trains a width-256, 8-layer decoder (9M parameters) on 50 LH ALOHA demos (100 for LH "
           f"Square) for about 10^5 steps, on observations far richer than ours; the main table's decoder is width "
           f"{head.Config.width} x {head.Config.layers} layers on {data.DataConfig.episodes} demos. Here the PTP / "
@@ -813,6 +813,9 @@ def scale_section(doc) -> list:
         md += [f"- {kind}, {label} against the default's, seed by seed: "
                f"{paired_line(zip(got[label, kind], got[main_label, kind]))}"
                for label, _, _ in settings[1:] for kind in ("PTP", "no-PTP")]
+        given = [past_given_line(doc, task, plan_name(doc.plan, task, exp, {"history": 16, "past_tokens": 0, **kw}, 0),
+                                 exp) for _, kw, exp in settings[1:]]
+        md += ["\n" + line for line in given if line]
         md.append("")
     return md
 

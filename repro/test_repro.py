@@ -201,6 +201,8 @@ def test_experiments_plan_pairs_every_policy_and_shares_jobs(monkeypatch):
         jobs.parse_list("main,nope", jobs.EXPERIMENTS, "--only")
     rows = jobs.build_plan(jobs.Config(seeds=3, rows="h16_ptp,h16_reg_noptp"), ["main"], ["lh_square"])
     assert [e["name"] for e in rows.evals] == [f"h16_{k}_s{s}" for s in range(3) for k in ("ptp", "reg_noptp")]
+    rows = jobs.build_plan(jobs.Config(seeds=3, rows="h16_noptp_nz64,h16_ptp_nz64"), ["scale"], ["lh_square"])
+    assert [e["name"] for e in rows.evals] == [f"h16_{k}_nz64_s{s}" for s in range(3) for k in ("ptp", "noptp")]
     assert [jobs.main_row_name("x", kw) for _, kw in jobs.MAIN] == [
         "h16_ptp", "h16_noptp", "h2_ptp", "h16_noptp_zeroin", "h16_reg_ptp", "h16_reg_noptp", "h2_reg_ptp"]
     with pytest.raises(cli.UserError, match="--rows: unknown 'h16_foo'"):
