@@ -815,7 +815,7 @@ def scale_section(doc) -> list:
                for label, _, _ in settings[1:] for kind in ("PTP", "no-PTP")]
         given = [past_given_line(doc, task, plan_name(doc.plan, task, exp, {"history": 16, "past_tokens": 0, **kw}, 0),
                                  exp) for _, kw, exp in settings[1:]]
-        md += ["\n" + line for line in given if line]
+        md += ["\n" + "\n".join(line for line in given if line)] if any(given) else []
         md.append("")
     return md
 
