@@ -32,8 +32,8 @@ import head
 import infer
 from repro import jobs, plots
 from repro.jobs import (ABLATION_RUNS, BUDGET_TASKS, CACHED_STEPS, CLOSED_LOOP_SAMPLER, DEFAULT_SAMPLER, EXPERIMENTS,
-                        MAIN, REPORT_SEEDS, SAMPLES, SCALE_DECODER, SCALE_DROPOUT, SCALE_NUISANCE, TASKS, UNCACHED_STEPS,
-                        UNDER_TRAINED_STEPS, VARIANT_TASKS, VERIFY_SETTINGS, budget_name, budget_recipes, build_plan,
+                        MAIN, REPORT_SEEDS, SAMPLES, SCALE_DECODER, SCALE_DROPOUT, SCALE_NUISANCE, TASKS,
+                        UNCACHED_STEPS, UNDER_TRAINED_STEPS, VARIANT_TASKS, VERIFY_SETTINGS, budget_name, budget_recipes, build_plan,
                         canonical_runs, check_plan_flags, head_args, head_file, read_json, scale_settings)
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))  # the repository: docs/ lives there
@@ -772,21 +772,21 @@ def budget_task(doc, task, recipes, show) -> list:
 
 
 def scale_section(doc) -> list:
-    """Section 9: the PTP / no-PTP pair with a larger decoder on the paper's demo count (jobs.scale_settings),
-    beside the main table's pair, with each head's mechanism: does a larger model lean more on its past slots?"""
-    md = [f"\n## 9. Nearer the paper's setting (ours): decoder size, demo count, a richer observation, dropout\n\nThe "
-          f"paper's code trains a width-256, 8-layer decoder (9M parameters) on 50 LH ALOHA demos (100 for LH "
-          f"Square) for about 10^5 steps, on observations far richer than ours; the main table's decoder is width "
-          f"{head.Config.width} x {head.Config.layers} layers on {data.DataConfig.episodes} demos. Here the PTP / "
-          f"no-PTP pair is trained again (`python -m repro.experiments --only scale`): at width "
+    """Section 9: the PTP / no-PTP pair at each setting of jobs.scale_settings (a larger decoder on the paper's
+    demo count, nuisance features, dropout) beside the main table's pair, with each head's mechanism."""
+    md = [f"\n## 9. Nearer the paper's setting (ours): decoder size, demo count, a richer observation, "
+          f"dropout\n\nThe paper's code trains a width-256, 8-layer decoder (9M parameters) on 50 LH ALOHA demos "
+          f"(100 for LH Square) for about 10^5 steps, on observations far richer than ours; the main table's "
+          f"decoder is width {head.Config.width} x {head.Config.layers} layers on {data.DataConfig.episodes} demos. "
+          f"Here the PTP / no-PTP pair is trained again (`python -m repro.experiments --only scale`): at width "
           f"{SCALE_DECODER['width']} x {SCALE_DECODER['layers']} layers on the paper's demo count (`head.py "
           f"--episodes N` keeps the first N demos; the encoder and the cache stay the task's); at the default size "
           f"with {SCALE_NUISANCE} nuisance features per frame (`--nuisance`: a smooth random signal of each "
           f"episode's seed, which says nothing about the task); where the paper's demo count is not ours, at the "
           f"default size on it; and at the default size with the dropout of the paper's code ({SCALE_DROPOUT:g} in "
-          f"every decoder layer, `--dropout`; the paper's text names none). The same recipe, the same 50 held-out episodes, B = 1, chunk 8. If a no-PTP head "
-          f"leaned more on what its past slots hold in training (`reliance`), its train/test gap would cost it "
-          f"more.\n"]
+          f"every decoder layer, `--dropout`; the paper's text names none). The same recipe, the same 50 held-out "
+          f"episodes, B = 1, chunk 8. If a no-PTP head leaned more on what its past slots hold in training "
+          f"(`reliance`), its train/test gap would cost it more.\n"]
     main_label = (f"width {head.Config.width}, {head.Config.layers} layers, {data.DataConfig.episodes} demos "
                   f"(the default)")
     for task in BUDGET_TASKS:
