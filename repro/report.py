@@ -813,8 +813,8 @@ def scale_section(doc) -> list:
         md += [f"- {kind}, {label} against the default's, seed by seed: "
                f"{paired_line(zip(got[label, kind], got[main_label, kind]))}"
                for label, _, _ in settings[1:] for kind in ("PTP", "no-PTP")]
-        given = [past_given_line(doc, task, plan_name(doc.plan, task, exp, {"history": 16, "past_tokens": 0, **kw}, 0),
-                                 exp) for _, kw, exp in settings[1:]]
+        given = [past_given_line(doc, task, plan_name(doc.plan, task, exp, {"history": 16, "past_tokens": 0, **kw}, s),
+                                 exp) for _, kw, exp in settings[1:] for s in range(doc.cfg.seeds)]
         md += ["\n" + "\n".join(line for line in given if line)] if any(given) else []
         md.append("")
     return md
