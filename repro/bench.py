@@ -6,6 +6,7 @@ Run from the repository root:
     python -m repro.bench --quick    # fewer repeats: a smoke run, rough numbers (about a minute)
     python -m repro.bench --levers compile,bf16   # + section 6: the training step with each of these levers
     python -m repro.bench --quick --levers loops --rounds 6   # foreach AdamW + EMA vs Python loops
+    python -m repro.bench --quick --levers dropout --rounds 6 # what the paper code's dropout 0.3 costs a step
 
 Prints ONE table and writes it, with the raw numbers, to --out (atomically). Machines are noisy, so
 every number is a median over repeats, the compared variants ALTERNATE within one run (A B B A ...,
@@ -28,8 +29,9 @@ The table's last column says whether a target is met (PASS / MISS), whatever the
    scripted expert; resets and planning are not timed. Target >= 500 steps/s.
 5. Stages. The wall time of each pipeline stage, read from the artefacts' own records in --runs/--task
    (encoder.pt and head_*.pt store train_seconds); what is not stored is marked "not recorded".
-6. Levers (only with --levers compile,bf16,loops): train.fit's cached To = 16 step as it is vs with
-   torch.compile, under bf16 autocast, or with AdamW + EMA as Python loops over the weight tensors,
+6. Levers (only with --levers compile,bf16,loops,dropout): train.fit's cached To = 16 step as it is vs
+   with torch.compile, under bf16 autocast, with AdamW + EMA as Python loops over the weight tensors, or
+   with dropout 0.3 in the decoder (the paper's code),
    alternating round by round in this process; each variant's first call (compilation) is timed apart.
 
 Only the stages section reads runs/ (read-only); everything else is synthetic, so the benchmark runs
@@ -67,8 +69,10 @@ CANDIDATES = (1, 5, 10)           # B: verification samples per query
 A = P = 8                         # lh_aloha: [x, y, z, grip] per arm, two arms (actions and proprio)
 EPISODE_LEN = 70                  # synthetic demos: about lh_aloha's mean episode length (7,090 frames / 100)
 SYN_TASK = "synthetic"            # the task name of the synthetic runs folder
-LEVERS = ("compile", "bf16", "loops")  # --levers: torch.compile (inductor), bf16 autocast, and AdamW + EMA as
-                                      # Python loops over the weight tensors (train.fit's foreach=False)
+LEVERS = ("compile", "bf16", "loops", "dropout")  # --levers: torch.compile (inductor), bf16 autocast, AdamW +
+                                      # EMA as Python loops over the weight tensors (train.fit's foreach=False),
+                                      # and the paper code's dropout 0.3 (a cost, not a speed-up)
+DROPOUT = 0.3                         # the dropout lever's rate: p_drop_attn of the paper's code
 
 
 @dataclass
@@ -474,7 +478,8 @@ def levers(cfg: Config) -> dict:
 
     def variant(lever):  # -> () -> per-step seconds of one fit call, the first step (lazy init) dropped
         torch.manual_seed(0)
-        model = policy.Denoiser(policy.DenoiserConfig(E + P, A, To, H, hc.width, hc.layers, hc.heads, To - 1))
+        model = policy.Denoiser(policy.DenoiserConfig(E + P, A, To, H, hc.width, hc.layers, hc.heads, To - 1,
+                                                      dropout=DROPOUT if lever == "dropout" else 0.0))
         net = torch.compile(model) if lever == "compile" else model  # shares model's parameters
 
         def loss_fn(_, *args):
