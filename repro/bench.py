@@ -62,6 +62,7 @@ import head
 import infer
 import policy
 import train
+from repro.jobs import SCALE_DROPOUT  # the dropout lever's rate: the paper code's, as the scale experiment trains
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))  # the repository: its modules import from there
 HISTORIES = (2, 4, 8, 16)         # the paper's context lengths
@@ -72,7 +73,6 @@ SYN_TASK = "synthetic"            # the task name of the synthetic runs folder
 LEVERS = ("compile", "bf16", "loops", "dropout")  # --levers: torch.compile (inductor), bf16 autocast, AdamW +
                                       # EMA as Python loops over the weight tensors (train.fit's foreach=False),
                                       # and the paper code's dropout 0.3 (a cost, not a speed-up)
-DROPOUT = 0.3                         # the dropout lever's rate: p_drop_attn of the paper's code
 
 
 @dataclass
@@ -479,7 +479,7 @@ def levers(cfg: Config) -> dict:
     def variant(lever):  # -> () -> per-step seconds of one fit call, the first step (lazy init) dropped
         torch.manual_seed(0)
         model = policy.Denoiser(policy.DenoiserConfig(E + P, A, To, H, hc.width, hc.layers, hc.heads, To - 1,
-                                                      dropout=DROPOUT if lever == "dropout" else 0.0))
+                                                      dropout=SCALE_DROPOUT if lever == "dropout" else 0.0))
         net = torch.compile(model) if lever == "compile" else model  # shares model's parameters
 
         def loss_fn(_, *args):

@@ -33,8 +33,9 @@ import infer
 from repro import jobs, plots
 from repro.jobs import (ABLATION_RUNS, BUDGET_TASKS, CACHED_STEPS, CLOSED_LOOP_SAMPLER, DEFAULT_SAMPLER, EXPERIMENTS,
                         MAIN, REPORT_SEEDS, SAMPLES, SCALE_DECODER, SCALE_DROPOUT, SCALE_NUISANCE, TASKS,
-                        UNCACHED_STEPS, UNDER_TRAINED_STEPS, VARIANT_TASKS, VERIFY_SETTINGS, budget_name, budget_recipes, build_plan,
-                        canonical_runs, check_plan_flags, head_args, head_file, read_json, scale_settings)
+                        UNCACHED_STEPS, UNDER_TRAINED_STEPS, VARIANT_TASKS, VERIFY_SETTINGS, budget_name,
+                        budget_recipes, build_plan, canonical_runs, check_plan_flags, head_args, head_file, read_json,
+                        scale_settings)
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))  # the repository: docs/ lives there
 
@@ -791,11 +792,13 @@ def scale_section(doc) -> list:
                   f"(the default)")
     for task in BUDGET_TASKS:
         settings = [(main_label, {}, "main")] + [(label, kw, "scale") for label, kw in scale_settings(task)]
-        rows, got = [], {}
+        rows, got, given = [], {}, []
         for label, kw, exp in settings:
             for c, kind in ((-1, "PTP"), (0, "no-PTP")):
                 names = [plan_name(doc.plan, task, exp, {"history": 16, "past_tokens": c, **kw}, s)
                          for s in range(doc.cfg.seeds)]
+                if c == 0 and exp == "scale":  # each no-PTP seed's --past-given evaluation, where it was run
+                    given += [past_given_line(doc, task, n, exp) for n in names]
                 got[label, kind] = evals = [doc.R.get(task=task, exp=exp, name=n, samples=1, chunk=8) for n in names]
                 path = head_file(doc.cfg.runs, task, names[0])
                 ck = jobs._load(path) if evals[0] else None
@@ -813,8 +816,6 @@ def scale_section(doc) -> list:
         md += [f"- {kind}, {label} against the default's, seed by seed: "
                f"{paired_line(zip(got[label, kind], got[main_label, kind]))}"
                for label, _, _ in settings[1:] for kind in ("PTP", "no-PTP")]
-        given = [past_given_line(doc, task, plan_name(doc.plan, task, exp, {"history": 16, "past_tokens": 0, **kw}, s),
-                                 exp) for _, kw, exp in settings[1:] for s in range(doc.cfg.seeds)]
         md += ["\n" + "\n".join(line for line in given if line)] if any(given) else []
         md.append("")
     return md
