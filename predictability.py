@@ -46,6 +46,8 @@ class Config:
     steps: int = field(default=1500, metadata={"help": "optimiser steps of each MLP"})
     folds: int = field(default=5, metadata={"help": "cross-validation folds, by episode (the median is kept)"})
     seed: int = field(default=0, metadata={"help": "seed of the episode split and the MLP"})
+    episodes: str = field(default="all", metadata={"help": "which rollout episodes: all, success or fail "
+                                                             "(a failed one runs to the time limit)"})
     out: str = field(default="", metadata={"help": "also write the results as JSON here"})
 
 
@@ -62,6 +64,13 @@ def pairs(actions, episode_ends, K):
         Y.append(a[idx])
         ep.append(np.full(len(idx), e))
     return np.concatenate(X), np.concatenate(Y), np.concatenate(ep)
+
+
+def keep_episodes(actions, episode_ends, keep):
+    """actions (N, A), episode_ends (n_ep,) cumulative, keep (n_ep,) bool -> the kept episodes' actions and ends."""
+    starts = np.r_[0, episode_ends[:-1]]
+    segs = [actions[s:e] for s, e, k in zip(starts, episode_ends, keep) if k]
+    return np.concatenate(segs), np.cumsum([len(a) for a in segs])
 
 
 def holdout_error(actions, episode_ends, K, steps=Config.steps, seed=Config.seed, folds=Config.folds, hidden=256,
@@ -106,11 +115,14 @@ def measure(cfg: Config, quiet=False) -> dict:
         raise cli.UserError(f"--windows must be comma-separated integers like 1,15 (got {cfg.windows!r})")
     for k in windows:
         cli.check_range("--windows", k, 1, 64)
+    if cfg.episodes not in ("all", "success", "fail"):
+        raise cli.UserError(f"--episodes must be all, success or fail (got {cfg.episodes!r})")
     files = [f for f in cfg.rollouts.split(",") if f]
     demos = data.load_demos(data.demos_path(cfg.runs, cfg.task), task=cfg.task)
     stats = data.minmax_stats(demos["action"])                            # the expert's units, for every file
     scale = lambda a: data.normalize(np.asarray(a, np.float32), stats)
     out = {"task": cfg.task, "windows": windows, "steps": cfg.steps, "folds": cfg.folds, "seed": cfg.seed,
+           "episodes": cfg.episodes,
            "expert": {"file": data.demos_path(cfg.runs, cfg.task), "hash": demos["hash"],
                       "eps": {str(k): holdout_error(scale(demos["action"]), demos["episode_ends"], k, cfg.steps,
                                                     cfg.seed, cfg.folds) for k in windows}},
@@ -120,6 +132,8 @@ def measure(cfg: Config, quiet=False) -> dict:
             raise cli.UserError(f"--rollouts: {f} does not exist; infer.py writes it (python infer.py ...)")
         with np.load(f) as z:
             act, ends = z["action"], z["episode_ends"]
+            if cfg.episodes != "all":  # PITFALL: a failed episode idles to the time limit, which is easy to predict
+                act, ends = keep_episodes(act, ends, z["success"].astype(bool) == (cfg.episodes == "success"))
         eps = {str(k): holdout_error(scale(act), ends, k, cfg.steps, cfg.seed, cfg.folds) for k in windows}
         out["rollouts"][f] = {"hash": cli.file_hash(f), "eps": eps,
                               "ratio": {k: out["expert"]["eps"][k] / max(e, 1e-12) for k, e in eps.items()}}

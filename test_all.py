@@ -1116,6 +1116,7 @@ BAD_INPUT = [  # (script, arguments, runs variant, words the one-line error must
     ("infer.py", "--head {runs}/lh_aloha/encoder.pt", "ok", "not a valid head checkpoint (it lacks model)"),
     ("infer.py", "--history 4 --head {runs}/lh_aloha/head_h4_ptp_w16_l1_nh2_s0.pt", "new_encoder", "another encoder"),
     ("infer.py", "--history 4 --head {runs}/lh_aloha/head_h4_ptp_w16_l1_nh2_s0.pt", "enc_truncated", "damaged"),
+    ("predictability.py", "--episodes won", "ok", "--episodes must be all, success or fail"),
 ]
 
 
@@ -1571,6 +1572,13 @@ def test_predictability_pairs_stay_inside_episodes():
     assert len(Y) == (4 - 2) + (10 - 4 - 2)
     assert np.all(X[:, 1] == Y[:, 0] - 1) and np.all(X[:, 0] == Y[:, 0] - 2)
     assert not np.any((X[:, 0] < 4) & (Y[:, 0] >= 4))                  # no pair crosses an episode end
+
+
+def test_predictability_keeps_only_the_asked_episodes():
+    """--episodes success: the kept episodes' actions, in order, with their own cumulative ends."""
+    a = np.arange(10, dtype=np.float32)[:, None]                        # episodes 0..3, 4..5, 6..9
+    act, ends = predictability.keep_episodes(a, np.array([4, 6, 10]), np.array([True, False, True]))
+    assert act[:, 0].tolist() == [0, 1, 2, 3, 6, 7, 8, 9] and ends.tolist() == [4, 8]
 
 
 def test_predictability_of_ar1_is_its_noise_variance():

@@ -29,10 +29,13 @@ def _axes(draw, title, ylabel, ymax, ticks=5):
     font = _font()
     draw.text((LEFT, 10), title, fill="black", font=_font(15))
     x0, y0, x1, y1 = LEFT, H - BOTTOM, W - RIGHT, TOP
-    for i in range(ticks + 1):  # horizontal grid with labels
-        y = y0 - (y0 - y1) * i / ticks
+    raw = ymax / ticks  # grid at multiples of a round step, so that a label names its line's height
+    mag = 10 ** math.floor(math.log10(raw))
+    step = min((m * mag for m in (1, 2, 2.5, 5, 10)), key=lambda s: abs(s - raw))
+    for i in range(int(ymax / step + 1e-9) + 1):
+        y = y0 - (y0 - y1) * i * step / ymax
         draw.line([(x0, y), (x1, y)], fill=(225, 225, 225))
-        draw.text((x0 - 8, y), f"{ymax * i / ticks:.2g}", fill="black", font=font, anchor="rm")
+        draw.text((x0 - 8, y), f"{i * step:g}", fill="black", font=font, anchor="rm")
     draw.line([(x0, y0), (x1, y0)], fill="black")
     draw.line([(x0, y0), (x0, y1)], fill="black")
     draw.text((x0, y1 - 6), ylabel, fill="black", font=font, anchor="lb")

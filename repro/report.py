@@ -495,7 +495,7 @@ def predictability_section(doc) -> list:
         pj = read_json(os.path.join(runs, task, "predictability.json"))
         key = f"{runs}/{task} predictability"
         if not pj or key not in doc.plan.jobs or not R.current(key):
-            md.append(f"- {TASK_TITLE[task]}: — (`python -m repro.experiments --only predictability --task {task}`)")
+            md.append(f"- {TASK_TITLE[task]}: — (`python -m repro.experiments --only predictability --task {task}`)\n")
             continue
         rows = [["expert demos", "—"] + [f"{pj['expert']['eps'][str(k)]:.5f} / 1.00" for k in pj["windows"]]]
         groups[TASK_TITLE[task]] = {}
@@ -505,13 +505,44 @@ def predictability_section(doc) -> list:
             rows.append([name, f"{res['success_rate']:.2f}" if res else "?"] +
                         [f"{r['eps'][str(k)]:.5f} / {r['ratio'][str(k)]:.2f}" for k in pj["windows"]])
             groups[TASK_TITLE[task]][name.rsplit("_s0", 1)[0]] = r["ratio"][str(pj["windows"][-1])]
-        md.append(f"**{TASK_TITLE[task]}** (eps / ratio):\n")
+        md.append(f"**{TASK_TITLE[task]}** (eps / ratio; `python -m repro.experiments --only predictability --task "
+                  f"{task}`):\n")
         md.append(table(["actions", "success"] + [f"K={k}" for k in pj["windows"]], rows) + "\n")
+        md += predictability_by_hand(runs, task)
     if groups:
         ymax = max([v for g in groups.values() for v in g.values()] + [1.0]) * 1.15
         plots.bars(doc.fig("predictability"), "Predictability ratio eps_expert/eps_policy (K=15; dashed: the expert)",
                    groups, ylabel="ratio", ymax=ymax, hline=1.0)
         md.append("![predictability](fig_predictability.png)\n")
+    return md
+
+
+def predictability_by_hand(runs, task) -> list:
+    """Every runs/<task>/predictability_<x>.json that predictability.py --out wrote by hand (experiments.py plans
+    none): the ratios per head, its seeds side by side, and the command that rebuilds the file."""
+    md = []
+    for fname in sorted(os.listdir(os.path.join(runs, task))):
+        if not (fname.startswith("predictability_") and fname.endswith(".json")):
+            continue
+        pj = read_json(os.path.join(runs, task, fname))
+        files = {f: os.path.join(runs, task, os.path.basename(f)) for f in pj["rollouts"]}  # f: as run
+        if any(not os.path.exists(p) or cli.file_hash(p) != pj["rollouts"][f]["hash"] for f, p in files.items()):
+            md.append(f"`{fname}` is stale (an eval it read has changed): rerun its command.\n")
+            continue
+        by_stem = collections.defaultdict(list)                 # h16_ptp_hideprop -> [(success, ratios), ...]
+        for f, p in files.items():
+            res = read_json(p[:-len(".npz")] + ".json")
+            by_stem[re.sub(r"_s\d+_\d+$", "", os.path.basename(f)[len("eval_"):-len(".npz")])].append(
+                (res["success_rate"] if res else float("nan"), pj["rollouts"][f]["ratio"]))
+        rows = [[stem, ", ".join(f"{sr:.2f}" for sr, _ in v)] +
+                [", ".join(f"{r[str(k)]:.2f}" for _, r in v) + f" (mean {np.mean([r[str(k)] for _, r in v]):.2f})"
+                 for k in pj["windows"]] for stem, v in by_stem.items()]
+        seed = (f" --seed {pj['seed']}" if pj["seed"] else "") + (
+            f" --episodes {pj['episodes']}" if pj.get("episodes", "all") != "all" else "")
+        which = {"success": ", successful episodes only", "fail": ", failed episodes only"}.get(pj.get("episodes"), "")
+        md.append(f"Head seeds side by side, ratios{which} (`python predictability.py --task {task} --rollouts "
+                  f"{','.join(pj['rollouts'])}{seed} --out {runs}/{task}/{fname}`, by hand):\n")
+        md.append(table(["head", "success, per seed"] + [f"ratio K={k}, per seed" for k in pj["windows"]], rows) + "\n")
     return md
 
 

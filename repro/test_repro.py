@@ -417,6 +417,27 @@ def test_predictability_job_stays_done_from_another_working_directory(tmp_path, 
     assert not job(str(tmp_path / "runs")).check()                       # a rollout that changed still counts
 
 
+def test_predictability_by_hand_groups_head_seeds_and_goes_stale(tmp_path):
+    """A predictability_<x>.json written by hand shows each head's seeds side by side, their mean ratio and the
+    command that rebuilds it; once an eval it read changes, it shows as stale instead of its old numbers."""
+    task_dir = tmp_path / "lh_square"
+    task_dir.mkdir()
+    rollouts = {}
+    for seed, ratio in ((0, 0.9), (1, 0.7)):
+        f = f"runs/lh_square/eval_h16_noptp_s{seed}_1.npz"              # as spelled on the command line
+        (task_dir / os.path.basename(f)).write_bytes(f.encode())         # stand-in: only its hash matters
+        (task_dir / os.path.basename(f).replace(".npz", ".json")).write_text(json.dumps({"success_rate": 0.5 + seed / 10}))
+        rollouts[f] = {"hash": cli.file_hash(str(task_dir / os.path.basename(f))), "ratio": {"15": ratio}}
+    pj = {"windows": [15], "seed": 0, "rollouts": rollouts}
+    (task_dir / "predictability_seeds.json").write_text(json.dumps(pj))
+    md = "".join(report.predictability_by_hand(str(tmp_path), "lh_square"))
+    assert "| h16_noptp | 0.50, 0.60 | 0.90, 0.70 (mean 0.80) |" in md
+    assert f"--rollouts {','.join(rollouts)} --out {tmp_path}/lh_square/predictability_seeds.json`" in md
+    (task_dir / "eval_h16_noptp_s1_1.npz").write_bytes(b"another eval")
+    md = "".join(report.predictability_by_hand(str(tmp_path), "lh_square"))
+    assert "stale" in md and "0.80" not in md
+
+
 def test_verify_pairs_compare_each_pick_with_the_right_baseline():
     """The verification report's four comparisons pair the right evaluations: the PTP pick against the random
     pick at the same B, each pick against B = 1 (plain sampling), and the paper's B = 5 against B = 1."""
