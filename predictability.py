@@ -21,6 +21,8 @@ Actions are scaled to [-1, 1] with the EXPERT's min/max for every file, so the e
 are in the same units.
 PITFALL: split by episode, never by step: neighbouring steps of one episode are nearly the same pair,
 and a step-wise split measures memorisation instead of predictability.
+PITFALL: a failed rollout idles to the time limit, which is easy to predict; the expert's demos all
+succeed, so --episodes success compares like with like.
 """
 from __future__ import annotations
 

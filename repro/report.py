@@ -539,7 +539,8 @@ def predictability_by_hand(runs, task) -> list:
                  for k in pj["windows"]] for stem, v in by_stem.items()]
         seed = (f" --seed {pj['seed']}" if pj["seed"] else "") + (
             f" --episodes {pj['episodes']}" if pj.get("episodes", "all") != "all" else "")
-        which = {"success": ", successful episodes only", "fail": ", failed episodes only"}.get(pj.get("episodes"), "")
+        which = {"success": ", successful episodes only, as the expert's demos are", "fail": ", failed episodes only"}.get(
+            pj.get("episodes"), "")
         md.append(f"Head seeds side by side, ratios{which} (`python predictability.py --task {task} --rollouts "
                   f"{','.join(pj['rollouts'])}{seed} --out {runs}/{task}/{fname}`, by hand):\n")
         md.append(table(["head", "success, per seed"] + [f"ratio K={k}, per seed" for k in pj["windows"]], rows) + "\n")
