@@ -30,6 +30,7 @@ import cli
 import data
 import head
 import infer
+import predictability
 from repro import jobs, plots
 from repro.jobs import (ABLATION_RUNS, BUDGET_TASKS, CACHED_STEPS, CLOSED_LOOP_SAMPLER, DEFAULT_SAMPLER, EXPERIMENTS,
                         MAIN, REPORT_SEEDS, SAMPLES, SCALE_DECODER, SCALE_DROPOUT, SCALE_NUISANCE, TASKS,
@@ -311,7 +312,7 @@ def rewrite_sections(cfg, only) -> str:
             f"{os.cpu_count()} cores) from the artefacts then under `{cfg.runs}/`; the other sections are as the "
             f"header's run wrote them. {encoders_line(cfg.runs)}\n")
     kept = [line for line in blocks[0].splitlines(keepends=True) if not line.startswith(command)]  # its last note
-    blocks[0] = "".join(kept).rstrip("\n") + "\n\n" + note + "\n"
+    blocks[0] = re.sub(r"\n{3,}", "\n\n", "".join(kept)).rstrip("\n") + "\n\n" + note + "\n"  # no gap where it was
     cli.atomic_write_bytes(path, "".join(blocks).encode())
     return path
 
@@ -508,7 +509,7 @@ def predictability_section(doc) -> list:
         md.append(f"**{TASK_TITLE[task]}** (eps / ratio; `python -m repro.experiments --only predictability --task "
                   f"{task}`):\n")
         md.append(table(["actions", "success"] + [f"K={k}" for k in pj["windows"]], rows) + "\n")
-        md += predictability_by_hand(runs, task)
+        md += predictability_by_hand(runs, task, pj["expert"]["hash"])
     if groups:
         ymax = max([v for g in groups.values() for v in g.values()] + [1.0]) * 1.15
         plots.bars(doc.fig("predictability"), "Predictability ratio eps_expert/eps_policy (K=15; dashed: the expert)",
@@ -517,17 +518,19 @@ def predictability_section(doc) -> list:
     return md
 
 
-def predictability_by_hand(runs, task) -> list:
+def predictability_by_hand(runs, task, demos_hash) -> list:
     """Every runs/<task>/predictability_<x>.json that predictability.py --out wrote by hand (experiments.py plans
-    none): the ratios per head, its seeds side by side, and the command that rebuilds the file."""
+    none): the ratios per head, its seeds side by side, and the command that rebuilds the file. demos_hash: the
+    current demos' (from the planned predictability.json)."""
     md = []
     for fname in sorted(os.listdir(os.path.join(runs, task))):
         if not (fname.startswith("predictability_") and fname.endswith(".json")):
             continue
         pj = read_json(os.path.join(runs, task, fname))
         files = {f: os.path.join(runs, task, os.path.basename(f)) for f in pj["rollouts"]}  # f: as run
-        if any(not os.path.exists(p) or cli.file_hash(p) != pj["rollouts"][f]["hash"] for f, p in files.items()):
-            md.append(f"`{fname}` is stale (an eval it read has changed): rerun its command.\n")
+        if pj["expert"]["hash"] != demos_hash or any(
+                not os.path.exists(p) or cli.file_hash(p) != pj["rollouts"][f]["hash"] for f, p in files.items()):
+            md.append(f"`{fname}` is stale (the demos or an eval it read changed): rerun its command.\n")
             continue
         by_stem = collections.defaultdict(list)                 # h16_ptp_hideprop -> [(success, ratios), ...]
         for f, p in files.items():
@@ -537,12 +540,14 @@ def predictability_by_hand(runs, task) -> list:
         rows = [[stem, ", ".join(f"{sr:.2f}" for sr, _ in v)] +
                 [", ".join(f"{r[str(k)]:.2f}" for _, r in v) + f" (mean {np.mean([r[str(k)] for _, r in v]):.2f})"
                  for k in pj["windows"]] for stem, v in by_stem.items()]
-        seed = (f" --seed {pj['seed']}" if pj["seed"] else "") + (
-            f" --episodes {pj['episodes']}" if pj.get("episodes", "all") != "all" else "")
+        flags = {"--windows": ",".join(map(str, pj["windows"])), "--steps": pj["steps"], "--folds": pj["folds"],
+                 "--seed": pj["seed"], "--episodes": pj.get("episodes", "all")}
+        defaults = predictability.Config()
+        extra = "".join(f" {k} {v}" for k, v in flags.items() if str(v) != str(getattr(defaults, k[2:])))
         which = {"success": ", successful episodes only, as the expert's demos are", "fail": ", failed episodes only"}.get(
             pj.get("episodes"), "")
         md.append(f"Head seeds side by side, ratios{which} (`python predictability.py --task {task} --rollouts "
-                  f"{','.join(pj['rollouts'])}{seed} --out {runs}/{task}/{fname}`, by hand):\n")
+                  f"{','.join(pj['rollouts'])}{extra} --out {runs}/{task}/{fname}`, by hand):\n")
         md.append(table(["head", "success, per seed"] + [f"ratio K={k}, per seed" for k in pj["windows"]], rows) + "\n")
     return md
 

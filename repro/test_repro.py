@@ -428,13 +428,16 @@ def test_predictability_by_hand_groups_head_seeds_and_goes_stale(tmp_path):
         (task_dir / os.path.basename(f)).write_bytes(f.encode())         # stand-in: only its hash matters
         (task_dir / os.path.basename(f).replace(".npz", ".json")).write_text(json.dumps({"success_rate": 0.5 + seed / 10}))
         rollouts[f] = {"hash": cli.file_hash(str(task_dir / os.path.basename(f))), "ratio": {"15": ratio}}
-    pj = {"windows": [15], "seed": 0, "rollouts": rollouts}
+    pj = {"windows": [15], "steps": 1500, "folds": 5, "seed": 0, "episodes": "success", "expert": {"hash": "d"},
+          "rollouts": rollouts}
     (task_dir / "predictability_seeds.json").write_text(json.dumps(pj))
-    md = "".join(report.predictability_by_hand(str(tmp_path), "lh_square"))
+    md = "".join(report.predictability_by_hand(str(tmp_path), "lh_square", "d"))
     assert "| h16_noptp | 0.50, 0.60 | 0.90, 0.70 (mean 0.80) |" in md
-    assert f"--rollouts {','.join(rollouts)} --out {tmp_path}/lh_square/predictability_seeds.json`" in md
+    assert (f"--rollouts {','.join(rollouts)} --windows 15 --episodes success --out "
+            f"{tmp_path}/lh_square/predictability_seeds.json`") in md
+    assert "stale" in "".join(report.predictability_by_hand(str(tmp_path), "lh_square", "other demos"))
     (task_dir / "eval_h16_noptp_s1_1.npz").write_bytes(b"another eval")
-    md = "".join(report.predictability_by_hand(str(tmp_path), "lh_square"))
+    md = "".join(report.predictability_by_hand(str(tmp_path), "lh_square", "d"))
     assert "stale" in md and "0.80" not in md
 
 
