@@ -262,18 +262,25 @@ class Plan:
         files = [s + ".npz" for s in stems]
         out = os.path.join(self.cfg.runs, task, "predictability.json")
 
-        def check():  # the rollouts by file name: their stored paths are spelled as on the command line that ran
+        def check():
             res = read_json(out)
-            got = {os.path.basename(f): r for f, r in (res or {}).get("rollouts", {}).items()}
-            names = {os.path.basename(f) for f in files}
-            if not res or res.get("folds") != predictability.Config.folds or set(got) != names:
-                return False
-            return all(os.path.exists(f) and got[os.path.basename(f)]["hash"] == cli.file_hash(f) for f in files) \
-                and res["expert"]["hash"] == cli.file_hash(data.demos_path(self.cfg.runs, task))
+            return bool(res) and res.get("folds") == predictability.Config.folds and \
+                predictability_current(res, self.cfg.runs, task, files)
         deps = [self.eval_key[s] for s in stems]
         argv = ["predictability.py", "--task", task, "--rollouts", ",".join(files), "--out", out,
                 "--runs", self.cfg.runs]
         self.add(Job(f"{self.cfg.runs}/{task} predictability", argv, exp, deps, check))
+
+
+def predictability_current(res, runs, task, files) -> bool:
+    """Did predictability.py write res (its JSON) from exactly these rollout files as they are now, and from the
+    task's demos as they are now? Stored rollouts are matched by file name: their paths are spelled as on the
+    command line that ran."""
+    got = {os.path.basename(f): r for f, r in res.get("rollouts", {}).items()}
+    if set(got) != {os.path.basename(f) for f in files}:
+        return False
+    return all(os.path.exists(f) and got[os.path.basename(f)]["hash"] == cli.file_hash(f) for f in files) \
+        and res["expert"]["hash"] == cli.file_hash(data.demos_path(runs, task))
 
 
 MAIN = [  # (label, head kwargs): the paper's Table 1 rows

@@ -501,15 +501,14 @@ def predictability_section(doc) -> list:
         rows = [["expert demos", "—"] + [f"{pj['expert']['eps'][str(k)]:.5f} / 1.00" for k in pj["windows"]]]
         groups[TASK_TITLE[task]] = {}
         for f, r in pj["rollouts"].items():
-            res = read_json(os.path.join(runs, task, os.path.basename(f))[:-len(".npz")] + ".json")  # f: as run
-            name = os.path.basename(f)[len("eval_"):-len(".npz")]
+            name, res = rollout_eval(runs, task, f)
             rows.append([name, f"{res['success_rate']:.2f}" if res else "?"] +
                         [f"{r['eps'][str(k)]:.5f} / {r['ratio'][str(k)]:.2f}" for k in pj["windows"]])
             groups[TASK_TITLE[task]][name.rsplit("_s0", 1)[0]] = r["ratio"][str(pj["windows"][-1])]
         md.append(f"**{TASK_TITLE[task]}** (eps / ratio; `python -m repro.experiments --only predictability --task "
                   f"{task}`):\n")
         md.append(table(["actions", "success"] + [f"K={k}" for k in pj["windows"]], rows) + "\n")
-        md += predictability_by_hand(runs, task, pj["expert"]["hash"])
+        md += predictability_by_hand(runs, task)
     if groups:
         ymax = max([v for g in groups.values() for v in g.values()] + [1.0]) * 1.15
         plots.bars(doc.fig("predictability"), "Predictability ratio eps_expert/eps_policy (K=15; dashed: the expert)",
@@ -518,25 +517,29 @@ def predictability_section(doc) -> list:
     return md
 
 
-def predictability_by_hand(runs, task, demos_hash) -> list:
+def rollout_eval(runs, task, f):
+    """A rollouts file named in a predictability.json (spelled as on the command line that ran) -> (its eval's
+    name, e.g. h16_ptp_s0_1, and the eval's JSON under runs/<task>/, or None)."""
+    stem = os.path.basename(f)[:-len(".npz")]
+    return stem[len("eval_"):], read_json(os.path.join(runs, task, stem + ".json"))
+
+
+def predictability_by_hand(runs, task) -> list:
     """Every runs/<task>/predictability_<x>.json that predictability.py --out wrote by hand (experiments.py plans
-    none): the ratios per head, its seeds side by side, and the command that rebuilds the file. demos_hash: the
-    current demos' (from the planned predictability.json)."""
+    none): the ratios per head, its seeds side by side, and the command that rebuilds the file."""
     md = []
     for fname in sorted(os.listdir(os.path.join(runs, task))):
         if not (fname.startswith("predictability_") and fname.endswith(".json")):
             continue
         pj = read_json(os.path.join(runs, task, fname))
-        files = {f: os.path.join(runs, task, os.path.basename(f)) for f in pj["rollouts"]}  # f: as run
-        if pj["expert"]["hash"] != demos_hash or any(
-                not os.path.exists(p) or cli.file_hash(p) != pj["rollouts"][f]["hash"] for f, p in files.items()):
+        if not jobs.predictability_current(pj, runs, task, [os.path.join(runs, task, os.path.basename(f))
+                                                           for f in pj["rollouts"]]):
             md.append(f"`{fname}` is stale (the demos or an eval it read changed): rerun its command.\n")
             continue
         by_stem = collections.defaultdict(list)                 # h16_ptp_hideprop -> [(success, ratios), ...]
-        for f, p in files.items():
-            res = read_json(p[:-len(".npz")] + ".json")
-            by_stem[re.sub(r"_s\d+_\d+$", "", os.path.basename(f)[len("eval_"):-len(".npz")])].append(
-                (res["success_rate"] if res else float("nan"), pj["rollouts"][f]["ratio"]))
+        for f, r in pj["rollouts"].items():
+            name, res = rollout_eval(runs, task, f)
+            by_stem[re.sub(r"_s\d+_\d+$", "", name)].append((res["success_rate"] if res else float("nan"), r["ratio"]))
         rows = [[stem, ", ".join(f"{sr:.2f}" for sr, _ in v)] +
                 [", ".join(f"{r[str(k)]:.2f}" for _, r in v) + f" (mean {np.mean([r[str(k)] for _, r in v]):.2f})"
                  for k in pj["windows"]] for stem, v in by_stem.items()]
@@ -544,8 +547,8 @@ def predictability_by_hand(runs, task, demos_hash) -> list:
                  "--seed": pj["seed"], "--episodes": pj.get("episodes", "all")}
         defaults = predictability.Config()
         extra = "".join(f" {k} {v}" for k, v in flags.items() if str(v) != str(getattr(defaults, k[2:])))
-        which = {"success": ", successful episodes only, as the expert's demos are", "fail": ", failed episodes only"}.get(
-            pj.get("episodes"), "")
+        which = {"success": ", successful episodes only, as the expert's demos are",
+                 "fail": ", failed episodes only"}.get(pj.get("episodes"), "")
         md.append(f"Head seeds side by side, ratios{which} (`python predictability.py --task {task} --rollouts "
                   f"{','.join(pj['rollouts'])}{extra} --out {runs}/{task}/{fname}`, by hand):\n")
         md.append(table(["head", "success, per seed"] + [f"ratio K={k}, per seed" for k in pj["windows"]], rows) + "\n")

@@ -419,25 +419,31 @@ def test_predictability_job_stays_done_from_another_working_directory(tmp_path, 
 
 def test_predictability_by_hand_groups_head_seeds_and_goes_stale(tmp_path):
     """A predictability_<x>.json written by hand shows each head's seeds side by side, their mean ratio and the
-    command that rebuilds it; once an eval it read changes, it shows as stale instead of its old numbers."""
+    command that rebuilds it; once the demos or an eval it read change, it shows as stale instead of its old
+    numbers."""
     task_dir = tmp_path / "lh_square"
     task_dir.mkdir()
+    demos = task_dir / "demos.npz"
+    demos.write_bytes(b"demos")                                          # stand-in: only its hash matters
     rollouts = {}
     for seed, ratio in ((0, 0.9), (1, 0.7)):
         f = f"runs/lh_square/eval_h16_noptp_s{seed}_1.npz"              # as spelled on the command line
         (task_dir / os.path.basename(f)).write_bytes(f.encode())         # stand-in: only its hash matters
         (task_dir / os.path.basename(f).replace(".npz", ".json")).write_text(json.dumps({"success_rate": 0.5 + seed / 10}))
         rollouts[f] = {"hash": cli.file_hash(str(task_dir / os.path.basename(f))), "ratio": {"15": ratio}}
-    pj = {"windows": [15], "steps": 1500, "folds": 5, "seed": 0, "episodes": "success", "expert": {"hash": "d"},
+    pj = {"windows": [15], "steps": 1500, "folds": 5, "seed": 0, "episodes": "success",
+          "expert": {"hash": cli.file_hash(str(demos))},
           "rollouts": rollouts}
     (task_dir / "predictability_seeds.json").write_text(json.dumps(pj))
-    md = "".join(report.predictability_by_hand(str(tmp_path), "lh_square", "d"))
+    md = "".join(report.predictability_by_hand(str(tmp_path), "lh_square"))
     assert "| h16_noptp | 0.50, 0.60 | 0.90, 0.70 (mean 0.80) |" in md
     assert (f"--rollouts {','.join(rollouts)} --windows 15 --episodes success --out "
             f"{tmp_path}/lh_square/predictability_seeds.json`") in md
-    assert "stale" in "".join(report.predictability_by_hand(str(tmp_path), "lh_square", "other demos"))
+    demos.write_bytes(b"other demos")
+    assert "stale" in "".join(report.predictability_by_hand(str(tmp_path), "lh_square"))
+    demos.write_bytes(b"demos")
     (task_dir / "eval_h16_noptp_s1_1.npz").write_bytes(b"another eval")
-    md = "".join(report.predictability_by_hand(str(tmp_path), "lh_square", "d"))
+    md = "".join(report.predictability_by_hand(str(tmp_path), "lh_square"))
     assert "stale" in md and "0.80" not in md
 
 
