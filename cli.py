@@ -57,12 +57,20 @@ def run_main(main, cfg):
         cli_error("interrupted; files on disk are either complete or as they were", 130)
 
 
+class OneLineParser(argparse.ArgumentParser):
+    """argparse whose own errors (unknown flag, bad value, bad choice) are one line too, like UserError's."""
+
+    def error(self, message):  # argparse prints the whole usage first, which buries the error
+        cli_error(f"{message}; see {'' if self.prog.startswith('python') else 'python '}{self.prog} --help")
+
+
 def parse_config(cls, argv=None, description=None):
     """Turn a @dataclass into argparse flags: field `history_len` -> `--history-len`.
 
-    Each field's metadata={"help": ...} becomes the flag's help; bool fields become switches.
+    Each field's metadata={"help": ...} becomes the flag's help, and its metadata={"choices": [...]} the
+    values allowed; bool fields become switches.
     """
-    parser = argparse.ArgumentParser(description=description or (cls.__doc__ or "").strip())
+    parser = OneLineParser(description=description or (cls.__doc__ or "").strip())
     for f in dataclasses.fields(cls):
         flag = "--" + f.name.replace("_", "-")
         default = f.default if f.default is not dataclasses.MISSING else f.default_factory()

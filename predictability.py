@@ -48,8 +48,8 @@ class Config:
     steps: int = field(default=1500, metadata={"help": "optimiser steps of each MLP"})
     folds: int = field(default=5, metadata={"help": "cross-validation folds, by episode (the median is kept)"})
     seed: int = field(default=0, metadata={"help": "seed of the episode split and the MLP"})
-    episodes: str = field(default="all", metadata={"help": "which rollout episodes: all, success or fail "
-                                                             "(a failed one runs to the time limit)"})
+    episodes: str = field(default="all", metadata={"help": "which rollout episodes (a failed one runs to the time "
+                                                             "limit)", "choices": ["all", "success", "fail"]})
     out: str = field(default="", metadata={"help": "also write the results as JSON here"})
 
 
@@ -117,8 +117,6 @@ def measure(cfg: Config, quiet=False) -> dict:
         raise cli.UserError(f"--windows must be comma-separated integers like 1,15 (got {cfg.windows!r})")
     for k in windows:
         cli.check_range("--windows", k, 1, 64)
-    if cfg.episodes not in ("all", "success", "fail"):
-        raise cli.UserError(f"--episodes must be all, success or fail (got {cfg.episodes!r})")
     files = [f for f in cfg.rollouts.split(",") if f]
     demos = data.load_demos(data.demos_path(cfg.runs, cfg.task), task=cfg.task)
     stats = data.minmax_stats(demos["action"])                            # the expert's units, for every file

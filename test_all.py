@@ -1116,7 +1116,10 @@ BAD_INPUT = [  # (script, arguments, runs variant, words the one-line error must
     ("infer.py", "--head {runs}/lh_aloha/encoder.pt", "ok", "not a valid head checkpoint (it lacks model)"),
     ("infer.py", "--history 4 --head {runs}/lh_aloha/head_h4_ptp_w16_l1_nh2_s0.pt", "new_encoder", "another encoder"),
     ("infer.py", "--history 4 --head {runs}/lh_aloha/head_h4_ptp_w16_l1_nh2_s0.pt", "enc_truncated", "damaged"),
-    ("predictability.py", "--episodes won", "ok", "--episodes must be all, success or fail"),
+    ("predictability.py", "--episodes won", "ok", "argument --episodes: invalid choice: 'won'"),
+    ("infer.py", "--select best", "ok", "argument --select: invalid choice: 'best'"),
+    ("head.py", "--history four", "ok", "argument --history: invalid int value: 'four'"),
+    ("head.py", "--histroy 4", "ok", "unrecognized arguments: --histroy 4; see "),
 ]
 
 

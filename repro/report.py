@@ -827,7 +827,9 @@ def scale_section(doc) -> list:
           f"default size on it; and at the default size with the dropout of the paper's code ({SCALE_DROPOUT:g} in "
           f"every decoder layer, `--dropout`; the paper's text names none). The same recipe, the same 50 held-out "
           f"episodes, B = 1, chunk 8. If a no-PTP head leaned more on what its past slots hold in training "
-          f"(`reliance`), its train/test gap would cost it more.\n"]
+          f"(`reliance`), its train/test gap would cost it more. Training minutes are each head's wall time beside "
+          f"another job, at loads that differ from job to job, so they do not rank the settings' step costs; the "
+          f"bench times those side by side (`python -m repro.bench --quick --levers dropout`).\n"]
     main_label = (f"width {head.Config.width}, {head.Config.layers} layers, {data.DataConfig.episodes} demos "
                   f"(the default)")
     for task in BUDGET_TASKS:
@@ -857,7 +859,9 @@ def scale_section(doc) -> list:
                f"{paired_line(zip(got[label, kind], got[main_label, kind]))}"
                for label, _, _ in settings[1:] for kind in ("PTP", "no-PTP")]
         md += ["\n" + "\n".join(line for line in given if line)] if any(given) else []
-        md.append("")
+        md.append("\nHow the episodes ended, every head seed pooled:\n\n"
+                  + outcome_table({f"{label}, {kind}": evals for (label, kind), evals in got.items()}, first="head")
+                  + "\n")
     return md
 
 
