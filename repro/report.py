@@ -292,7 +292,7 @@ def rewrite_sections(cfg, only) -> str:
     blocks = re.split(r"(?m)^(?=## )", old)  # [header, "## 1. ...", "## 1b. ...", ...]
     chosen = [(section, heading) for exp, section, heading in SECTIONS if exp in only]
     order = [h for _, _, h in SECTIONS] + ["## Wall time", "## Every command"]  # the document's
-    for heading in ["## Every command"] + [h for _, h in chosen]:  # all checked before any figure is redrawn
+    for heading in ["## Every command"] + [h for _, h in chosen] + ["## Wall time"]:  # all before any figure
         at = [i for i, b in enumerate(blocks) if b.startswith(heading)]
         if len(at) > 1 or not at and heading == "## Every command":
             raise cli.UserError(f"--only: {path} has no single section '{heading}' to rewrite; run "
@@ -303,6 +303,9 @@ def rewrite_sections(cfg, only) -> str:
     plan = full_plan(cfg)
     doc = Doc(Results(plan), plan, docs_dir(cfg))
     new = {heading: "\n".join(section(doc)).lstrip("\n") + "\n" for section, heading in chosen}
+    wall = next((b for b in blocks if b.startswith("## Wall time")), "")
+    new["## Wall time"] = "\n".join(wall_times(doc, read_json(os.path.join(cfg.runs, "experiments.json")) or {},
+                                                 only, wall)).strip("\n") + "\n\n"
     new["## Every command"] = "\n".join(every_command(plan)).lstrip("\n")
     for heading, text in new.items():
         blocks[next(i for i, b in enumerate(blocks) if b.startswith(heading))] = text
@@ -873,8 +876,11 @@ SECTIONS = (  # (the experiment that makes it, its writer, how its heading start
     ("budget", budget_section, "## 8. "), ("scale", scale_section, "## 9. "))
 
 
-def wall_times(doc, ledger) -> list:
-    """The job time each experiment took per task, from the ledger, and each run of experiments.py."""
+def wall_times(doc, ledger, only=None, old="") -> list:
+    """The job time each experiment took per task, from the ledger, and each run of experiments.py. With only
+    (report --only), the rows of the other experiments and the runs listed in the old section stay as they are:
+    another machine's ledger made them."""
+    kept = {line.split("|")[1].strip(): line for line in old.splitlines() if re.match(r"\| \w+ \|", line)}
     md = ["\n## Wall time of each experiment\n\nSummed from `experiments.json` (each job's own wall time; "
           "jobs ran `parallel_jobs` at a time, so the elapsed time of a run is shorter than the sum). A model "
           "trained by hand, outside experiments.py, counts with the training time in its checkpoint; "
@@ -886,12 +892,17 @@ def wall_times(doc, ledger) -> list:
             sec, done, untimed = experiment_time(doc.R, ledger, exp, task)
             row.append("—" if not done else f"{sec / 60:.1f} min" + (f" (+{untimed} jobs not timed)" if untimed else ""))
         rows.append(row)
-    md.append(table(["experiment"] + [TASK_TITLE[t] for t in TASKS + VARIANT_TASKS], rows))
-    if ledger.get("invocations"):
-        md.append("\nRuns of `python -m repro.experiments` (elapsed wall time):\n")
-        md += [f"- `python -m repro.experiments {' '.join(s['argv'])}`: {s['wall_seconds'] / 60:.1f} min, "
-               f"{s['jobs_run']} jobs, {s['parallel_jobs']} side by side, finished {s['finished']}"
-               + (f", FAILED: {', '.join(s['failed'])}" if s["failed"] else "") for s in ledger["invocations"]]
+    lines = table(["experiment"] + [TASK_TITLE[t] for t in TASKS + VARIANT_TASKS], rows).split("\n")
+    if only is not None:  # lines[2 + i] is EXPERIMENTS[i]'s row
+        lines[2:] = [kept.get(exp, line) if exp not in only else line for exp, line in zip(EXPERIMENTS, lines[2:])]
+    md.append("\n".join(lines))
+    runs = [line for line in old.splitlines() if line.startswith("- `python -m repro.experiments")]
+    runs += [line for line in (f"- `python -m repro.experiments {' '.join(s['argv'])}`: {s['wall_seconds'] / 60:.1f} "
+                               f"min, {s['jobs_run']} jobs, {s['parallel_jobs']} side by side, finished {s['finished']}"
+                               + (f", FAILED: {', '.join(s['failed'])}" if s["failed"] else "")
+                               for s in ledger.get("invocations", [])) if line not in runs]
+    if runs:
+        md += ["\nRuns of `python -m repro.experiments` (elapsed wall time):\n"] + runs
     return md
 
 

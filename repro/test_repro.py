@@ -601,12 +601,19 @@ def test_report_only_rewrites_the_named_sections(tiny_table, tmp_path):
     assert re.search(rf"Encoders \(file hash\): lh_aloha `{cli.file_hash(enc)}` \(\d+ torch threads?\)\.",
                      open(os.path.join(docs, "results.md")).read())
     before, fig = open(os.path.join(docs, "results.md")).read(), open(os.path.join(docs, "fig_main.png"), "rb").read()
+    run = {"argv": ["--only", "diagnostic"], "wall_seconds": 60, "jobs_run": 0, "parallel_jobs": 1,
+           "finished": "2026-01-01 00:00:00", "failed": []}
+    with open(os.path.join(empty, "experiments.json"), "w") as fh:  # this machine's ledger: one run, no job
+        json.dump({"jobs": {}, "invocations": [run]}, fh)
     for _ in range(2):  # twice: the header keeps one note for the same --only
         report.main(report.Config(runs=empty, docs=docs, episodes=2, head_steps=3, encoder_steps=3, only="diagnostic"))
     after = open(os.path.join(docs, "results.md")).read()
     block = lambda md, h: md[md.index(h):md.index("\n## ", md.index(h) + 1)]
     assert block(after, "## 1. ") == block(before, "## 1. ") and "/2, CI" in block(after, "## 1. ")
-    assert block(after, "## Wall time") == block(before, "## Wall time")
+    wall_before, wall_after = block(before, "## Wall time"), block(after, "## Wall time")
+    assert "\n| main | —" not in wall_before  # timed by the tiny table's ledger, which empty/ lacks: so it was kept
+    assert wall_after.startswith(wall_before.rstrip("\n") + "\n")  # every row and listed run kept as they were,
+    assert wall_after.count("--only diagnostic`: 1.0 min, 0 jobs") == 1  # and this ledger's run added once
     assert block(after, "## 7. ") != block(before, "## 7. ") and "/2, CI" not in block(after, "## 7. ")
     assert after.count("`python -m repro.report --only diagnostic` rewrote '7. ") == 1
     assert "wrote them. No encoder trained yet." in after                      # the rewrite's own runs/
