@@ -109,7 +109,8 @@ def read_json(path):
         return None
 
 
-def _load(path):
+def load_checkpoint(path):
+    """A torch checkpoint as a dict, or None when it is absent or unreadable (a job's check then fails)."""
     try:
         return torch.load(path, map_location="cpu", weights_only=False)
     except Exception:
@@ -193,7 +194,7 @@ class Plan:
         path, no_ptp = os.path.join(runs, task, "encoder.pt"), runs.endswith(ABLATION_RUNS)  # A.1's encoder
 
         def check():
-            ck, demos = _load(path), data.demos_path(runs, task)
+            ck, demos = load_checkpoint(path), data.demos_path(runs, task)
             want = encoder.Config(task=task, no_ptp=no_ptp, steps=self.cfg.encoder_steps)
             return bool(ck) and os.path.exists(demos) and ck.get("demos_hash") == cli.file_hash(demos) \
                 and same_config(ck["config"], want)
@@ -217,7 +218,7 @@ class Plan:
         deps = [self.encoder(task, exp, runs) if want.no_cache else self.cache(task, exp, runs)]
 
         def check():
-            ck, enc = _load(path), os.path.join(runs, task, "encoder.pt")
+            ck, enc = load_checkpoint(path), os.path.join(runs, task, "encoder.pt")
             if not ck or not os.path.exists(enc) or ck.get("encoder_hash") != cli.file_hash(enc):
                 return False
             return same_config(ck["config"], want)

@@ -337,7 +337,7 @@ def encoders_line(runs) -> str:
     for task in TASKS + VARIANT_TASKS:
         path = os.path.join(runs, task, "encoder.pt")
         if os.path.exists(path):
-            n = (jobs._load(path) or {}).get("torch_threads")
+            n = (jobs.load_checkpoint(path) or {}).get("torch_threads")
             threads = f"{n} torch thread{'s' * (n != 1)}" if n else "threads not recorded"
             got.append(f"{task} `{cli.file_hash(path)}` ({threads})")
     return f"Encoders (file hash): {', '.join(got)}." if got else "No encoder trained yet."
@@ -346,7 +346,7 @@ def encoders_line(runs) -> str:
 def main_results(doc, tasks=TASKS) -> dict:
     """{(row label, task): [eval JSON or None for each head seed]} of the main table."""
     R, cfg = doc.R, doc.cfg
-    return {(label, task): [R.get(task=task, exp="main", name=plan_name(doc.plan, task, "main", kw, s), samples=1,
+    return {(label, task): [R.get(task=task, exp="main", name=plan_name(doc.plan, task, kw, s), samples=1,
                                   chunk=8) for s in range(cfg.seeds)]
             for label, kw in MAIN for task in tasks}
 
@@ -442,7 +442,7 @@ def mechanism_section(doc) -> list:
           "the current and future tokens' training loss with pure noise in the past slots, over the loss with "
           "the noised true past (1: the past inputs are ignored).\n"]
     for task in TASKS + VARIANT_TASKS:
-        rows = [[label] + mechanism_cells(doc, task, plan_name(doc.plan, task, "main", kw, 0)) for label, kw in MAIN]
+        rows = [[label] + mechanism_cells(doc, task, plan_name(doc.plan, task, kw, 0)) for label, kw in MAIN]
         if any(row[1] != "—" for row in rows):
             md.append(f"**{TASK_TITLE[task]}**:\n\n" + table(["head"] + MECHANISM_COLUMNS, rows) + "\n")
         else:
@@ -476,7 +476,7 @@ def past_given_line(doc, task, name="", exp="main") -> str:
     evaluation, if run: success that comes back when the past slots get the executed actions is the
     train/test gap's."""
     label = f"`{name}`" if name else "The paper's no-PTP head"
-    name = name or plan_name(doc.plan, task, "main", dict(MAIN)["Diffusion no-PTP"], 0)
+    name = name or plan_name(doc.plan, task, dict(MAIN)["Diffusion no-PTP"], 0)
     path, plain = os.path.join(doc.cfg.runs, task, f"head_{name}.pt"), doc.R.get(task=task, exp=exp, name=name)
     given = read_json(os.path.join(doc.cfg.runs, task, f"eval_{name}_1_pastgiven.json"))
     if not (given and plain and os.path.exists(path) and given.get("head_hash") == cli.file_hash(path)):
@@ -840,13 +840,13 @@ def scale_section(doc) -> list:
         rows, got, given = [], {}, []
         for label, kw, exp in settings:
             for c, kind in ((-1, "PTP"), (0, "no-PTP")):
-                names = [plan_name(doc.plan, task, exp, {"history": 16, "past_tokens": c, **kw}, s)
+                names = [plan_name(doc.plan, task, {"history": 16, "past_tokens": c, **kw}, s)
                          for s in range(doc.cfg.seeds)]
                 if c == 0 and exp == "scale":  # each no-PTP seed's --past-given evaluation, where it was run
                     given += [past_given_line(doc, task, n, exp) for n in names]
                 got[label, kind] = evals = [doc.R.get(task=task, exp=exp, name=n, samples=1, chunk=8) for n in names]
                 path = head_file(doc.cfg.runs, task, names[0])
-                ck = jobs._load(path) if evals[0] else None
+                ck = jobs.load_checkpoint(path) if evals[0] else None
                 size = f"{sum(v.numel() for v in ck['model'].values()) / 1e6:.2f}M" if ck else "—"
                 minutes = f"{ck['train_seconds'] / 60:.0f}" if ck and ck.get("train_seconds") else "—"
                 rows.append([label, kind, size, minutes, seeds_cell(evals)] + mechanism_cells(doc, task, names[0]))
@@ -906,7 +906,7 @@ def wall_times(doc, ledger, only=None, old="") -> list:
     return md
 
 
-def plan_name(plan, task, exp, kw, seed):
+def plan_name(plan, task, kw, seed):
     """The head name the plan gave a row (head_args keywords, history included) at this seed."""
     return head_args(task, steps=plan.cfg.head_steps, seed=seed, **kw)[1]
 
