@@ -58,7 +58,8 @@ import cli
 import train
 from repro import report
 from repro.jobs import (BUDGET_TASKS, EXPERIMENTS, MAIN, TASKS, VARIANT_TASKS, Config, Job, Plan, build_plan,
-                        canonical_runs, check_plan_flags, main_row_name, parse_list, read_json, scale_rows)
+                        canonical_runs, check_plan_flags, main_row_name, parse_list, read_json, scale_row_name,
+                        scale_rows)
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))  # the repository: where the stage scripts are
 
@@ -304,8 +305,8 @@ def main(cfg: Config):
         raise cli.UserError(f"--task {cfg.task}: runs the main table only; add --only main")
     if cfg.family not in ("", "diffusion", "regression"):
         raise cli.UserError(f"--family: expected diffusion or regression, got {cfg.family!r}")
-    rows = [main_row_name(TASKS[0], kw) for _, kw in MAIN] + [main_row_name(t, kw) for t in BUDGET_TASKS
-                                                               for kw in scale_rows(t)]
+    rows = [main_row_name(TASKS[0], kw) for _, kw in MAIN] + [scale_row_name(t, kw, folder) for t in BUDGET_TASKS
+                                                               for kw, folder in scale_rows(t)]
     parse_list(cfg.rows, list(dict.fromkeys(rows)), "--rows")
     cli.check_range("--jobs", cfg.jobs, 1, 16)
     cli.check_range("--threads", cfg.threads, 0, 64)

@@ -53,6 +53,9 @@ SCALE_DECODER = {"width": 128, "layers": 4}  # scale: 5x head.py's decoder in pa
 SCALE_DEMOS = {"lh_aloha": 50, "lh_square": 0}  # the paper's demo counts (LH ALOHA 50, LH Square 100 = all of ours)
 SCALE_NUISANCE = 64                  # scale: a richer observation, 64 task-free features per frame (--nuisance)
 SCALE_DROPOUT = 0.3                  # scale: the dropout of the paper's code in every decoder layer (p_drop_attn)
+ENCODER_DROPOUT_RUNS = "scale_encoder_dropout"  # runs/<this>/<task>/: a stage-1 encoder with SCALE_DROPOUT, its heads
+OWN_ENCODERS = {ABLATION_RUNS: {"no_ptp": True},  # such a folder -> the encoder.Config fields its encoder changes
+                ENCODER_DROPOUT_RUNS: {"dropout": SCALE_DROPOUT}}
 
 
 @dataclass
@@ -191,14 +194,17 @@ class Plan:
 
     def encoder(self, task, exp, runs=None):
         runs = runs or self.cfg.runs
-        path, no_ptp = os.path.join(runs, task, "encoder.pt"), runs.endswith(ABLATION_RUNS)  # A.1's encoder
+        path = os.path.join(runs, task, "encoder.pt")
+        own = OWN_ENCODERS.get(os.path.basename(os.path.normpath(runs)), {})  # A.1's encoder, scale's
 
         def check():
             ck, demos = load_checkpoint(path), data.demos_path(runs, task)
-            want = encoder.Config(task=task, no_ptp=no_ptp, steps=self.cfg.encoder_steps)
+            want = encoder.Config(task=task, steps=self.cfg.encoder_steps, **own)
             return bool(ck) and os.path.exists(demos) and ck.get("demos_hash") == cli.file_hash(demos) \
                 and same_config(ck["config"], want)
-        argv = ["encoder.py", "--task", task] + (["--no-ptp"] if no_ptp else [])
+        argv = ["encoder.py", "--task", task]
+        for k, v in own.items():  # a switch, or a flag and its value
+            argv += ["--" + k.replace("_", "-")] + ([] if v is True else [f"{v:g}"])
         argv += ["--steps", str(self.cfg.encoder_steps)] if self.cfg.encoder_steps != encoder.Config.steps else []
         argv += ["--runs", runs]
         return self.add(Job(f"{runs}/{task} encoder", argv, exp, [], check, path))
@@ -364,29 +370,37 @@ def build_plan(cfg: Config, experiments, tasks) -> Plan:
                             p.eval(task, exp, p.head(task, exp, steps=steps, lr=lr, seed=seed, name=name, **kw))
             elif exp == "scale":  # the PTP / no-PTP pair nearer the paper's size, each setting of scale_settings
                 for seed in range(cfg.seeds):
-                    for kw in scale_rows(task, cfg.rows):
-                        p.eval(task, exp, p.head(task, exp, seed=seed, **kw))
+                    for kw, folder in scale_rows(task, cfg.rows):
+                        runs = os.path.join(cfg.runs, folder) if folder else None  # None: the task's own
+                        p.eval(task, exp, p.head(task, exp, seed=seed, runs=runs, **kw), runs=runs)
     return p
 
 
 def scale_rows(task, rows=""):
-    """The head_args keywords of each scale head (PTP, then no-PTP, per setting); with rows (--rows), only those
-    whose name without the seed is listed (h16_noptp_nz64)."""
-    out = [{"history": 16, "past_tokens": c, **kw} for _, kw in scale_settings(task) for c in (-1, 0)]
-    return [kw for kw in out if not rows or main_row_name(task, kw) in rows.split(",")]
+    """[(head_args keywords, runs subfolder or "")] of each scale head (PTP, then no-PTP, per setting); with rows
+    (--rows), only those whose scale_row_name is listed (h16_noptp_nz64, scale_encoder_dropout/h16_ptp)."""
+    out = [({"history": 16, "past_tokens": c, **kw}, folder) for _, kw, folder in scale_settings(task) for c in (-1, 0)]
+    return [(kw, folder) for kw, folder in out if not rows or scale_row_name(task, kw, folder) in rows.split(",")]
+
+
+def scale_row_name(task, kw, folder):
+    """A scale head's name without the seed, as --rows spells it, behind its runs subfolder if it has one."""
+    return (folder + "/" if folder else "") + main_row_name(task, kw)
 
 
 def scale_settings(task):
-    """[(label, head_args keywords)] of the scale experiment: the larger decoder on the paper's demo count; the
-    default decoder on all demos with SCALE_NUISANCE nuisance features per frame; where the paper's demo count
-    is not ours, the default decoder on it, which tells the larger decoder's two changes apart; and the default
-    decoder with the paper's dropout."""
+    """[(label, head_args keywords, runs subfolder or "")] of the scale experiment: the larger decoder on the
+    paper's demo count; the default decoder on all demos with SCALE_NUISANCE nuisance features per frame; where
+    the paper's demo count is not ours, the default decoder on it, which tells the larger decoder's two changes
+    apart; the default decoder with the paper's dropout; and the default decoder on an encoder trained with it
+    (in runs/ENCODER_DROPOUT_RUNS/, the paper's code has it in stage 1 too)."""
     n, size = SCALE_DEMOS[task], f"width {head.Config.width}, {head.Config.layers} layers"
     out = [(f"width {SCALE_DECODER['width']}, {SCALE_DECODER['layers']} layers, {n or 'all'} demos",
-            {**SCALE_DECODER, "episodes": n})]
-    out += [(f"{size}, all demos, {SCALE_NUISANCE} nuisance features", {"nuisance": SCALE_NUISANCE})]
-    out += [(f"{size}, {n} demos", {"episodes": n})] if n else []
-    return out + [(f"{size}, all demos, dropout {SCALE_DROPOUT:g}", {"dropout": SCALE_DROPOUT})]
+            {**SCALE_DECODER, "episodes": n}, "")]
+    out += [(f"{size}, all demos, {SCALE_NUISANCE} nuisance features", {"nuisance": SCALE_NUISANCE}, "")]
+    out += [(f"{size}, {n} demos", {"episodes": n}, "")] if n else []
+    out += [(f"{size}, all demos, dropout {SCALE_DROPOUT:g}", {"dropout": SCALE_DROPOUT}, "")]
+    return out + [(f"{size}, all demos, encoder dropout {SCALE_DROPOUT:g}", {}, ENCODER_DROPOUT_RUNS)]
 
 
 def canonical_runs(folder):

@@ -32,7 +32,8 @@ import head
 import infer
 import predictability
 from repro import jobs, plots
-from repro.jobs import (ABLATION_RUNS, BUDGET_TASKS, CACHED_STEPS, CLOSED_LOOP_SAMPLER, DEFAULT_SAMPLER, EXPERIMENTS,
+from repro.jobs import (ABLATION_RUNS, BUDGET_TASKS, CACHED_STEPS, CLOSED_LOOP_SAMPLER, DEFAULT_SAMPLER,
+                        ENCODER_DROPOUT_RUNS, EXPERIMENTS,
                         MAIN, REPORT_SEEDS, SAMPLES, SCALE_DECODER, SCALE_DROPOUT, SCALE_NUISANCE, TASKS,
                         UNCACHED_STEPS, UNDER_TRAINED_STEPS, VARIANT_TASKS, VERIFY_SETTINGS, budget_name,
                         budget_recipes, build_plan, canonical_runs, check_plan_flags, head_args, head_file, read_json,
@@ -419,11 +420,12 @@ def variant_section(doc) -> list:
 MECHANISM_COLUMNS = ["past", "random past", "chunk", "chunk, past given", "reliance"]
 
 
-def mechanism_cells(doc, task, name) -> list:
+def mechanism_cells(doc, task, name, runs=None) -> list:
     """A head's entry in runs/<task>/mechanism.json as MECHANISM_COLUMNS cells; dashes unless it was measured on
     the head file that is there now."""
-    r = ((read_json(os.path.join(doc.cfg.runs, task, "mechanism.json")) or {}).get("results", {})).get(name)
-    path = os.path.join(doc.cfg.runs, task, f"head_{name}.pt")
+    runs = runs or doc.cfg.runs
+    r = ((read_json(os.path.join(runs, task, "mechanism.json")) or {}).get("results", {})).get(name)
+    path = os.path.join(runs, task, f"head_{name}.pt")
     if not (r and os.path.exists(path) and r.get("head_hash") == cli.file_hash(path)):
         return ["—"] * len(MECHANISM_COLUMNS)
     fmt = lambda v: "—" if v is None else f"{v:.4f}"
@@ -471,14 +473,14 @@ def verify_gain_lines(doc) -> list:
             table(["task", "head", "B", "picked", "random", "best", "r"], rows) + "\n"]
 
 
-def past_given_line(doc, task, name="", exp="main") -> str:
+def past_given_line(doc, task, name="", exp="main", runs=None) -> str:
     """A no-PTP head (default: the main table's) evaluated with `infer.py --past-given` against its plain
     evaluation, if run: success that comes back when the past slots get the executed actions is the
     train/test gap's."""
     label = f"`{name}`" if name else "The paper's no-PTP head"
-    name = name or plan_name(doc.plan, task, dict(MAIN)["Diffusion no-PTP"], 0)
-    path, plain = os.path.join(doc.cfg.runs, task, f"head_{name}.pt"), doc.R.get(task=task, exp=exp, name=name)
-    given = read_json(os.path.join(doc.cfg.runs, task, f"eval_{name}_1_pastgiven.json"))
+    name, runs = name or plan_name(doc.plan, task, dict(MAIN)["Diffusion no-PTP"], 0), runs or doc.cfg.runs
+    path, plain = os.path.join(runs, task, f"head_{name}.pt"), doc.R.get(task=task, exp=exp, name=name, runs=runs)
+    given = read_json(os.path.join(runs, task, f"eval_{name}_1_pastgiven.json"))
     if not (given and plain and os.path.exists(path) and given.get("head_hash") == cli.file_hash(path)):
         return ""
     cmd = f"python infer.py --task {task} --head {path} --samples 1 --past-given"
@@ -817,7 +819,7 @@ def budget_task(doc, task, recipes, show) -> list:
 
 def scale_section(doc) -> list:
     """Section 9: the PTP / no-PTP pair at each setting of jobs.scale_settings (a larger decoder on the paper's
-    demo count, nuisance features, dropout) beside the main table's pair, with each head's mechanism."""
+    demo count, nuisance features, dropout in the head or in the encoder) beside the main table's pair, with each head's mechanism."""
     md = [f"\n## 9. Nearer the paper's setting (ours): decoder size, demo count, a richer observation, "
           f"dropout\n\nThe paper's code trains a width-256, 8-layer decoder (9M parameters) on 50 LH ALOHA demos "
           f"(100 for LH Square) for about 10^5 steps, on observations far richer than ours; the main table's "
@@ -828,7 +830,9 @@ def scale_section(doc) -> list:
           f"with {SCALE_NUISANCE} nuisance features per frame (`--nuisance`: a smooth random signal of each "
           f"episode's seed, which says nothing about the task); where the paper's demo count is not ours, at the "
           f"default size on it; and at the default size with the dropout of the paper's code ({SCALE_DROPOUT:g} in "
-          f"every decoder layer, `--dropout`; the paper's text names none). The same recipe, the same 50 held-out "
+          f"every decoder layer, `--dropout`; the paper's text names none), once in the head and once in the stage-1 "
+          f"policy alone (`encoder.py --dropout {SCALE_DROPOUT:g}`, an encoder and cache of its own in "
+          f"{doc.cfg.runs}/{ENCODER_DROPOUT_RUNS}/, and a default head). The same recipe, the same 50 held-out "
           f"episodes, B = 1, chunk 8. If a no-PTP head leaned more on what its past slots hold in training "
           f"(`reliance`), its train/test gap would cost it more. Training minutes are each head's wall time beside "
           f"another job, at loads that differ from job to job, so they do not rank the settings' step costs; the "
@@ -836,20 +840,23 @@ def scale_section(doc) -> list:
     main_label = (f"width {head.Config.width}, {head.Config.layers} layers, {data.DataConfig.episodes} demos "
                   f"(the default)")
     for task in BUDGET_TASKS:
-        settings = [(main_label, {}, "main")] + [(label, kw, "scale") for label, kw in scale_settings(task)]
+        settings = [(main_label, {}, "main", "")] + [(label, kw, "scale", f) for label, kw, f in scale_settings(task)]
         rows, got, given = [], {}, []
-        for label, kw, exp in settings:
+        for label, kw, exp, folder in settings:
+            runs = os.path.join(doc.cfg.runs, folder) if folder else doc.cfg.runs  # the encoder its heads sit on
             for c, kind in ((-1, "PTP"), (0, "no-PTP")):
                 names = [plan_name(doc.plan, task, {"history": 16, "past_tokens": c, **kw}, s)
                          for s in range(doc.cfg.seeds)]
                 if c == 0 and exp == "scale":  # each no-PTP seed's --past-given evaluation, where it was run
-                    given += [past_given_line(doc, task, n, exp) for n in names]
-                got[label, kind] = evals = [doc.R.get(task=task, exp=exp, name=n, samples=1, chunk=8) for n in names]
-                path = head_file(doc.cfg.runs, task, names[0])
+                    given += [past_given_line(doc, task, n, exp, runs) for n in names]
+                got[label, kind] = evals = [doc.R.get(task=task, exp=exp, name=n, samples=1, chunk=8, runs=runs)
+                                            for n in names]
+                path = head_file(runs, task, names[0])
                 ck = jobs.load_checkpoint(path) if evals[0] else None
                 size = f"{sum(v.numel() for v in ck['model'].values()) / 1e6:.2f}M" if ck else "—"
                 minutes = f"{ck['train_seconds'] / 60:.0f}" if ck and ck.get("train_seconds") else "—"
-                rows.append([label, kind, size, minutes, seeds_cell(evals)] + mechanism_cells(doc, task, names[0]))
+                rows.append([label, kind, size, minutes, seeds_cell(evals)]
+                            + mechanism_cells(doc, task, names[0], runs))
         if not any(v for (label, _), evals in got.items() if label != main_label for v in evals):
             md.append(f"**{TASK_TITLE[task]}**: — (`python -m repro.experiments --only scale --task {task}`)\n")
             continue
@@ -857,10 +864,10 @@ def scale_section(doc) -> list:
                f"repro.mechanism --task {task} --heads NAME`):\n",
                table(["setting", "head", "parameters", "training minutes", "success"] + MECHANISM_COLUMNS, rows) + "\n"]
         md += [f"- {label}, PTP against no-PTP, seed by seed: "
-               f"{paired_line(zip(got[label, 'PTP'], got[label, 'no-PTP']))}" for label, _, _ in settings]
+               f"{paired_line(zip(got[label, 'PTP'], got[label, 'no-PTP']))}" for label, *_ in settings]
         md += [f"- {kind}, {label} against the default's, seed by seed: "
                f"{paired_line(zip(got[label, kind], got[main_label, kind]))}"
-               for label, _, _ in settings[1:] for kind in ("PTP", "no-PTP")]
+               for label, *_ in settings[1:] for kind in ("PTP", "no-PTP")]
         md += ["\n" + "\n".join(line for line in given if line)] if any(given) else []
         md.append("\nHow the episodes ended, every head seed pooled:\n\n"
                   + outcome_table({f"{label}, {kind}": evals for (label, kind), evals in got.items()}, first="head")

@@ -246,9 +246,18 @@ def test_experiments_plan_pairs_every_policy_and_shares_jobs(monkeypatch):
         assert (e["key"] in main_keys) == (suffix == "")                  # the main recipe's evals are main's own
     # scale: the pair with the larger decoder on the paper's demo count, the default decoder on it where it is
     # not ours, with nuisance features and with the paper's dropout; each command parses back to the head it names
-    scale = {(e["task"], e["name"]) for e in plan.evals if e["exp"] == "scale"}
+    # and on an encoder of its own trained with that dropout, in its own folder
+    scale = {(e["task"], e["name"]) for e in plan.evals if e["exp"] == "scale" and e["runs"] == "runs"}
     assert scale == {("lh_aloha", f"h16_{k}_{v}_s0") for k in ("ptp", "noptp") for v in ("w128_l4_e50", "e50", "nz64", "do0.3")} \
         | {("lh_square", f"h16_{k}_{v}_s0") for k in ("ptp", "noptp") for v in ("w128_l4", "nz64", "do0.3")}
+    own = os.path.join("runs", jobs.ENCODER_DROPOUT_RUNS)
+    assert {(e["task"], e["name"]) for e in plan.evals if e["exp"] == "scale" and e["runs"] == own} == \
+        {(t, f"h16_{k}_s0") for t in jobs.BUDGET_TASKS for k in ("ptp", "noptp")}
+    assert plan.jobs[f"{own}/lh_square encoder"].argv == ["encoder.py", "--task", "lh_square", "--dropout", "0.3",
+                                                          "--runs", own]
+    assert plan.jobs[f"runs/{jobs.ABLATION_RUNS}/lh_square encoder"].argv[3] == "--no-ptp"
+    rows = jobs.build_plan(jobs.Config(rows=f"{jobs.ENCODER_DROPOUT_RUNS}/h16_noptp"), ["scale"], ["lh_aloha"])
+    assert [(e["name"], e["runs"]) for e in rows.evals] == [("h16_noptp_s0", own)]
     for e in (e for e in plan.evals if e["exp"] == "scale"):
         argv = plan.jobs[e["head_key"]].argv
         got = cli.parse_config(head.Config, argv[1:])
@@ -692,6 +701,7 @@ def test_report_scale_section_sets_each_setting_beside_the_main_pair(tmp_path, m
     assert f"- no-PTP, {big} against the default's, seed by seed: 1 paired eval, mean gain -50.0 pts" in md
     assert "| width 64, 3 layers, 50 demos | PTP | — | — | — |" in md               # not run: dashes
     assert "| width 64, 3 layers, all demos, dropout 0.3 | no-PTP | — | — | — |" in md
+    assert "| width 64, 3 layers, all demos, encoder dropout 0.3 | PTP | — | — | — |" in md  # its own folder's
     assert "**LH Square**: — (`python -m repro.experiments --only scale --task lh_square`)" in md
 
 
