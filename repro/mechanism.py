@@ -28,6 +28,7 @@ from __future__ import annotations
 import glob
 import json
 import os
+import sys
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -177,4 +178,5 @@ def main(cfg: Config):
 
 
 if __name__ == "__main__":
+    sys.argv[0] = "python -m repro.mechanism"  # argparse names the command in --help as it is typed
     cli.run_main(main, cli.parse_config(Config, description=__doc__.split("\n")[0]))
