@@ -903,13 +903,14 @@ def wall_times(doc, ledger, only=None, old="") -> list:
     if only is not None:  # lines[2 + i] is EXPERIMENTS[i]'s row
         lines[2:] = [kept.get(exp, line) if exp not in only else line for exp, line in zip(EXPERIMENTS, lines[2:])]
     md.append("\n".join(lines))
-    runs = [line for line in old.splitlines() if line.startswith("- `python -m repro.experiments")]
-    runs += [line for line in (f"- `python -m repro.experiments {' '.join(s['argv'])}`: {s['wall_seconds'] / 60:.1f} "
-                               f"min, {s['jobs_run']} jobs, {s['parallel_jobs']} side by side, finished {s['finished']}"
-                               + (f", FAILED: {', '.join(s['failed'])}" if s["failed"] else "")
-                               for s in ledger.get("invocations", [])) if line not in runs]
-    if runs:
-        md += ["\nRuns of `python -m repro.experiments` (elapsed wall time):\n"] + runs
+    listed = [line for line in old.splitlines() if line.startswith("- `python -m repro.experiments")]
+    for s in ledger.get("invocations", []):  # this ledger's runs, after those the old section lists
+        line = (f"- `python -m repro.experiments {' '.join(s['argv'])}`: {s['wall_seconds'] / 60:.1f} min, "
+                f"{s['jobs_run']} jobs, {s['parallel_jobs']} side by side, finished {s['finished']}"
+                + (f", FAILED: {', '.join(s['failed'])}" if s["failed"] else ""))
+        listed += [] if line in listed else [line]
+    if listed:
+        md += ["\nRuns of `python -m repro.experiments` (elapsed wall time):\n"] + listed
     return md
 
 
