@@ -117,7 +117,19 @@ def measure(cfg: Config, quiet=False) -> dict:
         raise cli.UserError(f"--windows must be comma-separated integers like 1,15 (got {cfg.windows!r})")
     for k in windows:
         cli.check_range("--windows", k, 1, 64)
-    files = [f for f in cfg.rollouts.split(",") if f]
+    rollouts = {}                                                         # file -> (actions, episode ends)
+    for f in (f for f in cfg.rollouts.split(",") if f):  # all read and checked before the first fit
+        if not os.path.isfile(f):
+            raise cli.UserError(f"--rollouts: {f} does not exist; infer.py writes it (python infer.py ...)")
+        with np.load(f) as z:
+            act, ends = z["action"], z["episode_ends"]
+            keep = None if cfg.episodes == "all" else z["success"].astype(bool) == (cfg.episodes == "success")
+        if keep is not None:  # PITFALL: a failed episode idles to the time limit, which is easy to predict
+            if keep.sum() < cfg.folds:
+                raise cli.UserError(f"--episodes {cfg.episodes}: {f} has {keep.sum()} such episodes, and "
+                                    f"{cfg.folds} folds need at least {cfg.folds}; pass --episodes all")
+            act, ends = keep_episodes(act, ends, keep)
+        rollouts[f] = act, ends
     demos = data.load_demos(data.demos_path(cfg.runs, cfg.task), task=cfg.task)
     stats = data.minmax_stats(demos["action"])                            # the expert's units, for every file
     scale = lambda a: data.normalize(np.asarray(a, np.float32), stats)
@@ -127,13 +139,7 @@ def measure(cfg: Config, quiet=False) -> dict:
                       "eps": {str(k): holdout_error(scale(demos["action"]), demos["episode_ends"], k, cfg.steps,
                                                     cfg.seed, cfg.folds) for k in windows}},
            "rollouts": {}}
-    for f in files:
-        if not os.path.isfile(f):
-            raise cli.UserError(f"--rollouts: {f} does not exist; infer.py writes it (python infer.py ...)")
-        with np.load(f) as z:
-            act, ends = z["action"], z["episode_ends"]
-            if cfg.episodes != "all":  # PITFALL: a failed episode idles to the time limit, which is easy to predict
-                act, ends = keep_episodes(act, ends, z["success"].astype(bool) == (cfg.episodes == "success"))
+    for f, (act, ends) in rollouts.items():
         eps = {str(k): holdout_error(scale(act), ends, k, cfg.steps, cfg.seed, cfg.folds) for k in windows}
         out["rollouts"][f] = {"hash": cli.file_hash(f), "eps": eps,
                               "ratio": {k: out["expert"]["eps"][k] / max(e, 1e-12) for k, e in eps.items()}}

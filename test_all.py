@@ -1584,6 +1584,14 @@ def test_predictability_keeps_only_the_asked_episodes():
     assert act[:, 0].tolist() == [0, 1, 2, 3, 6, 7, 8, 9] and ends.tolist() == [4, 8]
 
 
+def test_predictability_refuses_too_few_kept_episodes(tmp_path):
+    """--episodes fail on rollouts that all succeed: a one-line error before any fit, not numpy's."""
+    f = str(tmp_path / "eval_x_1.npz")
+    np.savez(f, action=np.zeros((60, 7), np.float32), episode_ends=np.arange(10, 70, 10), success=np.ones(6, bool))
+    with pytest.raises(cli.UserError, match=r"--episodes fail: .* has 0 such episodes, and 5 folds need at least 5"):
+        predictability.measure(predictability.Config(runs=str(tmp_path / "none"), rollouts=f, episodes="fail"))
+
+
 def test_predictability_of_ar1_is_its_noise_variance():
     """a_t = 0.9 a_{t-1} + N(0, 0.1^2): the best predictor's error is 0.01 from 1 or 15 previous actions;
     white noise of variance 0.25 stays unpredictable (error = its variance)."""
