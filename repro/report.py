@@ -537,6 +537,9 @@ def predictability_by_hand(runs, task) -> list:
         if not (fname.startswith("predictability_") and fname.endswith(".json")):
             continue
         pj = read_json(os.path.join(runs, task, fname))
+        if not pj:  # a damaged file has no command to show
+            md.append(f"`{fname}` is unreadable: rerun the predictability.py command that wrote it.\n")
+            continue
         if not jobs.predictability_current(pj, runs, task, [os.path.join(runs, task, os.path.basename(f))
                                                            for f in pj["rollouts"]]):
             md.append(f"`{fname}` is stale (the demos or an eval it read changed): rerun its command.\n")
@@ -887,22 +890,23 @@ def wall_times(doc, ledger, only=None, old="") -> list:
     """The job time each experiment took per task, from the ledger, and each run of experiments.py. With only
     (report --only), the rows of the other experiments and the runs listed in the old section stay as they are:
     another machine's ledger made them."""
-    kept = {line.split("|")[1].strip(): line for line in old.splitlines() if re.match(r"\| \w+ \|", line)}
+    kept = {cells[0]: cells for line in old.splitlines() if re.match(r"\| \w+ \|", line)  # experiment -> cells
+            for cells in [[c.strip() for c in line.strip().strip("|").split("|")]]}
     md = ["\n## Wall time of each experiment\n\nSummed from `experiments.json` (each job's own wall time; "
           "jobs ran `parallel_jobs` at a time, so the elapsed time of a run is shorter than the sum). A model "
           "trained by hand, outside experiments.py, counts with the training time in its checkpoint; "
           "evaluations made that way are counted as 'not timed'.\n"]
     rows = []
     for exp in EXPERIMENTS:
+        if only is not None and exp not in only and exp in kept:  # not measured again: kept as it stands
+            rows.append(kept[exp])
+            continue
         row = [exp]
         for task in TASKS + VARIANT_TASKS:
             sec, done, untimed = experiment_time(doc.R, ledger, exp, task)
             row.append("—" if not done else f"{sec / 60:.1f} min" + (f" (+{untimed} jobs not timed)" if untimed else ""))
         rows.append(row)
-    lines = table(["experiment"] + [TASK_TITLE[t] for t in TASKS + VARIANT_TASKS], rows).split("\n")
-    if only is not None:  # lines[2 + i] is EXPERIMENTS[i]'s row
-        lines[2:] = [kept.get(exp, line) if exp not in only else line for exp, line in zip(EXPERIMENTS, lines[2:])]
-    md.append("\n".join(lines))
+    md.append(table(["experiment"] + [TASK_TITLE[t] for t in TASKS + VARIANT_TASKS], rows))
     listed = [line for line in old.splitlines() if line.startswith("- `python -m repro.experiments")]
     for s in ledger.get("invocations", []):  # this ledger's runs, after those the old section lists
         line = (f"- `python -m repro.experiments {' '.join(s['argv'])}`: {s['wall_seconds'] / 60:.1f} min, "

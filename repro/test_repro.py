@@ -454,6 +454,8 @@ def test_predictability_by_hand_groups_head_seeds_and_goes_stale(tmp_path):
     (task_dir / "eval_h16_noptp_s1_1.npz").write_bytes(b"another eval")
     md = "".join(report.predictability_by_hand(str(tmp_path), "lh_square"))
     assert "stale" in md and "0.80" not in md
+    (task_dir / "predictability_cut.json").write_text('{"windows": [15')  # a damaged file: a line, no traceback
+    assert "`predictability_cut.json` is unreadable" in "".join(report.predictability_by_hand(str(tmp_path), "lh_square"))
 
 
 def test_verify_pairs_compare_each_pick_with_the_right_baseline():
