@@ -311,7 +311,7 @@ def rewrite_sections(cfg, only) -> str:
     for heading, text in new.items():
         blocks[next(i for i, b in enumerate(blocks) if b.startswith(heading))] = text
     command = f"`python -m repro.report --only {','.join(only)}`"
-    titles = " and ".join(f"'{text.splitlines()[0][3:]}'" for text in new.values())
+    titles = " and ".join(f"'{text.splitlines()[0][3:]}'" for text in new.values() if text.strip())  # 1b: none
     note = (f"{command} rewrote {titles} on {time.strftime('%Y-%m-%d %H:%M')} ({platform.machine()}, "
             f"{os.cpu_count()} cores) from the artefacts then under `{cfg.runs}/`; the other sections are as the "
             f"header's run wrote them. {encoders_line(cfg.runs)}\n")
@@ -449,7 +449,8 @@ def mechanism_section(doc) -> list:
             md.append(f"**{TASK_TITLE[task]}**:\n\n" + table(["head"] + MECHANISM_COLUMNS, rows) + "\n")
         else:
             md.append(f"**{TASK_TITLE[task]}**: — (`python -m repro.mechanism --task {task}`)\n")
-        md.append(past_given_line(doc, task))
+        md += past_given_lines(doc, task, [plan_name(doc.plan, task, dict(MAIN)["Diffusion no-PTP"], s)
+                                           for s in range(doc.cfg.seeds)])
     return md + verify_gain_lines(doc)
 
 
@@ -473,20 +474,24 @@ def verify_gain_lines(doc) -> list:
             table(["task", "head", "B", "picked", "random", "best", "r"], rows) + "\n"]
 
 
-def past_given_line(doc, task, name="", exp="main", runs=None) -> str:
-    """A no-PTP head (default: the main table's) evaluated with `infer.py --past-given` against its plain
-    evaluation, if run: success that comes back when the past slots get the executed actions is the
-    train/test gap's."""
-    label = f"`{name}`" if name else "The paper's no-PTP head"
-    name, runs = name or plan_name(doc.plan, task, dict(MAIN)["Diffusion no-PTP"], 0), runs or doc.cfg.runs
-    path, plain = os.path.join(runs, task, f"head_{name}.pt"), doc.R.get(task=task, exp=exp, name=name, runs=runs)
-    given = read_json(os.path.join(runs, task, f"eval_{name}_1_pastgiven.json"))
-    if not (given and plain and os.path.exists(path) and given.get("head_hash") == cli.file_hash(path)):
-        return ""
-    cmd = f"python infer.py --task {task} --head {path} --samples 1 --past-given"
-    return (f"{label} with its past slots given the executed actions (`{cmd}`): "
-            f"{cell(given)}, against {cell(plain)} without; given against plain, "
-            f"{paired_line([(given, plain)])}.\n")
+def past_given_lines(doc, task, names, exp="main", runs=None) -> list:
+    """No-PTP heads evaluated with `infer.py --past-given` against their plain evaluations, where run: one line
+    per head, and the heads pooled when there are several. Success that comes back when the past slots get the
+    executed actions is the train/test gap's."""
+    runs, lines, pairs = runs or doc.cfg.runs, [], []
+    for name in names:
+        path, plain = os.path.join(runs, task, f"head_{name}.pt"), doc.R.get(task=task, exp=exp, name=name, runs=runs)
+        given = read_json(os.path.join(runs, task, f"eval_{name}_1_pastgiven.json"))
+        if not (given and plain and os.path.exists(path) and given.get("head_hash") == cli.file_hash(path)):
+            continue
+        cmd = f"python infer.py --task {task} --head {path} --samples 1 --past-given"
+        lines.append(f"`{name}` with its past slots given the executed actions (`{cmd}`): {cell(given)}, against "
+                     f"{cell(plain)} without; given against plain, {paired_line([(given, plain)])}.\n")
+        pairs.append((given, plain))
+    if len(pairs) > 1:
+        lines.append(f"{TASK_TITLE[task]}, these {len(pairs)} heads pooled, given against plain: "
+                     f"{paired_line(pairs)}.\n")
+    return lines
 
 
 def predictability_section(doc) -> list:
@@ -773,9 +778,9 @@ def hidden_proprio_lines(doc) -> list:
            + outcome_table(o, first="head") + "\n" for task, o in outcomes.items()]
     md.append("\nThe mechanism of these heads (`python -m repro.mechanism --task T`, as in its section above):\n\n"
               + (table(["task", "head", "seed"] + MECHANISM_COLUMNS, mech) if mech else "—") + "\n")
-    given = [past_given_line(doc, task, name("noptp", "_hideprop", s), "diagnostic") for task in outcomes
-             for s in range(doc.cfg.seeds)]
-    return md + ["\n" + line for line in given if line]
+    given = [line for task in outcomes for line in past_given_lines(
+        doc, task, [name("noptp", "_hideprop", s) for s in range(doc.cfg.seeds)], "diagnostic")]
+    return md + ["\n" + line for line in given]
 
 
 def budget_section(doc) -> list:
@@ -851,7 +856,7 @@ def scale_section(doc) -> list:
                 names = [plan_name(doc.plan, task, {"history": 16, "past_tokens": c, **kw}, s)
                          for s in range(doc.cfg.seeds)]
                 if c == 0 and exp == "scale":  # each no-PTP seed's --past-given evaluation, where it was run
-                    given += [past_given_line(doc, task, n, exp, runs) for n in names]
+                    given += past_given_lines(doc, task, names, exp, runs)
                 got[label, kind] = evals = [doc.R.get(task=task, exp=exp, name=n, samples=1, chunk=8, runs=runs)
                                             for n in names]
                 path = head_file(runs, task, names[0])

@@ -630,6 +630,10 @@ def test_report_only_rewrites_the_named_sections(tiny_table, tmp_path):
     assert "wrote them. No encoder trained yet." in after                      # the rewrite's own runs/
     assert f"--runs {empty}" in after[after.index("## Every command"):]
     assert open(os.path.join(docs, "fig_main.png"), "rb").read() == fig
+    report.main(report.Config(runs=empty, docs=docs, episodes=2, head_steps=3, encoder_steps=3, only="main"))
+    note = next(line for line in open(os.path.join(docs, "results.md")).read().splitlines()
+                if line.startswith("`python -m repro.report --only main`"))
+    assert "rewrote '1. Main table" in note and "'The mechanism" in note and "''" not in note  # 1b: nothing to name
     with pytest.raises(cli.UserError, match="--only: unknown 'nope'"):
         report.main(report.Config(runs=empty, docs=docs, only="nope"))
     with pytest.raises(cli.UserError, match="without --only"):
@@ -665,10 +669,11 @@ def test_report_hidden_proprio_part_pools_every_head_seed(tmp_path, monkeypatch)
         if e["task"] == "lh_square" and kind in wins and e["corrupt"] == "none" and e["samples"] == 1 \
                 and e["chunk"] == 8 and e["exp"] in ("main", "diagnostic") and e["sampler"] == "ddpm":
             write_eval(e["stem"], wins[kind])
-    head_path = os.path.join(runs, "lh_square", "head_h16_noptp_hideprop_s1.pt")
-    open(head_path, "wb").write(b"a head")
-    write_eval(os.path.join(runs, "lh_square", "eval_h16_noptp_hideprop_s1_1_pastgiven"), [1, 1, 1, 1],
-               head_hash=cli.file_hash(head_path))
+    for seed in (1, 2):                                                         # seed 0 has no --past-given eval
+        head_path = os.path.join(runs, "lh_square", f"head_h16_noptp_hideprop_s{seed}.pt")
+        open(head_path, "wb").write(b"a head")
+        write_eval(os.path.join(runs, "lh_square", f"eval_h16_noptp_hideprop_s{seed}_1_pastgiven"), [1, 1, 1, 1],
+                   head_hash=cli.file_hash(head_path))
     md = "\n".join(report.hidden_proprio_lines(report.Doc(report.Results(plan), plan, str(tmp_path))))
     row = next(l for l in md.splitlines() if l.startswith("| LH Square |"))
     assert row.count("(3 seeds: ") == 4 and "| 0.75 ± 0.00 (3 seeds" in row and "| 0.50 ± 0.00" in row, row
@@ -678,7 +683,9 @@ def test_report_hidden_proprio_part_pools_every_head_seed(tmp_path, monkeypatch)
            "discordant episodes 6:3" in md
     assert "| no-PTP, past proprio hidden | 12 | 6 | 6 |" in md                 # 3 seeds x 4 episodes pooled
     assert "`h16_noptp_hideprop_s1` with its past slots given the executed actions" in md
-    assert "discordant episodes 2:0" in md and md.count("with its past slots given") == 1  # seed 1 only
+    assert "discordant episodes 2:0" in md and md.count("with its past slots given") == 2  # seeds 1 and 2
+    assert "LH Square, these 2 heads pooled, given against plain: 2 paired evals, mean gain +50.0 pts, " \
+           "discordant episodes 4:0" in md
 
 
 def test_report_scale_section_sets_each_setting_beside_the_main_pair(tmp_path, monkeypatch):
