@@ -445,7 +445,8 @@ def mechanism_section(doc) -> list:
           "the noised true past (1: the past inputs are ignored).\n"]
     for task in TASKS + VARIANT_TASKS:
         rows = [[label] + mechanism_cells(doc, task, plan_name(doc.plan, task, kw, 0)) for label, kw in MAIN]
-        if any(row[1] != "—" for row in rows):
+        rows = [row for row in rows if set(row[1:]) != {"—"}]  # a head not measured (or not trained) has no row
+        if rows:
             md.append(f"**{TASK_TITLE[task]}**:\n\n" + table(["head"] + MECHANISM_COLUMNS, rows) + "\n")
         else:
             md.append(f"**{TASK_TITLE[task]}**: — (`python -m repro.mechanism --task {task}`)\n")
@@ -909,7 +910,7 @@ def wall_times(doc, ledger, only=None, old="") -> list:
         row = [exp]
         for task in TASKS + VARIANT_TASKS:
             sec, done, untimed = experiment_time(doc.R, ledger, exp, task)
-            row.append("—" if not done else f"{sec / 60:.1f} min" + (f" (+{untimed} jobs not timed)" if untimed else ""))
+            row.append("—" if not done else f"{sec / 60:.1f} min" + (f" (+{untimed} job{'s' * (untimed > 1)} not timed)" if untimed else ""))
         rows.append(row)
     md.append(table(["experiment"] + [TASK_TITLE[t] for t in TASKS + VARIANT_TASKS], rows))
     listed = [line for line in old.splitlines() if line.startswith("- `python -m repro.experiments")]

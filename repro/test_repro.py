@@ -651,6 +651,30 @@ def test_report_only_rewrites_the_named_sections(tiny_table, tmp_path):
     assert block(added, "## 7. ") == block(after, "## 7. ") and block(added, "## 1. ") == block(before, "## 1. ")
 
 
+def test_report_mechanism_section_shows_measured_heads_only(tmp_path):
+    """The mechanism section: a row per main-table head measured on the head file that is there now; a head
+    measured on another file, or not at all, has no row, and a task without any says which command runs it."""
+    runs = str(tmp_path)
+    plan = report.full_plan(jobs.Config(runs=runs))
+    os.makedirs(os.path.join(runs, "lh_aloha"))
+    heads = {}
+    for name in ("h16_ptp_s0", "h16_noptp_zeroin_s0", "h16_noptp_s0"):
+        path = os.path.join(runs, "lh_aloha", f"head_{name}.pt")
+        open(path, "wb").write(name.encode())
+        heads[name] = cli.file_hash(path)
+    heads["h16_noptp_s0"] = "another file"                                   # measured on an older head
+    entry = lambda h, past: {"head_hash": h, "past_mse": past, "random_past_mse": 0.5, "chunk_mse": 0.03}
+    json.dump({"results": {"h16_ptp_s0": entry(heads["h16_ptp_s0"], 0.01),
+                           "h16_noptp_zeroin_s0": entry(heads["h16_noptp_zeroin_s0"], None),
+                           "h16_noptp_s0": entry(heads["h16_noptp_s0"], 0.2)}},
+              open(os.path.join(runs, "lh_aloha", "mechanism.json"), "w"))
+    md = "\n".join(report.mechanism_section(report.Doc(report.Results(plan), plan, runs)))
+    rows = [line for line in md.splitlines() if line.startswith("| Diffusion") or line.startswith("| Regression")]
+    assert rows == ["| Diffusion PTP | 0.0100 | 0.5000 | 0.0300 | — | — |",
+                    "| Diffusion no-PTP, zeroed inputs | — | 0.5000 | 0.0300 | — | — |"], rows  # no past: still a row
+    assert "**LH Square**: — (`python -m repro.mechanism --task lh_square`)" in md
+
+
 def test_report_hidden_proprio_part_pools_every_head_seed(tmp_path, monkeypatch):
     """Section 7's hidden-proprio part: a cell per head over its seeds, pairs seed by seed (PTP s against
     no-PTP s), outcomes pooled, and a hidden no-PTP head's --past-given eval beside its plain one."""
