@@ -315,10 +315,16 @@ def rewrite_sections(cfg, only) -> str:
     note = (f"{command} rewrote {titles} on {time.strftime('%Y-%m-%d %H:%M')} ({platform.machine()}, "
             f"{os.cpu_count()} cores) from the artefacts then under `{cfg.runs}/`; the other sections are as the "
             f"header's run wrote them. {encoders_line(cfg.runs)}\n")
-    kept = [line for line in blocks[0].splitlines(keepends=True) if not line.startswith(command)]  # its last note
+    kept = [line for line in blocks[0].splitlines(keepends=True) if not superseded(line, only)]
     blocks[0] = re.sub(r"\n{3,}", "\n\n", "".join(kept)).rstrip("\n") + "\n\n" + note + "\n"  # no gap where it was
     cli.atomic_write_bytes(path, "".join(blocks).encode())
     return path
+
+
+def superseded(line, only) -> bool:
+    """Is this header line the note of an earlier `report --only` whose sections `only` rewrites again?"""
+    m = re.match(r"`python -m repro\.report --only ([\w,]+)` rewrote ", line)
+    return bool(m) and set(m.group(1).split(",")) <= set(only)
 
 
 def header(doc) -> list:
@@ -910,7 +916,8 @@ def wall_times(doc, ledger, only=None, old="") -> list:
         row = [exp]
         for task in TASKS + VARIANT_TASKS:
             sec, done, untimed = experiment_time(doc.R, ledger, exp, task)
-            row.append("—" if not done else f"{sec / 60:.1f} min" + (f" (+{untimed} job{'s' * (untimed > 1)} not timed)" if untimed else ""))
+            untimed = f" (+{untimed} job{'s' * (untimed > 1)} not timed)" if untimed else ""
+            row.append(f"{sec / 60:.1f} min{untimed}" if done else "—")
         rows.append(row)
     md.append(table(["experiment"] + [TASK_TITLE[t] for t in TASKS + VARIANT_TASKS], rows))
     listed = [line for line in old.splitlines() if line.startswith("- `python -m repro.experiments")]

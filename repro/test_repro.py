@@ -634,6 +634,10 @@ def test_report_only_rewrites_the_named_sections(tiny_table, tmp_path):
     note = next(line for line in open(os.path.join(docs, "results.md")).read().splitlines()
                 if line.startswith("`python -m repro.report --only main`"))
     assert "rewrote '1. Main table" in note and "'The mechanism" in note and "''" not in note  # 1b: nothing to name
+    report.main(report.Config(runs=empty, docs=docs, episodes=2, head_steps=3, encoder_steps=3, only="diagnostic,main"))
+    notes = [line for line in open(os.path.join(docs, "results.md")).read().splitlines()
+             if line.startswith("`python -m repro.report --only")]                # the two notes it supersedes go
+    assert len(notes) == 1 and re.match(r"`python -m repro.report --only (main,diagnostic|diagnostic,main)`", notes[0])
     with pytest.raises(cli.UserError, match="--only: unknown 'nope'"):
         report.main(report.Config(runs=empty, docs=docs, only="nope"))
     with pytest.raises(cli.UserError, match="without --only"):
