@@ -883,7 +883,7 @@ def scale_section(doc) -> list:
         md += [f"- {kind}, {label} against the default's, seed by seed: "
                f"{paired_line(zip(got[label, kind], got[main_label, kind]))}"
                for label, *_ in settings[1:] for kind in ("PTP", "no-PTP")]
-        md += ["\n" + "\n".join(line for line in given if line)] if any(given) else []
+        md += ["\n" + "\n".join(given)] if given else []
         md.append("\nHow the episodes ended, every head seed pooled:\n\n"
                   + outcome_table({f"{label}, {kind}": evals for (label, kind), evals in got.items()}, first="head")
                   + "\n")
@@ -916,8 +916,8 @@ def wall_times(doc, ledger, only=None, old="") -> list:
         row = [exp]
         for task in TASKS + VARIANT_TASKS:
             sec, done, untimed = experiment_time(doc.R, ledger, exp, task)
-            untimed = f" (+{untimed} job{'s' * (untimed > 1)} not timed)" if untimed else ""
-            row.append(f"{sec / 60:.1f} min{untimed}" if done else "—")
+            extra = f" (+{untimed} job{'s' * (untimed > 1)} not timed)" if untimed else ""
+            row.append(f"{sec / 60:.1f} min{extra}" if done else "—")
         rows.append(row)
     md.append(table(["experiment"] + [TASK_TITLE[t] for t in TASKS + VARIANT_TASKS], rows))
     listed = [line for line in old.splitlines() if line.startswith("- `python -m repro.experiments")]
