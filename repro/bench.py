@@ -605,7 +605,8 @@ def main(cfg: Config, given=()) -> dict:
     print(format_table(rows))
     rep = {"config": asdict(cfg), "machine": {"torch": torch.__version__, "threads": torch.get_num_threads(),
                                               "cores": cores, "load_at_start": load},
-           "seconds": time.time() - t0, **rep, "table": [list(r) for r in rows]}
+           "seconds": time.time() - t0, "finished": time.strftime("%Y-%m-%d %H:%M"), **rep,
+           "table": [list(r) for r in rows]}
     cli.atomic_write_bytes(cfg.out, (json.dumps(rep, indent=1) + "\n").encode())
     print(f"bench done in {rep['seconds']:.0f} s -> {cfg.out}")
     return rep

@@ -614,7 +614,7 @@ def verification_section(doc) -> list:
     md.append("Each setting, all tasks pooled (this treats the same held-out seeds at several B as independent "
               "episodes, which they are not quite: read it as a summary, not an exact test):\n\n"
               + "".join(f"- {setting}: {c}: {paired_line(pairs)}\n" for (setting, c), pairs in pooled.items()))
-    return md
+    return md + bench_lines(doc.cfg.runs, "verify")
 
 
 def verification_task(doc, task):
@@ -657,7 +657,8 @@ def caching_section(doc) -> list:
           "Minutes are each run's own wall clock: a run that shared the cores with other jobs shows a lower "
           "steps/s, and its minutes overstate the recipe's cost. The figure therefore puts each run at its steps "
           "divided by the FASTEST steps/s its recipe reached on this task: the minutes the run needs "
-          "uncontended.\n"]
+          "uncontended. The uncached recipe runs the frozen stage-1 encoder on the raw frames of every batch "
+          "(`head.py --no-cache`), as the public code's `--emb True --cached False` does.\n"]
     for task in TASKS:
         rows, done = [], {"cached": [], "uncached (--no-cache)": []}  # recipe -> [(steps, steps/s, success)]
         for steps, name, recipe in ([(s, f"h16_ptp_s0_{s}steps", "cached") for s in CACHED_STEPS] +
@@ -669,16 +670,51 @@ def caching_section(doc) -> list:
             rate = "—" if sec is None else f"{steps / sec:.1f}"
             rows.append([recipe, steps, "—" if sec is None else f"{sec / 60:.1f}", rate, cell(res)])
             if sec is not None and res:
-                done[recipe].append((steps, steps / sec, res["success_rate"]))
+                done[recipe].append((steps, steps / sec, res))
         md.append(f"**{TASK_TITLE[task]}**\n")
         md.append(table(["recipe", "steps", "training minutes", "steps/s", "success"], rows) + "\n")
+        md += caching_lines(done["cached"], done["uncached (--no-cache)"])
         if any(done.values()):  # x: a run's steps at its recipe's fastest steps/s here, its minutes uncontended
-            series = {r: [(n / max(v for _, v, _ in pts) / 60, y) for n, _, y in pts] for r, pts in done.items()}
+            series = {r: [(n / max(v for _, v, _ in pts) / 60, res["success_rate"]) for n, _, res in pts]
+                      for r, pts in done.items()}
             top = max(x for pts in series.values() for x, _ in pts)
             plots.lines(doc.fig(f"caching_{task}"), f"Caching: {TASK_TITLE[task]}", series,
                         "training minutes at the recipe's uncontended speed", ticks=range(0, math.ceil(top) + 1, 2))
             md.append(f"![caching {task}](fig_caching_{task}.png)\n")
+    return md + bench_lines(doc.cfg.runs, "caching")
+
+
+def caching_lines(cached, uncached) -> list:
+    """[(steps, steps/s, eval)] of each recipe -> its speed-up, and both recipes at the same uncontended minutes:
+    the longest uncached run against the longest cached run that needs no more time (paired by seed)."""
+    if not cached or not uncached:
+        return []
+    fast_c, fast_u = max(v for _, v, _ in cached), max(v for _, v, _ in uncached)
+    md = [f"- Speed: cached {fast_c:.2f} steps/s, uncached {fast_u:.2f}, fastest runs: the cache trains "
+          f"{fast_c / fast_u:.1f}x as many steps a minute (the paper: over 5x).\n"]
+    n_u, _, res_u = max(uncached, key=lambda p: p[0])
+    minutes = n_u / fast_u / 60
+    within = [p for p in cached if p[0] / fast_c / 60 <= minutes]
+    if within:
+        n_c, _, res_c = max(within, key=lambda p: p[0])
+        md.append(f"- The same minutes: in the {minutes:.1f} min that {n_u} uncached steps take, the cached recipe "
+                  f"trains {n_c} steps and scores {res_c['success_rate']:.2f} against {res_u['success_rate']:.2f} "
+                  f"(cached against uncached: {paired_line([(res_c, res_u)])}).\n")
     return md
+
+
+def bench_lines(runs, tag) -> list:
+    """The rows of `python -m repro.bench`'s table with this tag, as its last run wrote them to runs/bench.json:
+    the variants timed alternately in one process, so their ratio holds even on a busy machine."""
+    rep = read_json(os.path.join(runs, "bench.json"))
+    if not rep or not any(r[0] == tag for r in rep.get("table", [])):
+        return [f"\nSide by side: — (`python -m repro.bench` writes {runs}/bench.json)\n"]
+    m, quick = rep["machine"], rep["config"].get("quick")
+    return [f"\nSide by side, the variants alternating in one run (`python -m repro.bench{' --quick' * bool(quick)}`, "
+            f"finished {rep.get('finished', 'at a time not recorded')}, {m['threads']} torch threads on {m['cores']} "
+            f"cores, load {m['load_at_start']:.2f} at its start{'; --quick: rough numbers' * bool(quick)}):\n",
+            table(["measurement", "median", "comparison / target"], [r[1:] for r in rep["table"] if r[0] == tag])
+            + "\n"]
 
 
 def ablations_section(doc) -> list:

@@ -116,6 +116,7 @@ def test_bench_quick_writes_every_section(bench_quick):
     runs, stdout = bench_quick
     saved = json.load(open(os.path.join(runs, "bench.json")))
     assert "bench done in" in stdout and (saved["config"]["histories"], saved["config"]["eval_envs"]) == ("16", 4)
+    assert re.fullmatch(r"\d{4}-\d\d-\d\d \d\d:\d\d", saved["finished"])  # the report dates its rows by it
     assert saved["table"] == json.loads(json.dumps(bench.table_rows(saved, (16,))))   # the table is the JSON's
     tags = {"caching": "caching", "verification": "verify", "rolling_buffer": "rolling", "environment": "env",
             "stages": "stages"}  # JSON section -> its rows' tag in the table
@@ -740,6 +741,32 @@ def test_report_scale_section_sets_each_setting_beside_the_main_pair(tmp_path, m
     assert "| width 64, 3 layers, all demos, dropout 0.3 | no-PTP | — | — | — |" in md
     assert "| width 64, 3 layers, all demos, encoder dropout 0.3 | PTP | — | — | — |" in md  # its own folder's
     assert "**LH Square**: — (`python -m repro.experiments --only scale --task lh_square`)" in md
+
+
+def test_report_caching_lines_set_the_recipes_side_by_side_at_the_same_minutes(tmp_path):
+    """Section 5's summary: the speed-up of the fastest runs, then the longest uncached run against the longest
+    cached one that fits in its minutes, paired by seed; and the bench's rows with its command, or a dash."""
+    ev = lambda w: {"success_rate": float(np.mean(w)), "episodes": [{"seed": i, "success": x} for i, x in enumerate(w)]}
+    cached = [(1000, 3.0, ev([1, 0, 0, 0])), (3000, 2.5, ev([1, 1, 1, 0])), (4000, 3.2, ev([1, 1, 1, 1]))]
+    uncached = [(150, 0.25, ev([0, 0, 0, 0])), (300, 0.3, ev([1, 0, 0, 0]))]  # 300 steps: 1000 s at 0.3 steps/s
+    md = report.caching_lines(cached, uncached)
+    assert md[0] == "- Speed: cached 3.20 steps/s, uncached 0.30, fastest runs: the cache trains 10.7x as many " \
+                    "steps a minute (the paper: over 5x).\n"
+    assert md[1] == "- The same minutes: in the 16.7 min that 300 uncached steps take, the cached recipe trains " \
+                    "3000 steps and scores 0.75 against 0.25 (cached against uncached: 1 paired eval, mean gain " \
+                    "+50.0 pts, discordant episodes 2:0, sign test p = 0.500).\n"  # 4000 steps need 20.8 min
+    assert report.caching_lines(cached, []) == []
+    runs = str(tmp_path)
+    assert report.bench_lines(runs, "caching") == [f"\nSide by side: — (`python -m repro.bench` writes "
+                                                   f"{runs}/bench.json)\n"]
+    json.dump({"config": {"quick": True}, "machine": {"threads": 2, "cores": 2, "load_at_start": 0.1},
+               "finished": "2026-12-21 08:00", "table": [["caching", "To=16 cached / uncached", "12.0x", "MISS"],
+                                                         ["verify", "ddim10 B=5 / B=1", "1.10x", ""]]},
+              open(os.path.join(runs, "bench.json"), "w"))
+    md = "".join(report.bench_lines(runs, "caching"))
+    assert "(`python -m repro.bench --quick`, finished 2026-12-21 08:00, 2 torch threads on 2 cores, load 0.10 " \
+           "at its start; --quick: rough numbers)" in md
+    assert "| To=16 cached / uncached | 12.0x | MISS |" in md and "ddim10" not in md
 
 
 def test_report_shows_the_mean_and_spread_of_several_seeds():
