@@ -692,6 +692,11 @@ def caching_lines(cached, uncached) -> list:
     fast_c, fast_u = max(v for _, v, _ in cached), max(v for _, v, _ in uncached)
     md = [f"- Speed: cached {fast_c:.2f} steps/s, uncached {fast_u:.2f}, fastest runs: the cache trains "
           f"{fast_c / fast_u:.1f}x as many steps a minute (the paper: over 5x).\n"]
+    same = {n: res for n, _, res in cached}
+    for n, _, res_u in uncached:  # the same network and steps, only fed otherwise: caching changes a step's cost
+        if n in same:
+            md.append(f"- The same steps: {n} cached steps score {same[n]['success_rate']:.2f}, {n} uncached "
+                      f"{res_u['success_rate']:.2f} (cached against uncached: {paired_line([(same[n], res_u)])}).\n")
     n_u, _, res_u = max(uncached, key=lambda p: p[0])
     minutes = n_u / fast_u / 60
     within = [p for p in cached if p[0] / fast_c / 60 <= minutes]

@@ -747,12 +747,15 @@ def test_report_caching_lines_set_the_recipes_side_by_side_at_the_same_minutes(t
     """Section 5's summary: the speed-up of the fastest runs, then the longest uncached run against the longest
     cached one that fits in its minutes, paired by seed; and the bench's rows with its command, or a dash."""
     ev = lambda w: {"success_rate": float(np.mean(w)), "episodes": [{"seed": i, "success": x} for i, x in enumerate(w)]}
-    cached = [(1000, 3.0, ev([1, 0, 0, 0])), (3000, 2.5, ev([1, 1, 1, 0])), (4000, 3.2, ev([1, 1, 1, 1]))]
+    cached = [(300, 2.0, ev([0, 1, 0, 0])), (1000, 3.0, ev([1, 0, 0, 0])), (3000, 2.5, ev([1, 1, 1, 0])),
+              (4000, 3.2, ev([1, 1, 1, 1]))]
     uncached = [(150, 0.25, ev([0, 0, 0, 0])), (300, 0.3, ev([1, 0, 0, 0]))]  # 300 steps: 1000 s at 0.3 steps/s
     md = report.caching_lines(cached, uncached)
     assert md[0] == "- Speed: cached 3.20 steps/s, uncached 0.30, fastest runs: the cache trains 10.7x as many " \
                     "steps a minute (the paper: over 5x).\n"
-    assert md[1] == "- The same minutes: in the 16.7 min that 300 uncached steps take, the cached recipe trains " \
+    assert md[1] == "- The same steps: 300 cached steps score 0.25, 300 uncached 0.25 (cached against uncached: " \
+                    "1 paired eval, mean gain +0.0 pts, discordant episodes 1:1, sign test p = 1.000).\n"
+    assert md[2] == "- The same minutes: in the 16.7 min that 300 uncached steps take, the cached recipe trains " \
                     "3000 steps and scores 0.75 against 0.25 (cached against uncached: 1 paired eval, mean gain " \
                     "+50.0 pts, discordant episodes 2:0, sign test p = 0.500).\n"  # 4000 steps need 20.8 min
     assert report.caching_lines(cached, []) == []
