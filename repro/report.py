@@ -673,7 +673,7 @@ def caching_section(doc) -> list:
                 done[recipe].append((steps, steps / sec, res))
         md.append(f"**{TASK_TITLE[task]}**\n")
         md.append(table(["recipe", "steps", "training minutes", "steps/s", "success"], rows) + "\n")
-        md += caching_lines(done["cached"], done["uncached (--no-cache)"])
+        md.append("".join(caching_lines(done["cached"], done["uncached (--no-cache)"])))
         if any(done.values()):  # x: a run's steps at its recipe's fastest steps/s here, its minutes uncontended
             series = {r: [(n / max(v for _, v, _ in pts) / 60, res["success_rate"]) for n, _, res in pts]
                       for r, pts in done.items()}
