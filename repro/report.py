@@ -750,7 +750,7 @@ def ablations_section(doc) -> list:
                    for a, b, why in ABLATION_PAIRS + borrowed]
     md.append(table(["task"] + [c for c, _, _ in ABLATION_COLUMNS], rows))
     md.append("\nPaired by held-out seed (a against b: the episodes only one of the two solves decide a sign test):\n")
-    return md + paired
+    return md + paired + [""]
 
 
 DIAGNOSTIC_PAIRS = (  # which head loses more to a shuffle, and does a shuffled head still beat no history?
