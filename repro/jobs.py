@@ -42,7 +42,7 @@ VERIFY_SETTINGS = (  # verify's evals, in the report's order: (label, head, chun
     ("closed loop, no obs mask", "h16_ptp_nomask_s0", 1, CLOSED_LOOP_SAMPLER, SAMPLES),  # head.py --no-obs-mask
     ("under-trained", UNDER_TRAINED, 8, DEFAULT_SAMPLER, SAMPLES))
 CACHED_STEPS = (300, 1000, 2000, 3000)  # caching curve: shorter cached runs (+ the main 4000-step head) ...
-UNCACHED_STEPS = (150, 300)          # ... against uncached runs of comparable wall-clock time, and of 300 steps
+UNCACHED_STEPS = (150, 300)          # ... against uncached runs of comparable wall-clock time (300: in both)
 REPORT_SEEDS = 3                     # the main table shows every training seed 0..2 that exists (paper: 3)
 ABLATION_RUNS = "ablation_encoder_noptp"  # runs/<this>/<task>/: an encoder trained WITHOUT PTP, and its heads
 BUDGETS = ((1e-3, 6000), (1e-3, 12000))  # budget: other (lr, steps) recipes for each diffusion row: a lower lr

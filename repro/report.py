@@ -660,7 +660,7 @@ def caching_section(doc) -> list:
           "uncontended. The uncached recipe runs the frozen stage-1 encoder on the raw frames of every batch "
           "(`head.py --no-cache`), as the public code's `--emb True --cached False` does.\n"]
     for task in TASKS:
-        rows, done = [], {"cached": [], "uncached (--no-cache)": []}  # recipe -> [(steps, steps/s, success)]
+        rows, done = [], {"cached": [], "uncached (--no-cache)": []}  # recipe -> [(steps, steps/s, eval)]
         for steps, name, recipe in ([(s, f"h16_ptp_s0_{s}steps", "cached") for s in CACHED_STEPS] +
                                     [(doc.cfg.head_steps, "h16_ptp_s0", "cached")] +
                                     [(s, f"h16_ptp_s0_nocache_{s}steps", "uncached (--no-cache)") for s in UNCACHED_STEPS]):
@@ -685,8 +685,9 @@ def caching_section(doc) -> list:
 
 
 def caching_lines(cached, uncached) -> list:
-    """[(steps, steps/s, eval)] of each recipe -> its speed-up, and both recipes at the same uncontended minutes:
-    the longest uncached run against the longest cached run that needs no more time (paired by seed)."""
+    """[(steps, steps/s, eval)] of each recipe -> the speed-up of its fastest runs; both recipes at the same
+    steps; and at the same uncontended minutes: the longest uncached run against the longest cached run that
+    needs no more time. Pairs are by seed."""
     if not cached or not uncached:
         return []
     fast_c, fast_u = max(v for _, v, _ in cached), max(v for _, v, _ in uncached)
@@ -711,15 +712,15 @@ def caching_lines(cached, uncached) -> list:
 def bench_lines(runs, tag) -> list:
     """The rows of `python -m repro.bench`'s table with this tag, as its last run wrote them to runs/bench.json:
     the variants timed alternately in one process, so their ratio holds even on a busy machine."""
-    rep = read_json(os.path.join(runs, "bench.json"))
-    if not rep or not any(r[0] == tag for r in rep.get("table", [])):
+    rep = read_json(os.path.join(runs, "bench.json")) or {}
+    rows = [r[1:] for r in rep.get("table", []) if r[0] == tag]
+    if not rows:
         return [f"\nSide by side: — (`python -m repro.bench` writes {runs}/bench.json)\n"]
     m, quick = rep["machine"], rep["config"].get("quick")
     return [f"\nSide by side, the variants alternating in one run (`python -m repro.bench{' --quick' * bool(quick)}`, "
             f"finished {rep.get('finished', 'at a time not recorded')}, {m['threads']} torch threads on {m['cores']} "
             f"cores, load {m['load_at_start']:.2f} at its start{'; --quick: rough numbers' * bool(quick)}):\n",
-            table(["measurement", "median", "comparison / target"], [r[1:] for r in rep["table"] if r[0] == tag])
-            + "\n"]
+            table(["measurement", "median", "comparison / target"], rows) + "\n"]
 
 
 def ablations_section(doc) -> list:
