@@ -139,9 +139,9 @@ def paired_line(pairs):
            + (f"p = {p:.3f}" if p >= 0.001 else "p < 0.001")
 
 
-VERIFY_COMPARISONS = ("PTP pick against random pick, B > 1", "PTP pick against B = 1 (plain sampling), B > 1",
-                      "PTP pick at B = 5 against B = 1 (the paper's 1 -> 5 samples, about +5%)",
-                      "Control, random pick against B = 1, B > 1 (the same policy in distribution: any gap is noise)")
+VERIFY_COMPARISONS = ("PTP pick against random pick", "PTP pick against B = 1 (plain sampling; at B = 5 the paper "
+                      "reports about +5%)", "Control, random pick against B = 1 (the same policy in distribution: "
+                      "any gap is noise)")
 
 
 ABLATION_COLUMNS = (  # (label, which eval, in the --no-ptp encoder's runs folder?); the heads are seed 0's
@@ -163,14 +163,22 @@ ABLATION_PAIRS = (  # (a, b, what the pair tests), the labels of section 6's col
 
 def verify_pairs(got, samples):
     """One verification setting's evals {"ptp": [eval at each B of samples], "random": [same]} (B = 1 is plain
-    sampling, read from "ptp") -> {comparison: [(a, b) evals on the same seeds]}, VERIFY_COMPARISONS in order:
-    the paper's control (the PTP pick against a random pick among the same B), what verifying buys over plain
-    sampling (at every B > 1, and at the paper's B = 5), and a control that can only show noise: a random pick
-    among B samples IS the B = 1 policy in distribution."""
-    b1, b5 = got["ptp"][0], got["ptp"][samples.index(5)]
-    ptp, rnd = got["ptp"][1:], got["random"][1:]
-    return dict(zip(VERIFY_COMPARISONS, (list(zip(ptp, rnd)), [(r, b1) for r in ptp], [(b5, b1)],
-                                         [(r, b1) for r in rnd])))
+    sampling, read from "ptp") -> {comparison: {which B: [(a, b) evals on the same seeds]}}, VERIFY_COMPARISONS
+    in order: the paper's control (the PTP pick against a random pick among the same B), what verifying buys
+    over plain sampling, and a control that can only show noise: a random pick among B samples IS the B = 1
+    policy in distribution. The PTP-random pairs pool every B > 1 (each B has evals of its own); the pairs
+    against B = 1 stay one B each: pooled, the one B = 1 eval would count each of its episodes once per B."""
+    b1, ptp, rnd = got["ptp"][0], got["ptp"][1:], got["random"][1:]
+    every = f"B = {', '.join(map(str, samples[1:]))}"
+    per_b = lambda evals: {f"B = {b}": [(r, b1)] for b, r in zip(samples[1:], evals)}
+    return dict(zip(VERIFY_COMPARISONS, ({every: list(zip(ptp, rnd))}, per_b(ptp), per_b(rnd))))
+
+
+def groups_line(groups) -> str:
+    """{which B: [(a, b) eval pairs]} -> one paired_line, or one per group with its name."""
+    if len(groups) == 1:
+        return paired_line(next(iter(groups.values())))
+    return "; ".join(f"{g}: {paired_line(pairs)}" for g, pairs in groups.items())
 
 
 def outcome_table(evals, first="policy"):
@@ -605,15 +613,16 @@ def verification_section(doc) -> list:
           f"`--no-obs-mask` (our variant: each past token also reads the frames after its time), in the same "
           f"closed loop; and an under-trained head ({UNDER_TRAINED_STEPS} steps instead of "
           f"{doc.cfg.head_steps}) at chunk 8 with the default sampler. B = 1 is plain sampling.\n"]
-    pooled = {(s[0], c): [] for s in verify_settings() for c in VERIFY_COMPARISONS}
+    pooled = {(s[0], c): {} for s in verify_settings() for c in VERIFY_COMPARISONS}  # -> {which B: pairs}
     for task in TASKS:
         lines, pairs = verification_task(doc, task)
         md += lines
-        for key in pooled:
-            pooled[key] += pairs[key]
+        for key, groups in pooled.items():
+            for g, p in pairs[key].items():
+                groups.setdefault(g, []).extend(p)
     md.append("Each setting, all tasks pooled (this treats the same held-out seeds at several B as independent "
               "episodes, which they are not quite: read it as a summary, not an exact test):\n\n"
-              + "".join(f"- {setting}: {c}: {paired_line(pairs)}\n" for (setting, c), pairs in pooled.items()))
+              + "".join(f"- {setting}: {c}: {groups_line(groups)}\n" for (setting, c), groups in pooled.items()))
     return md + bench_lines(doc.cfg.runs, "verify")
 
 
@@ -625,9 +634,9 @@ def verification_task(doc, task):
         got = {sel: [doc.R.get(task=task, exp="verify", name=name, chunk=chunk, samples=b, sampler=sampler,
                                select="ptp" if b == 1 else sel) for b in budgets] for sel in ("ptp", "random")}
         picked[name] = got["ptp"]
-        for c, pair in verify_pairs(got, budgets).items():
-            pairs[setting, c] = pair
-            lines.append(f"- {setting}: {c}: {paired_line(pair)}\n")
+        for c, groups in verify_pairs(got, budgets).items():
+            pairs[setting, c] = groups
+            lines.append(f"- {setting}: {c}: {groups_line(groups)}\n")
         outcomes[f"{setting}, B=1"] = got["ptp"][:1]   # which failures a pick removes: memory or manipulation
         outcomes.update({f"{setting}, {sel} pick, B = {', '.join(map(str, budgets[1:]))}": got[sel][1:]
                          for sel in ("ptp", "random")})
@@ -675,7 +684,7 @@ def caching_section(doc) -> list:
         md.append(table(["recipe", "steps", "training minutes", "steps/s", "success"], rows) + "\n")
         md.append("".join(caching_lines(done["cached"], done["uncached (--no-cache)"])))
         if any(done.values()):  # x: a run's steps at its recipe's fastest steps/s here, its minutes uncontended
-            series = {r: [(n / max(v for _, v, _ in pts) / 60, res["success_rate"]) for n, _, res in pts]
+            series = {r: [(n / fastest(pts) / 60, res["success_rate"]) for n, _, res in pts]
                       for r, pts in done.items()}
             top = max(x for pts in series.values() for x, _ in pts)
             plots.lines(doc.fig(f"caching_{task}"), f"Caching: {TASK_TITLE[task]}", series,
@@ -690,7 +699,7 @@ def caching_lines(cached, uncached) -> list:
     needs no more time. Pairs are by seed."""
     if not cached or not uncached:
         return []
-    fast_c, fast_u = max(v for _, v, _ in cached), max(v for _, v, _ in uncached)
+    fast_c, fast_u = fastest(cached), fastest(uncached)
     md = [f"- Speed: cached {fast_c:.2f} steps/s, uncached {fast_u:.2f}, fastest runs: the cache trains "
           f"{fast_c / fast_u:.1f}x as many steps a minute (the paper: over 5x).\n"]
     same = {n: res for n, _, res in cached}
@@ -707,6 +716,11 @@ def caching_lines(cached, uncached) -> list:
                   f"trains {n_c} steps and scores {res_c['success_rate']:.2f} against {res_u['success_rate']:.2f} "
                   f"(cached against uncached: {paired_line([(res_c, res_u)])}).\n")
     return md
+
+
+def fastest(runs) -> float:
+    """[(steps, steps/s, eval)] -> the highest steps/s: the run that shared the cores least."""
+    return max(v for _, v, _ in runs)
 
 
 def bench_lines(runs, tag) -> list:

@@ -460,19 +460,31 @@ def test_predictability_by_hand_groups_head_seeds_and_goes_stale(tmp_path):
 
 
 def test_verify_pairs_compare_each_pick_with_the_right_baseline():
-    """The verification report's four comparisons pair the right evaluations: the PTP pick against the random
-    pick at the same B, each pick against B = 1 (plain sampling), and the paper's B = 5 against B = 1."""
+    """The verification report's three comparisons pair the right evaluations: the PTP pick against the random
+    pick at the same B, pooled over B; each pick against B = 1 (plain sampling) one B at a time, since the one
+    B = 1 eval pooled over three B would count each of its episodes three times."""
     ev = lambda tag: {"tag": tag}                                        # stand-ins: only identity matters here
     samples = jobs.SAMPLES                                        # (1, 3, 5, 10)
     got = {"ptp": [ev(f"ptp{b}") for b in samples], "random": [ev(f"rnd{b}") for b in samples]}
     got["random"][0] = None                                              # B = 1 has no random pick to make
-    tags = lambda pairs: [(a["tag"], b["tag"]) for a, b in pairs]
-    ptp_rnd, ptp_b1, b5_b1, control = (tags(p) for p in report.verify_pairs(got, samples).values())
-    assert ptp_rnd == [("ptp3", "rnd3"), ("ptp5", "rnd5"), ("ptp10", "rnd10")]
-    assert ptp_b1 == [("ptp3", "ptp1"), ("ptp5", "ptp1"), ("ptp10", "ptp1")]
-    assert b5_b1 == [("ptp5", "ptp1")]
-    assert control == [("rnd3", "ptp1"), ("rnd5", "ptp1"), ("rnd10", "ptp1")]
+    tags = lambda groups: {g: [(a["tag"], b["tag"]) for a, b in pairs] for g, pairs in groups.items()}
+    ptp_rnd, ptp_b1, control = (tags(p) for p in report.verify_pairs(got, samples).values())
+    assert ptp_rnd == {"B = 3, 5, 10": [("ptp3", "rnd3"), ("ptp5", "rnd5"), ("ptp10", "rnd10")]}
+    assert ptp_b1 == {"B = 3": [("ptp3", "ptp1")], "B = 5": [("ptp5", "ptp1")], "B = 10": [("ptp10", "ptp1")]}
+    assert control == {"B = 3": [("rnd3", "ptp1")], "B = 5": [("rnd5", "ptp1")], "B = 10": [("rnd10", "ptp1")]}
     assert list(report.verify_pairs(got, samples)) == list(report.VERIFY_COMPARISONS)
+
+
+def test_groups_line_keeps_a_shared_baseline_out_of_one_pooled_test():
+    """A B = 1 eval that fails 3 episodes which every B > 1 solves is 3:0 at each B, never a pooled 9:0
+    (p = 0.004, significant for a control that can only show noise)."""
+    base = {"success_rate": 0.94, "episodes": [{"seed": s, "success": s >= 3} for s in range(50)]}
+    fixed = {"success_rate": 1.0, "episodes": [{"seed": s, "success": True} for s in range(50)]}
+    groups = report.verify_pairs({"ptp": [base, fixed, fixed, fixed], "random": [None, fixed, fixed, fixed]},
+                                 jobs.SAMPLES)[report.VERIFY_COMPARISONS[2]]
+    line = report.groups_line(groups)
+    assert line.count("discordant episodes 3:0, sign test p = 0.250") == 3 and "9:0" not in line
+    assert line.startswith("B = 3: 1 paired eval, mean gain +6.0 pts")
 
 
 def test_ablation_pairs_compare_columns_of_the_ablation_table():
