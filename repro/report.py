@@ -169,9 +169,13 @@ def verify_pairs(got, samples):
     policy in distribution. The PTP-random pairs pool every B > 1 (each B has evals of its own); the pairs
     against B = 1 stay one B each: pooled, the one B = 1 eval would count each of its episodes once per B."""
     b1, ptp, rnd = got["ptp"][0], got["ptp"][1:], got["random"][1:]
-    every = f"B = {', '.join(map(str, samples[1:]))}"
-    per_b = lambda evals: {f"B = {b}": [(r, b1)] for b, r in zip(samples[1:], evals)}
-    return dict(zip(VERIFY_COMPARISONS, ({every: list(zip(ptp, rnd))}, per_b(ptp), per_b(rnd))))
+    per_b = lambda evals: {budgets_label([b]): [(r, b1)] for b, r in zip(samples[1:], evals)}
+    return dict(zip(VERIFY_COMPARISONS, ({budgets_label(samples[1:]): list(zip(ptp, rnd))}, per_b(ptp), per_b(rnd))))
+
+
+def budgets_label(budgets) -> str:
+    """(3, 5, 10) -> 'B = 3, 5, 10': how section 4 names the budgets a line or an outcome row pools."""
+    return f"B = {', '.join(map(str, budgets))}"
 
 
 def groups_line(groups) -> str:
@@ -638,7 +642,7 @@ def verification_task(doc, task):
             pairs[setting, c] = groups
             lines.append(f"- {setting}: {c}: {groups_line(groups)}\n")
         outcomes[f"{setting}, B=1"] = got["ptp"][:1]   # which failures a pick removes: memory or manipulation
-        outcomes.update({f"{setting}, {sel} pick, B = {', '.join(map(str, budgets[1:]))}": got[sel][1:]
+        outcomes.update({f"{setting}, {sel} pick, {budgets_label(budgets[1:])}": got[sel][1:]
                          for sel in ("ptp", "random")})
         for sel, res in got.items():
             pts = [(b, None if r is None else r["success_rate"]) for b, r in zip(budgets, res)]
