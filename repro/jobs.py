@@ -65,8 +65,8 @@ class Config:
     task: str = field(default="", metadata={"help": f"comma-separated tasks (default all): {', '.join(TASKS)}; "
                                                   f"or, for the main table only, {', '.join(VARIANT_TASKS)}"})
     seeds: int = field(default=1, metadata={"help": "training seeds of the main table's heads, of the budget rows, "
-                                                    "of the diagnostic's hidden-proprio pair and of the scale pairs "
-                                                    "(paper: 3)"})
+                                                    "of the diagnostic's hidden-proprio pair, of the ablations' "
+                                                    "past-action pair and of the scale pairs (paper: 3)"})
     family: str = field(default="", metadata={"help": "main table: train only the 'diffusion' or the 'regression' "
                                                       "rows (default both)"})
     rows: str = field(default="", metadata={"help": "main table and scale: train only these comma-separated rows, "
@@ -360,8 +360,9 @@ def build_plan(cfg: Config, experiments, tasks) -> Plan:
                     for chunk in (1, 8):
                         p.eval(task, exp, h, chunk=chunk)
                 p.eval(task, exp, p.head(task, exp, 2), chunk=1)                   # A.2: short context, closed loop
-                for c in (-1, 0):                                                  # A.3: + past actions
-                    p.eval(task, exp, p.head(task, exp, 16, past_tokens=c, past_actions=True))
+                for seed in range(cfg.seeds):  # --seeds as in main, for A.3's pair: + past actions
+                    for c in (-1, 0):
+                        p.eval(task, exp, p.head(task, exp, 16, past_tokens=c, past_actions=True, seed=seed))
             elif exp == "budget":  # each diffusion row at the main recipe (shared with main) and at each of BUDGETS
                 for _, kw in MAIN[:3]:  # the paper's diffusion rows
                     for seed in range(cfg.seeds):  # --seeds as in main; a row's seeds run one after another

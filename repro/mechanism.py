@@ -16,7 +16,9 @@ window, and the executed chunk's error of the verified pick (infer.verify_select
 random candidate, and of the best one, with how well the verification score ranks the candidates' chunks.
 "Reliance" is how much a head's current and future tokens lean on what the past slots hold in training:
 their epsilon loss with the past slots' inputs replaced by pure noise, over the loss with the noised true
-past actions (the same noise draws); 1 means the past inputs are ignored.
+past actions (the same noise draws); 1 means the past inputs are ignored. For a head whose observation
+tokens carry the past actions (head.py --past-actions, the paper's A.3), "swapped" is the executed chunk's error
+with each window's past actions replaced by another window's, at the same draws: how much the chunk copies them.
 
     python -m repro.mechanism --task lh_aloha                # every head_*.pt of runs/lh_aloha/
     python -m repro.mechanism --task lh_aloha --heads h16_ptp_s0,h16_noptp_s0
@@ -116,8 +118,9 @@ def measure(path, demos, emb, cfg):
     oi, ai = win["obs_idx"][rows], win["act_idx"][rows]  # (n, To), (n, H)
     nuis = torch.from_numpy(data.nuisance_frames(demos["seeds"], demos["episode_ends"], hc.get("nuisance", 0)))
     obs = torch.cat([emb[oi], nuis[oi], prop[oi]], dim=-1)  # (n, To, E+n+P)
+    frames_only, past_real = obs, ~win["obs_pad"][rows, :-1]
     if hc.get("past_actions"):
-        obs = head.with_past_actions(obs, act[oi[:, :-1]], ~win["obs_pad"][rows, :-1])
+        obs = head.with_past_actions(obs, act[oi[:, :-1]], past_real)
     valid = ~win["act_pad_before"][rows]  # (n, H)
     g = torch.Generator().manual_seed(cfg.seed)
     cand = policy.sample_actions(model, sched, obs, 1, g, "ddpm", past_valid=valid[:, :To - 1],
@@ -131,6 +134,12 @@ def measure(path, demos, emb, cfg):
            "chunk_mse": float(err[:, cur].mean())}
     shuffled = true[torch.randperm(len(rows), generator=torch.Generator().manual_seed(1))]
     out["random_past_mse"] = float(((shuffled - true) ** 2).mean(-1)[:, :To - 1][valid[:, :To - 1]].mean())
+    if hc.get("past_actions"):  # A.3: does the executed chunk lean on the past actions in the tokens?
+        other = oi[torch.randperm(len(rows), generator=torch.Generator().manual_seed(2))]  # another window's
+        mixed = head.with_past_actions(frames_only, act[other[:, :-1]], past_real)
+        cand_mixed = policy.sample_actions(model, sched, mixed, 1, torch.Generator().manual_seed(cfg.seed), "ddpm",
+                                           past_valid=valid[:, :To - 1], keep_untrained=True)[:, 0]  # cand's draws
+        out["chunk_mse_past_actions_swapped"] = float(((cand_mixed - true) ** 2).mean(-1)[:, cur].mean())
     if hc["past_tokens"] > 0 and not hc["regression"] and cfg.verify_samples > 1:  # trained past tokens to verify
         out["verify"] = verify_gain(model, sched, obs, true, valid, cur, cfg.verify_samples,
                                     torch.Generator().manual_seed(cfg.seed + 1))  # own draws: the rest stays as it was
@@ -169,6 +178,9 @@ def main(cfg: Config):
         print(f"{infer.head_name_of(p):28s} past {fmt(r['past_mse'])} (random {r['random_past_mse']:.4f}) | "
               f"chunk {r['chunk_mse']:.4f} | chunk, past given {fmt(r.get('chunk_mse_past_given'))} | "
               f"reliance {fmt(r.get('reliance'))}")
+        if "chunk_mse_past_actions_swapped" in r:
+            print(f"{'':28s} past actions in the tokens: chunk {r['chunk_mse']:.4f} with the window's own, "
+                  f"{r['chunk_mse_past_actions_swapped']:.4f} with another window's")
         if "verify" in r:
             v = r["verify"]
             print(f"{'':28s} verify B={v['samples']}: chunk picked {v['chunk_mse_picked']:.4f}, random "

@@ -144,7 +144,7 @@ VERIFY_COMPARISONS = ("PTP pick against random pick", "PTP pick against B = 1 (p
                       "any gap is noise)")
 
 
-ABLATION_COLUMNS = (  # (label, which eval, in the --no-ptp encoder's runs folder?); the heads are seed 0's
+ABLATION_COLUMNS = (  # (label, which eval of head seed 0 and of any other seed, in the --no-ptp encoder's runs folder?)
     ("full PTP", dict(name="h16_ptp_s0", chunk=8), False), ("encoder-PTP", dict(name="h16_noptp_s0", chunk=8), False),
     ("decoder-PTP", dict(name="h16_ptp_s0", chunk=8), True),
     ("PTP chunk 1", dict(name="h16_ptp_s0", chunk=1), False), ("no-PTP chunk 1", dict(name="h16_noptp_s0", chunk=1), False),
@@ -436,19 +436,19 @@ def variant_section(doc) -> list:
 
 
 MECHANISM_COLUMNS = ["past", "random past", "chunk", "chunk, past given", "reliance"]
+MECHANISM_KEYS = ("past_mse", "random_past_mse", "chunk_mse", "chunk_mse_past_given", "reliance")
 
 
-def mechanism_cells(doc, task, name, runs=None) -> list:
-    """A head's entry in runs/<task>/mechanism.json as MECHANISM_COLUMNS cells; dashes unless it was measured on
-    the head file that is there now."""
+def mechanism_cells(doc, task, name, runs=None, keys=MECHANISM_KEYS) -> list:
+    """A head's entry in runs/<task>/mechanism.json as cells of its keys (MECHANISM_COLUMNS' by default); dashes
+    unless it was measured on the head file that is there now."""
     runs = runs or doc.cfg.runs
     r = ((read_json(os.path.join(runs, task, "mechanism.json")) or {}).get("results", {})).get(name)
     path = os.path.join(runs, task, f"head_{name}.pt")
     if not (r and os.path.exists(path) and r.get("head_hash") == cli.file_hash(path)):
-        return ["—"] * len(MECHANISM_COLUMNS)
+        return ["—"] * len(keys)
     fmt = lambda v: "—" if v is None else f"{v:.4f}"
-    return [fmt(r[k]) if k in r else "—" for k in ("past_mse", "random_past_mse", "chunk_mse", "chunk_mse_past_given",
-                                                    "reliance")]
+    return [fmt(r[k]) if k in r else "—" for k in keys]
 
 
 def mechanism_section(doc) -> list:
@@ -750,26 +750,41 @@ def ablations_section(doc) -> list:
           f"(`encoder.py --no-ptp`, in {runs}/{ABLATION_RUNS}/), head with PTP. Chunk 1 vs 8 (A.2), and the "
           "2-frame head in closed loop (the paper's short-context short-chunk policy). "
           "Past actions as inputs (A.3, `head.py --past-actions`): every past observation token also "
-          "carries the action executed at its time, with and without PTP. B = 1 and "
+          "carries the action executed at its time, with and without PTP (head seeds 1, 2: `--only ablations "
+          "--seeds 3`; the other columns are seed 0's). B = 1 and "
           f"{infer.sampler_name(*DEFAULT_SAMPLER).upper()} sampling throughout.\n"]
     abl = os.path.join(runs, ABLATION_RUNS)
     rows, paired = [], []
-    for task in TASKS:
-        got = {c: R.get(task=task, exp="ablations", samples=1, runs=abl if own_encoder else runs, **kw)
-               for c, kw, own_encoder in ABLATION_COLUMNS}
-        rows.append([TASK_TITLE[task]] + [cell(got[c]) for c, _, _ in ABLATION_COLUMNS])
+    seeded = lambda kw, s: {**kw, "name": kw["name"].replace("_s0", f"_s{s}")}
+    for task in TASKS:  # each column: [its eval at head seed 0, 1, ...], None where the plan or the artefact has none
+        got = {c: [R.get(task=task, exp="ablations", samples=1, runs=abl if own_encoder else runs, **seeded(kw, s))
+                   for s in range(REPORT_SEEDS)] for c, kw, own_encoder in ABLATION_COLUMNS}
+        rows.append([TASK_TITLE[task]] + [seeds_cell(got[c]) for c, _, _ in ABLATION_COLUMNS])
         # two evals of other sections on the same episodes: section 4's closed loop (B = 1, CLOSED_LOOP_SAMPLER)
         # and the main table's no-history head (chunk 8)
-        got[f"PTP chunk 1, {closed_sampler.upper()}"] = R.get(task=task, exp="verify", name="h16_ptp_s0", chunk=1,
-                                                             samples=1, select="ptp", sampler=closed_sampler)
-        got["2 frames chunk 8"] = R.get(task=task, exp="main", name="h2_ptp_s0", chunk=8, samples=1)
+        got[f"PTP chunk 1, {closed_sampler.upper()}"] = [R.get(task=task, exp="verify", name="h16_ptp_s0", chunk=1,
+                                                              samples=1, select="ptp", sampler=closed_sampler)]
+        got["2 frames chunk 8"] = [R.get(task=task, exp="main", name="h2_ptp_s0", chunk=8, samples=1)]
         borrowed = ((f"PTP chunk 1, {closed_sampler.upper()}", "PTP chunk 1", "section 4's closed-loop sampler against "
                      "the default one"), ("2 frames chunk 1", "2 frames chunk 8", "A.2: closed loop, no history"))
-        paired += [f"- {TASK_TITLE[task]}, {a} against {b} ({why}): {paired_line([(got[a], got[b])])}"
-                   for a, b, why in ABLATION_PAIRS + borrowed]
+        paired += [f"- {TASK_TITLE[task]}, {a} against {b} ({why}): {paired_line(list(zip(got[a], got[b])))}"
+                   for a, b, why in ABLATION_PAIRS + borrowed]  # seed with seed
     md.append(table(["task"] + [c for c, _, _ in ABLATION_COLUMNS], rows))
     md.append("\nPaired by held-out seed (a against b: the episodes only one of the two solves decide a sign test):\n")
-    return md + paired + [""]
+    return md + paired + [""] + past_actions_mechanism(doc)
+
+
+def past_actions_mechanism(doc) -> list:
+    """A.3's heads beside the plain pair, on the mechanism's held-out windows: does the chunk copy the past actions?"""
+    keys = MECHANISM_KEYS + ("chunk_mse_past_actions_swapped",)
+    rows = [[TASK_TITLE[task], name] + mechanism_cells(doc, task, name, keys=keys) for task in TASKS
+            for name in ("h16_ptp_s0", "h16_noptp_s0", "h16_ptp_pa_s0", "h16_noptp_pa_s0")]
+    rows = [r for r in rows if set(r[2:]) != {"—"}]
+    return ["The mechanism of the past-action heads beside the plain pair (`python -m repro.mechanism --task T`, as in "
+            "its section above); `chunk, actions swapped`: the executed chunk's error with each window's past actions "
+            "in the observation tokens replaced by another window's, at the same noise draws (against `chunk`: how "
+            "much the chunk copies them):\n",
+            table(["task", "head"] + MECHANISM_COLUMNS + ["chunk, actions swapped"], rows) if rows else "—", ""]
 
 
 DIAGNOSTIC_PAIRS = (  # which head loses more to a shuffle, and does a shuffled head still beat no history?

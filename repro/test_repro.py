@@ -10,6 +10,7 @@ import math
 import os
 import re
 import shlex
+import shutil
 import signal
 import subprocess
 import sys
@@ -31,7 +32,7 @@ import infer
 import policy
 import predictability
 import train
-from conftest import ROOT, bench_quick_args, run_script, tiny_table_args
+from conftest import ROOT, TINY_HEAD, bench_quick_args, run_script, tiny_table_args
 from repro import bench, diagram, experiments, jobs, mechanism, plots, report
 
 README = open(os.path.join(ROOT, "README.md")).read()
@@ -832,5 +833,24 @@ def test_mechanism_end_to_end(tiny_runs):
     v = got["verify"]  # the best of B can only beat the mean candidate, which the verified pick may or may not
     assert v["samples"] == 10 and 0 < v["chunk_mse_best"] <= v["chunk_mse_random"] and v["chunk_mse_picked"] > 0
     assert v["chunk_mse_best"] <= v["chunk_mse_picked"] and -1 <= v["score_chunk_r"] <= 1
+    assert "chunk_mse_past_actions_swapped" not in got  # no past actions in its tokens: nothing to swap
     with pytest.raises(cli.UserError, match="python head.py"):
         mechanism.main(mechanism.Config(task="lh_aloha", runs=tiny_runs, heads="nope"))
+
+
+def test_mechanism_swaps_the_past_actions_of_a_past_action_head(tiny_runs, tmp_path):
+    """A.3's heads: the chunk is measured again with another window's past actions in the tokens, at the same draws."""
+    runs = str(tmp_path)  # the tiny run's demos, encoder and cache; its shared folder gains no head
+    os.makedirs(os.path.join(runs, "lh_aloha"))
+    for f in ("demos.npz", "encoder.pt", "cache.npz"):
+        shutil.copy(os.path.join(tiny_runs, "lh_aloha", f), os.path.join(runs, "lh_aloha", f))
+    r = run_script("head.py", "--task", "lh_aloha", "--history", "4", "--steps", "3", "--batch-size", "8", *TINY_HEAD,
+                   "--past-actions", "--name", "mech_pa", "--runs", runs)
+    assert r.returncode == 0, r.stderr[-2000:]
+    r = run_script("-m", "repro.mechanism", "--task", "lh_aloha", "--runs", runs, "--episodes", "1",
+                   "--every", "25", "--heads", "mech_pa", "--verify-samples", "1")
+    assert r.returncode == 0, r.stderr[-2000:]
+    got = json.load(open(os.path.join(runs, "lh_aloha", "mechanism.json")))["results"]["mech_pa"]
+    swapped = got["chunk_mse_past_actions_swapped"]  # an untrained head reads its inputs too: other inputs, other chunk
+    assert math.isfinite(swapped) and swapped > 0 and swapped != got["chunk_mse"], got
+    assert "another window's" in r.stdout
