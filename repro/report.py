@@ -322,9 +322,8 @@ def rewrite_sections(cfg, only) -> str:
     new["## Every command"] = "\n".join(every_command(plan)).lstrip("\n")
     for heading, text in new.items():
         blocks[next(i for i, b in enumerate(blocks) if b.startswith(heading))] = text
-    command = f"`python -m repro.report --only {','.join(only)}`"
     titles = " and ".join(f"'{text.splitlines()[0][3:]}'" for text in new.values() if text.strip())  # 1b: none
-    note = (f"{command} rewrote {titles} on {time.strftime('%Y-%m-%d %H:%M')} ({platform.machine()}, "
+    note = (ONLY_NOTE.format(",".join(only)) + f"{titles} on {time.strftime('%Y-%m-%d %H:%M')} ({platform.machine()}, "
             f"{os.cpu_count()} cores) from the artefacts then under `{cfg.runs}/`; the other sections are as the "
             f"header's run wrote them. {encoders_line(cfg.runs)}\n")
     kept = [line for line in blocks[0].splitlines(keepends=True) if not superseded(line, only)]
@@ -333,9 +332,13 @@ def rewrite_sections(cfg, only) -> str:
     return path
 
 
+ONLY_NOTE = "`python -m repro.report --only {}` rewrote "  # how the header's note of a --only run begins
+
+
 def superseded(line, only) -> bool:
     """Is this header line the note of an earlier `report --only` whose sections `only` rewrites again?"""
-    m = re.match(r"`python -m repro\.report --only ([\w,]+)` rewrote ", line)
+    before, after = ONLY_NOTE.split("{}")
+    m = re.match(re.escape(before) + r"([\w,]+)" + re.escape(after), line)
     return bool(m) and set(m.group(1).split(",")) <= set(only)
 
 
