@@ -360,9 +360,11 @@ def build_plan(cfg: Config, experiments, tasks) -> Plan:
                     for chunk in (1, 8):
                         p.eval(task, exp, h, chunk=chunk)
                 p.eval(task, exp, p.head(task, exp, 2), chunk=1)                   # A.2: short context, closed loop
-                for seed in range(cfg.seeds):  # --seeds as in main, for A.3's pair: + past actions
-                    for c in (-1, 0):
+                for seed in range(cfg.seeds):  # --seeds as in main, for A.3's pair (+ past actions) and the two
+                    for c in (-1, 0):          # main-table heads it is set against (seed 0's are above)
                         p.eval(task, exp, p.head(task, exp, 16, past_tokens=c, past_actions=True, seed=seed))
+                        if seed:
+                            p.eval(task, exp, p.head(task, exp, 16, past_tokens=c, seed=seed))
             elif exp == "budget":  # each diffusion row at the main recipe (shared with main) and at each of BUDGETS
                 for _, kw in MAIN[:3]:  # the paper's diffusion rows
                     for seed in range(cfg.seeds):  # --seeds as in main; a row's seeds run one after another

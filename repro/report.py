@@ -753,16 +753,21 @@ def ablations_section(doc) -> list:
           f"(`encoder.py --no-ptp`, in {runs}/{ABLATION_RUNS}/), head with PTP. Chunk 1 vs 8 (A.2), and the "
           "2-frame head in closed loop (the paper's short-context short-chunk policy). "
           "Past actions as inputs (A.3, `head.py --past-actions`): every past observation token also "
-          "carries the action executed at its time, with and without PTP (head seeds 1, 2: `--only ablations "
-          "--seeds 3`; the other columns are seed 0's). B = 1 and "
+          "carries the action executed at its time, with and without PTP. Head seeds 1, 2 (`--only ablations --seeds 3`) of the "
+          "past-action pair and of the full PTP and encoder-PTP columns, at chunk 8 the main table's heads; the other "
+          "columns are seed 0's. B = 1 and "
           f"{infer.sampler_name(*DEFAULT_SAMPLER).upper()} sampling throughout.\n"]
     abl = os.path.join(runs, ABLATION_RUNS)
-    rows, paired = [], []
+    rows, paired, outcomes = [], [], []
     seeded = lambda kw, s: {**kw, "name": kw["name"].replace("_s0", f"_s{s}")}
     for task in TASKS:  # each column: [its eval at head seed 0, 1, ...], None where the plan or the artefact has none
         got = {c: [R.get(task=task, exp="ablations", samples=1, runs=abl if own_encoder else runs, **seeded(kw, s))
                    for s in range(REPORT_SEEDS)] for c, kw, own_encoder in ABLATION_COLUMNS}
         rows.append([TASK_TITLE[task]] + [seeds_cell(got[c]) for c, _, _ in ABLATION_COLUMNS])
+        a3 = {c: got[c] for c in ("full PTP", "encoder-PTP", "PTP + past actions", "no-PTP + past actions")}
+        if any(any(v) for v in list(a3.values())[2:]):  # A.3 was run: how its episodes ended, beside the plain pair
+            outcomes.append(f"How the episodes of A.3's heads and the plain pair ended, {TASK_TITLE[task]}, every "
+                            f"head seed pooled:\n\n{outcome_table(a3, first='head')}\n")
         # two evals of other sections on the same episodes: section 4's closed loop (B = 1, CLOSED_LOOP_SAMPLER)
         # and the main table's no-history head (chunk 8)
         got[f"PTP chunk 1, {closed_sampler.upper()}"] = [R.get(task=task, exp="verify", name="h16_ptp_s0", chunk=1,
@@ -774,7 +779,7 @@ def ablations_section(doc) -> list:
                    for a, b, why in ABLATION_PAIRS + borrowed]  # seed with seed
     md.append(table(["task"] + [c for c, _, _ in ABLATION_COLUMNS], rows))
     md.append("\nPaired by held-out seed (a against b: the episodes only one of the two solves decide a sign test):\n")
-    return md + paired + [""] + past_actions_mechanism(doc)
+    return md + paired + [""] + outcomes + past_actions_mechanism(doc)
 
 
 def past_actions_mechanism(doc) -> list:
