@@ -779,7 +779,9 @@ def ablations_section(doc) -> list:
                    for a, b, why in ABLATION_PAIRS + borrowed]  # seed with seed
     md.append(table(["task"] + [c for c, _, _ in ABLATION_COLUMNS], rows))
     md.append("\nPaired by held-out seed (a against b: the episodes only one of the two solves decide a sign test):\n")
-    return md + paired + [""] + outcomes + past_actions_mechanism(doc)
+    given = [line for task in TASKS for line in past_given_lines(
+        doc, task, [f"h16_noptp_pa_s{s}" for s in range(REPORT_SEEDS)], "ablations")]
+    return md + paired + [""] + outcomes + past_actions_mechanism(doc) + given
 
 
 def past_actions_mechanism(doc) -> list:
