@@ -753,9 +753,9 @@ def ablations_section(doc) -> list:
           f"(`encoder.py --no-ptp`, in {runs}/{ABLATION_RUNS}/), head with PTP. Chunk 1 vs 8 (A.2), and the "
           "2-frame head in closed loop (the paper's short-context short-chunk policy). "
           "Past actions as inputs (A.3, `head.py --past-actions`): every past observation token also "
-          "carries the action executed at its time, with and without PTP. Head seeds 1, 2 (`--only ablations --seeds 3`) of the "
-          "past-action pair and of the full PTP and encoder-PTP columns, at chunk 8 the main table's heads; the other "
-          "columns are seed 0's. B = 1 and "
+          "carries the action executed at its time, with and without PTP. Head seeds 1, 2 (`--only ablations "
+          "--seeds 3`) of the past-action pair and of the full PTP and encoder-PTP columns, at chunk 8 the main "
+          "table's heads; the other columns are seed 0's. B = 1 and "
           f"{infer.sampler_name(*DEFAULT_SAMPLER).upper()} sampling throughout.\n"]
     abl = os.path.join(runs, ABLATION_RUNS)
     rows, paired, outcomes = [], [], []
