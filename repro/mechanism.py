@@ -129,9 +129,10 @@ def measure(path, demos, emb, cfg):
     err = ((cand - true) ** 2).mean(-1)  # (n, H)
     past_ok = valid[:, :To - 1] & err[:, :To - 1].isfinite()
     cur = slice(To - 1, To - 1 + cfg.chunk)
+    chunk_mse = lambda actions: float(((actions - true) ** 2).mean(-1)[:, cur].mean())  # (n, H, A): executed tokens
     out = {"head": path, "head_hash": cli.file_hash(path), "history": To, "n_windows": len(rows),
            "past_mse": float(err[:, :To - 1][past_ok].mean()) if past_ok.any() else None,
-           "chunk_mse": float(err[:, cur].mean())}
+           "chunk_mse": chunk_mse(cand)}
     shuffled = true[torch.randperm(len(rows), generator=torch.Generator().manual_seed(1))]
     out["random_past_mse"] = float(((shuffled - true) ** 2).mean(-1)[:, :To - 1][valid[:, :To - 1]].mean())
     if hc.get("past_actions"):  # A.3: does the executed chunk lean on the past actions in the tokens?
@@ -139,14 +140,14 @@ def measure(path, demos, emb, cfg):
         mixed = head.with_past_actions(frames_only, act[other[:, :-1]], past_real)
         cand_mixed = policy.sample_actions(model, sched, mixed, 1, torch.Generator().manual_seed(cfg.seed), "ddpm",
                                            past_valid=valid[:, :To - 1], keep_untrained=True)[:, 0]  # cand's draws
-        out["chunk_mse_past_actions_swapped"] = float(((cand_mixed - true) ** 2).mean(-1)[:, cur].mean())
+        out["chunk_mse_past_actions_swapped"] = chunk_mse(cand_mixed)
     if hc["past_tokens"] > 0 and not hc["regression"] and cfg.verify_samples > 1:  # trained past tokens to verify
         out["verify"] = verify_gain(model, sched, obs, true, valid, cur, cfg.verify_samples,
                                     torch.Generator().manual_seed(cfg.seed + 1))  # own draws: the rest stays as it was
     if not hc["regression"]:
         given = policy.sample_actions(model, sched, obs, 1, g, "ddpm", past_valid=valid[:, :To - 1],
                                       past_given=true[:, :To - 1])[:, 0]  # (n, H, A)
-        out["chunk_mse_past_given"] = float(((given - true) ** 2).mean(-1)[:, cur].mean())
+        out["chunk_mse_past_given"] = chunk_mse(given)
         out["reliance"] = reliance(model, sched, obs, true, valid, g)
     return out
 

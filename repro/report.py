@@ -144,13 +144,14 @@ VERIFY_COMPARISONS = ("PTP pick against random pick", "PTP pick against B = 1 (p
                       "any gap is noise)")
 
 
-ABLATION_COLUMNS = (  # (label, which eval of head seed 0 and of any other seed, in the --no-ptp encoder's runs folder?)
+ABLATION_COLUMNS = (  # (label, which eval at head seed 0 (other seeds: _s<N>), in the --no-ptp encoder's runs?)
     ("full PTP", dict(name="h16_ptp_s0", chunk=8), False), ("encoder-PTP", dict(name="h16_noptp_s0", chunk=8), False),
     ("decoder-PTP", dict(name="h16_ptp_s0", chunk=8), True),
     ("PTP chunk 1", dict(name="h16_ptp_s0", chunk=1), False), ("no-PTP chunk 1", dict(name="h16_noptp_s0", chunk=1), False),
     ("2 frames chunk 1", dict(name="h2_ptp_s0", chunk=1), False),
     ("PTP + past actions", dict(name="h16_ptp_pa_s0", chunk=8), False),
     ("no-PTP + past actions", dict(name="h16_noptp_pa_s0", chunk=8), False))
+A3_COLUMNS = ("full PTP", "encoder-PTP", "PTP + past actions", "no-PTP + past actions")  # A.3's pair, the plain one
 ABLATION_PAIRS = (  # (a, b, what the pair tests), the labels of section 6's columns; a against b
     ("decoder-PTP", "full PTP", "A.1: PTP in the head only"), ("encoder-PTP", "full PTP", "A.1: PTP in the encoder only"),
     ("PTP chunk 1", "full PTP", "A.2: closed loop, PTP"), ("no-PTP chunk 1", "encoder-PTP", "A.2: closed loop, no-PTP"),
@@ -764,7 +765,7 @@ def ablations_section(doc) -> list:
         got = {c: [R.get(task=task, exp="ablations", samples=1, runs=abl if own_encoder else runs, **seeded(kw, s))
                    for s in range(REPORT_SEEDS)] for c, kw, own_encoder in ABLATION_COLUMNS}
         rows.append([TASK_TITLE[task]] + [seeds_cell(got[c]) for c, _, _ in ABLATION_COLUMNS])
-        a3 = {c: got[c] for c in ("full PTP", "encoder-PTP", "PTP + past actions", "no-PTP + past actions")}
+        a3 = {c: got[c] for c in A3_COLUMNS}
         if any(any(v) for v in list(a3.values())[2:]):  # A.3 was run: how its episodes ended, beside the plain pair
             outcomes.append(f"How the episodes of A.3's heads and the plain pair ended, {TASK_TITLE[task]}, every "
                             f"head seed pooled:\n\n{outcome_table(a3, first='head')}\n")
@@ -779,16 +780,18 @@ def ablations_section(doc) -> list:
                    for a, b, why in ABLATION_PAIRS + borrowed]  # seed with seed
     md.append(table(["task"] + [c for c, _, _ in ABLATION_COLUMNS], rows))
     md.append("\nPaired by held-out seed (a against b: the episodes only one of the two solves decide a sign test):\n")
+    noptp_pa = dict((c, kw) for c, kw, _ in ABLATION_COLUMNS)[A3_COLUMNS[-1]]
     given = [line for task in TASKS for line in past_given_lines(
-        doc, task, [f"h16_noptp_pa_s{s}" for s in range(REPORT_SEEDS)], "ablations")]
+        doc, task, [seeded(noptp_pa, s)["name"] for s in range(REPORT_SEEDS)], "ablations")]
     return md + paired + [""] + outcomes + past_actions_mechanism(doc) + given
 
 
 def past_actions_mechanism(doc) -> list:
     """A.3's heads beside the plain pair, on the mechanism's held-out windows: does the chunk copy the past actions?"""
     keys = MECHANISM_KEYS + ("chunk_mse_past_actions_swapped",)
-    rows = [[TASK_TITLE[task], name] + mechanism_cells(doc, task, name, keys=keys) for task in TASKS
-            for name in ("h16_ptp_s0", "h16_noptp_s0", "h16_ptp_pa_s0", "h16_noptp_pa_s0")]
+    names = {c: kw["name"] for c, kw, _ in ABLATION_COLUMNS}  # head seed 0's
+    rows = [[TASK_TITLE[task], names[c]] + mechanism_cells(doc, task, names[c], keys=keys) for task in TASKS
+            for c in A3_COLUMNS]
     rows = [r for r in rows if set(r[2:]) != {"—"}]
     return ["The mechanism of the past-action heads beside the plain pair (`python -m repro.mechanism --task T`, as in "
             "its section above); `chunk, actions swapped`: the executed chunk's error with each window's past actions "
