@@ -34,6 +34,7 @@ Run from the repository root:
     python -m repro.experiments --only main --seeds 3 --rows h16_ptp,h16_noptp   # + seeds 1, 2 of two rows
     python -m repro.experiments --only diagnostic --seeds 3   # + seeds 1, 2 of the hidden-proprio pair
     python -m repro.experiments --only ablations --seeds 3 --task lh_square   # + seeds 1, 2 of the past-action pair
+    python -m repro.experiments --only verify --seeds 3 --task lh_aloha   # + seeds 1, 2 of the closed-loop pair
     python -m repro.experiments --only scale --task lh_aloha  # the larger decoder on 50 demos, ...
     python -m repro.experiments --only scale --task lh_square --seeds 3 --rows h16_ptp_nz64,h16_noptp_nz64
     python -m repro.experiments                               # everything (see README for the times)

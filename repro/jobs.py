@@ -41,6 +41,8 @@ VERIFY_SETTINGS = (  # verify's evals, in the report's order: (label, head, chun
     ("closed loop", "h16_ptp_s0", 1, CLOSED_LOOP_SAMPLER, SAMPLES),
     ("closed loop, no obs mask", "h16_ptp_nomask_s0", 1, CLOSED_LOOP_SAMPLER, SAMPLES),  # head.py --no-obs-mask
     ("under-trained", UNDER_TRAINED, 8, DEFAULT_SAMPLER, SAMPLES))
+VERIFY_SEEDED = ("h16_ptp_s0", "h16_ptp_nomask_s0")  # the closed-loop pair takes --seeds (seed N: _sN); the
+                                     # under-trained head stays seed 0's
 CACHED_STEPS = (300, 1000, 2000, 3000)  # caching curve: shorter cached runs (+ the main 4000-step head) ...
 UNCACHED_STEPS = (150, 300)          # ... against uncached runs of comparable wall-clock time (300: in both)
 REPORT_SEEDS = 3                     # the main table shows every training seed 0..2 that exists (paper: 3)
@@ -66,7 +68,8 @@ class Config:
                                                   f"or, for the main table only, {', '.join(VARIANT_TASKS)}"})
     seeds: int = field(default=1, metadata={"help": "training seeds of the main table's heads, of the budget rows, "
                                                     "of the diagnostic's hidden-proprio pair, of the ablations' "
-                                                    "past-action pair and of the scale pairs (paper: 3)"})
+                                                    "past-action pair, of the verification's closed-loop pair "
+                                                    "and of the scale pairs (paper: 3)"})
     family: str = field(default="", metadata={"help": "main table: train only the 'diffusion' or the 'regression' "
                                                       "rows (default both)"})
     rows: str = field(default="", metadata={"help": "main table and scale: train only these comma-separated rows, "
@@ -336,12 +339,14 @@ def build_plan(cfg: Config, experiments, tasks) -> Plan:
                     for c in (-1, 0):          # hidden: the memory must come from the frames
                         p.eval(task, exp, p.head(task, exp, 16, past_tokens=c, hide_past_proprio=True, seed=seed))
             elif exp == "verify":
-                heads = {"h16_ptp_s0": ptp16, "h16_ptp_nomask_s0": p.head(task, exp, 16, no_obs_mask=True),
-                         UNDER_TRAINED: p.head(task, exp, 16, steps=UNDER_TRAINED_STEPS, name=UNDER_TRAINED)}
+                heads = {"h16_ptp_s0": {}, "h16_ptp_nomask_s0": dict(no_obs_mask=True),  # name -> head kwargs
+                         UNDER_TRAINED: dict(steps=UNDER_TRAINED_STEPS, name=UNDER_TRAINED)}
                 for _, name, chunk, sampler, budgets in VERIFY_SETTINGS:
-                    for b in budgets:
-                        for sel in ("ptp", "random") if b > 1 else ("ptp",):
-                            p.eval(task, exp, heads[name], samples=b, select=sel, chunk=chunk, sampler=sampler)
+                    for seed in range(cfg.seeds if name in VERIFY_SEEDED else 1):
+                        h = p.head(task, exp, 16, seed=seed, **heads[name])
+                        for b in budgets:
+                            for sel in ("ptp", "random") if b > 1 else ("ptp",):
+                                p.eval(task, exp, h, samples=b, select=sel, chunk=chunk, sampler=sampler)
             elif exp == "predictability":
                 stems = [p.eval(task, exp, p.head(task, exp, seed=0, **kw)) for _, kw in MAIN]
                 stems.append(p.eval(task, exp, p.head(task, exp, 16, past_tokens=7)))  # c = half

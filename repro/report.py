@@ -35,7 +35,7 @@ from repro import jobs, plots
 from repro.jobs import (ABLATION_RUNS, BUDGET_TASKS, CACHED_STEPS, CLOSED_LOOP_SAMPLER, DEFAULT_SAMPLER,
                         ENCODER_DROPOUT_RUNS, EXPERIMENTS,
                         MAIN, REPORT_SEEDS, SAMPLES, SCALE_DECODER, SCALE_DROPOUT, SCALE_NUISANCE, TASKS,
-                        UNCACHED_STEPS, UNDER_TRAINED_STEPS, VARIANT_TASKS, VERIFY_SETTINGS, budget_name,
+                        UNCACHED_STEPS, UNDER_TRAINED_STEPS, VARIANT_TASKS, VERIFY_SEEDED, VERIFY_SETTINGS, budget_name,
                         budget_recipes, build_plan, canonical_runs, check_plan_flags, head_args, head_file, read_json,
                         scale_settings)
 
@@ -620,7 +620,9 @@ def verification_section(doc) -> list:
           f"passes a query, too many for a 2-core CPU at chunk 1 and B = 10); the same head trained with "
           f"`--no-obs-mask` (our variant: each past token also reads the frames after its time), in the same "
           f"closed loop; and an under-trained head ({UNDER_TRAINED_STEPS} steps instead of "
-          f"{doc.cfg.head_steps}) at chunk 8 with the default sampler. B = 1 is plain sampling.\n"]
+          f"{doc.cfg.head_steps}) at chunk 8 with the default sampler. B = 1 is plain sampling. The closed-loop "
+          f"heads take head seeds 1, 2 with `--only verify --seeds 3`: a cell with ± is the mean ± std over the "
+          f"seeds its row names, and every pair stays within a seed.\n"]
     pooled = {(s[0], c): {} for s in verify_settings() for c in VERIFY_COMPARISONS}  # -> {which B: pairs}
     for task in TASKS:
         lines, pairs = verification_task(doc, task)
@@ -635,27 +637,35 @@ def verification_section(doc) -> list:
 
 
 def verification_task(doc, task):
-    """One task's verification table, pairs, outcomes and figure -> (markdown lines, {(setting, comparison): pairs})."""
+    """One task's verification table, pairs, outcomes and figure -> (markdown lines, {(setting, comparison): pairs}).
+    A closed-loop setting's head seeds (VERIFY_SEEDED) pool: a cell is the mean over the seeds that exist, pairs
+    stay within a seed, and the episodes of every seed count in the outcomes."""
     rows, series, outcomes, pairs, lines = [], {}, {}, {}, []
-    picked = {}  # head name -> its PTP pick at each B: the mask's own comparison, at the same B
+    picked = {}  # head name -> {seed: its PTP pick at each B}: the mask's own comparison, at the same seed and B
     for setting, name, chunk, sampler, budgets in verify_settings():
-        got = {sel: [doc.R.get(task=task, exp="verify", name=name, chunk=chunk, samples=b, sampler=sampler,
-                               select="ptp" if b == 1 else sel) for b in budgets] for sel in ("ptp", "random")}
-        picked[name] = got["ptp"]
-        for c, groups in verify_pairs(got, budgets).items():
-            pairs[setting, c] = groups
-            lines.append(f"- {setting}: {c}: {groups_line(groups)}\n")
-        outcomes[f"{setting}, B=1"] = got["ptp"][:1]   # which failures a pick removes: memory or manipulation
-        outcomes.update({f"{setting}, {sel} pick, {budgets_label(budgets[1:])}": got[sel][1:]
+        seeds = range(REPORT_SEEDS if name in VERIFY_SEEDED else 1)
+        got = {s: {sel: [doc.R.get(task=task, exp="verify", name=seeded(name, s), chunk=chunk, samples=b,
+                                   sampler=sampler, select="ptp" if b == 1 else sel) for b in budgets]
+                   for sel in ("ptp", "random")} for s in seeds}
+        picked[name] = {s: g["ptp"] for s, g in got.items()}
+        for g in got.values():  # each seed's pairs, pooled group by group
+            for c, groups in verify_pairs(g, budgets).items():
+                for which, ps in groups.items():
+                    pairs.setdefault((setting, c), {}).setdefault(which, []).extend(ps)
+        lines += [f"- {setting}: {c}: {groups_line(pairs[setting, c])}\n" for c in VERIFY_COMPARISONS]
+        outcomes[f"{setting}, B=1"] = [g["ptp"][0] for g in got.values()]  # which failures a pick removes
+        outcomes.update({f"{setting}, {sel} pick, {budgets_label(budgets[1:])}": [r for g in got.values()
+                                                                                  for r in g[sel][1:]]
                          for sel in ("ptp", "random")})
-        for sel, res in got.items():
-            pts = [(b, None if r is None else r["success_rate"]) for b, r in zip(budgets, res)]
-            series[f"{setting}, {sel}"] = pts
-            rate = dict(pts)
-            rows.append([setting, sel] + ["" if b not in rate else "—" if rate[b] is None else f"{rate[b]:.2f}"
-                                          for b in SAMPLES])
+        n = max(sum(g["ptp"][0] is not None for g in got.values()), 1)
+        for sel in ("ptp", "random"):
+            rates = {b: [g[sel][i]["success_rate"] for g in got.values() if g[sel][i]] for i, b in enumerate(budgets)}
+            series[f"{setting}, {sel}"] = [(b, float(np.mean(r)) if r else None) for b, r in rates.items()]
+            rows.append([setting if n == 1 else f"{setting} ({n} seeds)", sel] + [
+                "" if b not in rates else rate_cell(rates[b]) for b in SAMPLES])
     masked, unmasked = picked["h16_ptp_s0"], picked["h16_ptp_nomask_s0"]
-    lines.append(f"- the observation mask against none, PTP pick, every B: {paired_line(list(zip(masked, unmasked)))}\n")
+    both = [pair for s in masked if s in unmasked for pair in zip(masked[s], unmasked[s])]
+    lines.append(f"- the observation mask against none, PTP pick, every B, seed by seed: {paired_line(both)}\n")
     md = [f"**{TASK_TITLE[task]}**\n", table(["setting", "pick"] + [f"B={b}" for b in SAMPLES], rows) + "\n",
           "Paired by seed:\n\n" + "".join(lines)]
     if any(r for rs in outcomes.values() for r in rs):
@@ -665,6 +675,18 @@ def verification_task(doc, task):
         plots.lines(doc.fig(f"verify_{task}"), f"Verification budget: {TASK_TITLE[task]}", series, "samples B")
         md.append(f"![verify {task}](fig_verify_{task}.png)\n")
     return md, pairs
+
+
+def seeded(name, seed) -> str:
+    """h16_ptp_s0 -> h16_ptp_s<seed>: the same head at another training seed."""
+    return name[:-len("_s0")] + f"_s{seed}" if seed else name
+
+
+def rate_cell(rates) -> str:
+    """The success rates of one cell's head seeds -> '0.82', or their mean ± std: '0.81 ± 0.07'."""
+    if not rates:
+        return "—"
+    return f"{rates[0]:.2f}" if len(rates) == 1 else f"{np.mean(rates):.2f} ± {np.std(rates):.2f}"
 
 
 def caching_section(doc) -> list:

@@ -488,6 +488,44 @@ def test_groups_line_keeps_a_shared_baseline_out_of_one_pooled_test():
     assert line.startswith("B = 3: 1 paired eval, mean gain +6.0 pts")
 
 
+def test_report_verification_pools_the_closed_loop_head_seeds(tmp_path, monkeypatch):
+    """Section 4 with --seeds: a closed-loop row shows the mean ± std over the head seeds that exist and says
+    how many; each seed's pick meets its own random pick and its own B = 1, and the mask's comparison pairs
+    each masked seed with the unmasked head of the SAME seed (here seed 2 has no unmasked head)."""
+    runs = str(tmp_path)
+    plan = report.full_plan(jobs.Config(runs=runs))
+    monkeypatch.setattr(report.Results, "current", lambda self, key: True)  # every artefact counts as current
+    wins = {("h16_ptp", 1): [1, 1, 1, 0], ("h16_ptp", "ptp"): [1, 1, 1, 1], ("h16_ptp", "random"): [1, 1, 0, 0],
+            ("h16_ptp_nomask", 1): [1, 0, 0, 0], ("h16_ptp_nomask", "ptp"): [1, 0, 0, 0],
+            ("h16_ptp_nomask", "random"): [0, 0, 0, 0]}                      # 4 episodes, the same at every seed
+    os.makedirs(os.path.join(runs, "lh_aloha"))
+    verify = [e for e in plan.evals if e["exp"] == "verify" and e["task"] == "lh_aloha"]
+    assert sorted({e["name"] for e in verify}) == ["h16_ptp_nomask_s0", "h16_ptp_nomask_s1", "h16_ptp_nomask_s2",
+                                                   "h16_ptp_s0", "h16_ptp_s0_1000steps", "h16_ptp_s1", "h16_ptp_s2"]
+    for e in verify:
+        kind, seed = e["name"].rsplit("_s", 1)
+        if seed == "0_1000steps" or e["name"] == "h16_ptp_nomask_s2":
+            continue                                                          # not run
+        w = wins[kind, 1 if e["samples"] == 1 else e["select"]]
+        eps = [{"seed": i, "success": x, "outcome": "success" if x else "never at the centre"} for i, x in enumerate(w)]
+        json.dump({"success_rate": float(np.mean(w)), "ci95": infer.wilson(sum(w), len(w)), "episodes": eps},
+                  open(e["stem"] + ".json", "w"))
+    md = "".join(report.verification_task(report.Doc(report.Results(plan), plan, runs), "lh_aloha")[0])
+    assert "| closed loop, DDIM10 (3 seeds) | ptp | 0.75 ± 0.00 | 1.00 ± 0.00 | 1.00 ± 0.00 | 1.00 ± 0.00 |" in md
+    assert "| closed loop, DDIM10 (3 seeds) | random | 0.75 ± 0.00 | 0.50 ± 0.00 |" in md  # B = 1: plain sampling
+    assert "| closed loop, no obs mask, DDIM10 (2 seeds) | ptp | 0.25 ± 0.00 |" in md
+    assert "| under-trained | ptp | — | — | — | — |" in md                      # one seed, not run: no count
+    # the pick against random: 2:0 at each B of each seed; the B = 1 control: each seed's own B = 1
+    assert "closed loop, DDIM10: PTP pick against random pick: 9 paired evals, mean gain +50.0 pts, " \
+           "discordant episodes 18:0" in md
+    assert "closed loop, no obs mask, DDIM10: PTP pick against random pick: 6 paired evals" in md
+    assert "B = 3: 3 paired evals, mean gain +25.0 pts, discordant episodes 3:0" in md
+    # masked against unmasked, seeds 0 and 1 only, every B: 2:0 at B = 1, 3:0 at each B > 1
+    assert "the observation mask against none, PTP pick, every B, seed by seed: 8 paired evals, mean gain " \
+           "+68.8 pts, discordant episodes 22:0" in md
+    assert "| closed loop, DDIM10, B=1 | 12 | 9 | 3 |" in md                   # every seed's episodes
+
+
 def test_ablation_pairs_compare_columns_of_the_ablation_table():
     """Each paired comparison of the ablations section names two of its columns, and each A.1-A.3 question
     is asked once: a renamed column would otherwise leave its pair printing '—' without a word."""
