@@ -782,9 +782,9 @@ def ablations_section(doc) -> list:
           f"{infer.sampler_name(*DEFAULT_SAMPLER).upper()} sampling throughout.\n"]
     abl = os.path.join(runs, ABLATION_RUNS)
     rows, paired, outcomes = [], [], []
-    seeded = lambda kw, s: {**kw, "name": kw["name"].replace("_s0", f"_s{s}")}
     for task in TASKS:  # each column: [its eval at head seed 0, 1, ...], None where the plan or the artefact has none
-        got = {c: [R.get(task=task, exp="ablations", samples=1, runs=abl if own_encoder else runs, **seeded(kw, s))
+        got = {c: [R.get(task=task, exp="ablations", samples=1, runs=abl if own_encoder else runs,
+                         **{**kw, "name": seeded(kw["name"], s)})
                    for s in range(REPORT_SEEDS)] for c, kw, own_encoder in ABLATION_COLUMNS}
         rows.append([TASK_TITLE[task]] + [seeds_cell(got[c]) for c, _, _ in ABLATION_COLUMNS])
         a3 = {c: got[c] for c in A3_COLUMNS}
@@ -804,7 +804,7 @@ def ablations_section(doc) -> list:
     md.append("\nPaired by held-out seed (a against b: the episodes only one of the two solves decide a sign test):\n")
     noptp_pa = dict((c, kw) for c, kw, _ in ABLATION_COLUMNS)[A3_COLUMNS[-1]]
     given = [line for task in TASKS for line in past_given_lines(
-        doc, task, [seeded(noptp_pa, s)["name"] for s in range(REPORT_SEEDS)], "ablations")]
+        doc, task, [seeded(noptp_pa["name"], s) for s in range(REPORT_SEEDS)], "ablations")]
     return md + paired + [""] + outcomes + past_actions_mechanism(doc) + given
 
 
