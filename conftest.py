@@ -55,7 +55,7 @@ def bench_quick_args(runs):
     return ["-m", "repro.bench", "--quick", "--out", os.path.join(runs, "bench.json"), "--runs",
             os.path.join(runs, "no_runs"), "--threads", "1", "--histories", "16", "--cached-steps", "3",
             "--uncached-steps", "2", "--frames", "140", "--queries", "1", "--eval-envs", "4", "--encoder-reps", "2",
-            "--env-rounds", "2", "--env-steps", "10"]
+            "--env-rounds", "2", "--env-steps", "10", "--peer-sizes", "32x1", "--peer-reps", "1", "--machine-reps", "1"]
 
 
 BUILDS = {  # name -> the commands that build its folder, in the order the tests need them

@@ -7,6 +7,7 @@ Run from the repository root:
     python -m repro.bench --levers compile,bf16   # + section 6: the training step with each of these levers
     python -m repro.bench --quick --levers loops --rounds 6   # foreach AdamW + EMA vs Python loops
     python -m repro.bench --quick --levers dropout --rounds 6 # what the paper code's dropout 0.3 costs a step
+    python -m repro.bench --quick --peer-sizes 64x3           # the peers at the head's size only
 
 Prints ONE table and writes it, with the raw numbers, to --out (atomically). Machines are noisy, so
 every number is a median over repeats, the compared variants ALTERNATE within one run (A B B A ...,
@@ -33,6 +34,17 @@ The table's last column says whether a target is met (PASS / MISS), whatever the
    with torch.compile, under bf16 autocast, with AdamW + EMA as Python loops over the weight tensors, or
    with dropout 0.3 in the decoder (the paper's code),
    alternating round by round in this process; each variant's first call (compilation) is timed apart.
+
+7. Peers (repro/peers.py). What a user would pick instead, at each --peer-sizes: our Denoiser against a
+   Diffusion Policy TransformerForDiffusion-style network built from torch's nn.TransformerDecoder (same
+   width, layers, heads, tokens and masks), for a training step at the head's batch and one robot's B = 5
+   query (DDIM-10, DDPM-100); our sampling loop against diffusers' DDPMScheduler / DDIMScheduler loops
+   driving our network, with how far their outputs differ. Ratios ours / peer, target <= 1.0. Without
+   diffusers installed its rows say they were skipped.
+8. Machine (repro/roofline.py). Each stage's FLOPs over its time, as a share of the CPU's large fp32
+   torch.mm rate measured in the same run; beside it the same stage's FLOP-carrying kernels replayed
+   alone at their own shapes (the ceiling those shapes allow), and for a query the time of a denoiser
+   pass against its FLOPs' time. Targets: head step and evaluation query >= 40%, one robot's query >= 20%.
 
 Only the stages section reads runs/ (read-only); everything else is synthetic, so the benchmark runs
 on a clean clone. --threads sets torch's threads (0: torch's default, all cores).
@@ -62,6 +74,8 @@ import head
 import infer
 import policy
 import train
+from repro import peers, roofline
+from repro.records import cpu_model
 from repro.jobs import SCALE_DROPOUT  # the dropout lever's rate: the paper code's, as the scale experiment trains
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))  # the repository: its modules import from there
@@ -70,6 +84,7 @@ CANDIDATES = (1, 5, 10)           # B: verification samples per query
 A = P = 8                         # lh_aloha: [x, y, z, grip] per arm, two arms (actions and proprio)
 EPISODE_LEN = 70                  # synthetic demos: about lh_aloha's mean episode length (7,090 frames / 100)
 SYN_TASK = "synthetic"            # the task name of the synthetic runs folder
+PEER_B = 5                        # peers: candidates per query (infer.py --samples 5)
 LEVERS = ("compile", "bf16", "loops", "dropout")  # --levers: torch.compile (inductor), bf16 autocast, AdamW +
                                       # EMA as Python loops over the weight tensors (train.fit's foreach=False),
                                       # and the paper code's dropout 0.3 (a cost, not a speed-up)
@@ -95,13 +110,17 @@ class Config:
     encoder_reps: int = field(default=30, metadata={"help": "rolling buffer: timed steps per variant (50 envs: 1/5)"})
     env_rounds: int = field(default=5, metadata={"help": "environment: interleaved rounds over the tasks"})
     env_steps: int = field(default=100, metadata={"help": "environment: control steps per task and round"})
+    peer_sizes: str = field(default="64x3,128x4", metadata={"help": "peers: widthxlayers, comma-separated (default: "
+                                                                     "the head's size, and a larger one)"})
+    peer_reps: int = field(default=12, metadata={"help": "peers: interleaved rounds (the DDPM-100 rows: every 3rd)"})
+    machine_reps: int = field(default=8, metadata={"help": "machine: interleaved rounds of the stages and the large mm"})
     levers: str = field(default="", metadata={"help": "also time the cached training step with these levers, "
                                                       f"comma-separated: {', '.join(LEVERS)} (default none)"})
     lever_steps: int = field(default=12, metadata={"help": "levers: training steps per variant and round"})
 
 
 QUICK = dict(rounds=1, cached_steps=8, uncached_steps=3, frames=1400, queries=12, encoder_reps=5,
-             env_rounds=2, env_steps=40, lever_steps=4)
+             env_rounds=2, env_steps=40, lever_steps=4, peer_reps=3, machine_reps=3)
 
 
 def resolve(cfg: Config, given=()) -> Config:
@@ -126,7 +145,7 @@ def check_config(cfg: Config) -> tuple:
     for h in hs:
         if h not in data.FUTURE_TOKENS:
             raise cli.UserError(f"--histories: {h} is not in the paper's table {sorted(data.FUTURE_TOKENS)}")
-    for flag in ("rounds", "queries", "encoder_reps", "env_rounds", "env_steps"):
+    for flag in ("rounds", "queries", "encoder_reps", "env_rounds", "env_steps", "peer_reps", "machine_reps"):
         cli.check_range("--" + flag.replace("_", "-"), getattr(cfg, flag), 1)
     cli.check_range("--eval-envs", cfg.eval_envs, 2, 1000)
     cli.check_range("--cached-steps", cfg.cached_steps, 2)  # a step time needs two log lines
@@ -137,7 +156,21 @@ def check_config(cfg: Config) -> tuple:
     for lever in parse_levers(cfg):
         if lever not in LEVERS:
             raise cli.UserError(f"--levers: unknown {lever!r}; choose from {', '.join(LEVERS)}")
+    parse_peer_sizes(cfg)
     return hs
+
+
+def parse_peer_sizes(cfg: Config) -> list:
+    """--peer-sizes "64x3,128x4" -> [(64, 3), (128, 4)]; a width must split into the head's attention heads."""
+    try:
+        sizes = [tuple(int(n) for n in s.split("x")) for s in cfg.peer_sizes.split(",")]
+    except ValueError:
+        sizes = [()]
+    heads = head.Config().heads
+    if not all(len(s) == 2 and s[0] > 0 and s[0] % heads == 0 and s[1] > 0 for s in sizes):
+        raise cli.UserError(f"--peer-sizes must be WIDTHxLAYERS pairs, comma-separated, each width a multiple of "
+                            f"{heads} (the heads), e.g. 64x3,128x4; got {cfg.peer_sizes!r}")
+    return sizes
 
 
 def parse_levers(cfg: Config) -> list:
@@ -508,6 +541,96 @@ def levers(cfg: Config) -> dict:
 
 
 # ----------------------------------------------------------------------------------------------
+# 7. peers: what a user would pick instead, side by side
+
+def peer_size(cfg: Config, width: int, layers: int) -> dict:
+    """At one size: our Denoiser against TFDPeer (a training step at the head's batch; one robot's B = 5 query,
+    DDIM-10 and DDPM-100), and our sampling loop against diffusers' driving our network (the same query)."""
+    hc, To = head.Config(), head.Config().history
+    H, E = To + data.FUTURE_TOKENS[To], encoder.EncoderModelConfig().emb_dim
+    mcfg = policy.DenoiserConfig(E + P, A, To, H, width, layers, hc.heads, To - 1)
+    torch.manual_seed(0)
+    nets = {"ours": policy.Denoiser(mcfg), "peer": peers.TFDPeer(mcfg)}
+    g = torch.Generator().manual_seed(0)
+    batch = (torch.randn(hc.batch_size, To, E + P, generator=g), torch.rand(hc.batch_size, H, A, generator=g) * 2 - 1)
+    obs = torch.randn(1, To, E + P, generator=g)  # (1, To, E+P): one robot's query
+    opts = {k: torch.optim.AdamW(m.parameters(), lr=1e-4, betas=(0.9, 0.95)) for k, m in nets.items()}
+    forward = {"ours": lambda x, t, o: nets["ours"](x, t, nets["ours"].encode_obs(o)), "peer": nets["peer"]}
+    samplers = {"ddim10": diffusion.DiffusionSchedule(method="ddim", steps=10), "ddpm100": diffusion.DiffusionSchedule()}
+    memory = nets["ours"].encode_obs(obs).detach().repeat_interleave(PEER_B, dim=0)  # (B, To, D)
+    denoise = lambda x, t: nets["ours"](x, t, memory)
+
+    def train(k):
+        nets[k].train()
+        peers.train_step(forward[k], opts[k], batch, g, samplers["ddpm100"])
+
+    @torch.no_grad()
+    def query(k, s):
+        nets[k].eval()
+        (policy.sample_actions if k == "ours" else peers.peer_sample)(nets[k], samplers[s], obs, PEER_B, g)
+
+    @torch.no_grad()
+    def loop(k, s, gen=g):  # our network in our loop or in diffusers'
+        nets["ours"].eval()
+        run = samplers[s].sample if k == "ours" else lambda *a: peers.diffusers_sample(samplers[s], *a)
+        return run(denoise, (PEER_B, H, A), gen)
+
+    variants = {("train", k): lambda k=k: train(k) for k in nets}
+    variants.update({(f"{s} query", k): lambda k=k, s=s: query(k, s) for s in samplers for k in nets})
+    agree = {}
+    if peers.have_diffusers():
+        variants.update({(f"{s} loop", k): lambda k=k, s=s: loop(k, s) for s in samplers for k in ("ours", "diffusers")})
+        agree = {s: float((loop("ours", s, torch.Generator().manual_seed(1)) -
+                           loop("diffusers", s, torch.Generator().manual_seed(1))).abs().max()) for s in samplers}
+    times = {v: [] for v in variants}
+    for v in variants:  # warm-up
+        variants[v]()
+    for r in range(cfg.peer_reps):
+        todo = [v for v in variants if not v[0].startswith("ddpm100") or r % 3 == 0]  # DDPM-100: 10x a DDIM-10 call
+        for v in rotated(todo, r):
+            times[v].append(timed(variants[v]))
+    res = {f"{what} {k}": stats_ms(ts) for (what, k), ts in times.items()}
+    for what in dict.fromkeys(w for w, _ in variants):
+        ours_k, peer_k = f"{what} ours", next(f"{what} {k}" for w, k in variants if w == what and k != "ours")
+        res[f"{what} ratio"] = res[ours_k]["median_ms"] / res[peer_k]["median_ms"]
+    return {"width": width, "layers": layers, "heads": hc.heads, "params": {k: sum(p.numel() for p in m.parameters())
+            for k, m in nets.items()}, "agree_max_abs": agree, **res}
+
+
+def peer_comparison(cfg: Config) -> dict:
+    return {"diffusers": peers.have_diffusers(), "B": PEER_B, "batch": head.Config().batch_size,
+            "by_size": {f"{w}x{n}": peer_size(cfg, w, n) for w, n in parse_peer_sizes(cfg)}}
+
+
+# ----------------------------------------------------------------------------------------------
+# 8. machine: each stage's FLOP rate against the CPU's large-matmul rate (repro/roofline.py)
+
+def machine(cfg: Config) -> dict:
+    stages = {"head_step": roofline.head_step(), "encoder_step": roofline.encoder_step(),
+              "eval_query": roofline.query(cfg.eval_envs, PEER_B), "robot_query": roofline.query(1, PEER_B)}
+    flops, kernels = {}, {}
+    for k, fn in stages.items():
+        fn()  # warm-up (optimiser state, thread pools)
+        flops[k], kernels[k] = roofline.count_flops(fn), roofline.record_kernels(fn)
+    times, rates = {k: [] for k in stages}, []
+    for r in range(cfg.machine_reps):
+        rates.append(roofline.mm_rate(3))
+        for k in rotated(list(stages), r):
+            times[k].append(timed(stages[k]))
+    peak, res = float(np.median(rates)), {}
+    for k, fn in stages.items():
+        sec, alone = float(np.median(times[k])), roofline.replay_seconds(kernels[k], max(3, cfg.machine_reps))
+        row = {"seconds": sec, "flop": flops[k], "flop_per_s": flops[k] / sec, "share": flops[k] / sec / peak,
+               "kernels_alone_s": alone, "kernels_share": flops[k] / alone / peak}
+        if hasattr(fn, "passes"):  # a query: its denoiser passes against their FLOPs' time at the mm rate
+            row.update(passes=fn.passes, pass_ms=1000 * sec / fn.passes,
+                       overhead=sec / (flops[k] / peak))
+        res[k] = row
+    return {"cpu": cpu_model(), "mm_size": roofline.MM_SIZE, "mm_flop_per_s": peak, "mm_rounds": rates,
+            "threads": torch.get_num_threads(), "eval_envs": cfg.eval_envs, "B": PEER_B, "stages": res}
+
+
+# ----------------------------------------------------------------------------------------------
 # The table
 
 def verdict(ok: bool) -> str:
@@ -555,11 +678,57 @@ def table_rows(rep: dict, hs: tuple) -> list:
     for task, r in rep["environment"].items():
         rows.append(("env", f"{task} step + 64-px render", f"{r['steps_per_s']:,.0f} steps/s",
                      f"target >= 500: {verdict(r['steps_per_s'] >= 500)}"))
+    rows += peer_rows(rep["peers"]) + machine_rows(rep["machine"])
     rows += lever_rows(rep["levers"]) if "levers" in rep else []
     for stage in ("demos", "encoder", "cache", "head", "eval"):
         s = rep["stages"][stage]
         val = "-" if s["seconds"] is None else f"{s['seconds']:.0f} s ({s['seconds'] / 60:.1f} min)"
         rows.append(("stages", stage, val, s["note"]))
+    return rows
+
+
+def peer_rows(res: dict) -> list:
+    rows = []
+    for size, r in res["by_size"].items():
+        at = f"{size} ({r['params']['ours'] / 1e3:.0f}k params)"
+        for what, peer in (("train", "TFD peer"), ("ddim10 query", "TFD peer"), ("ddpm100 query", "TFD peer"),
+                           ("ddim10 loop", "diffusers"), ("ddpm100 loop", "diffusers")):
+            if f"{what} ratio" not in r:
+                continue
+            other = "peer" if peer == "TFD peer" else "diffusers"
+            step = f"batch {res['batch']}" if what == "train" else f"B={res['B']}"
+            agree = r["agree_max_abs"].get(what.split()[0])
+            rows.append(("peers", f"{at} {what} ({step}), ours / {peer}",
+                         f"{r[f'{what} ours']['median_ms']:.1f} / {r[f'{what} {other}']['median_ms']:.1f} ms",
+                         f"{r[f'{what} ratio']:.2f}x" + (f"; outputs agree to {agree:.0e}" if agree is not None else "")
+                         + f"; target <= 1.0: {verdict(r[f'{what} ratio'] <= 1.0)}"))
+    if not res["diffusers"]:
+        rows.append(("peers", "diffusers' DDPM / DDIM loops", "-",
+                     "skipped: diffusers is not installed (pip install -r requirements-optional.txt)"))
+    return rows
+
+
+MACHINE_STAGES = {  # key -> (label, target share of the large-mm rate or None)
+    "head_step": ("head training step (batch 96, To=16)", 0.40),
+    "encoder_step": ("encoder training step (batch 32, To=2)", None),
+    "eval_query": ("evaluation query ({envs} envs, B={B}, DDIM-10)", 0.40),
+    "robot_query": ("one robot's query (B={B}, DDIM-10)", 0.20)}
+
+
+def machine_rows(res: dict) -> list:
+    rows = [("machine", "CPU", res["cpu"], f"{res['threads']} torch thread(s)"),
+            ("machine", f"fp32 torch.mm {res['mm_size']}^3", f"{res['mm_flop_per_s'] / 1e9:.0f} GFLOP/s",
+             "the machine's rate: every share below is of it")]
+    for k, (label, target) in MACHINE_STAGES.items():
+        r = res["stages"][k]
+        goal = "" if target is None else f"; target >= {target:.0%}: {verdict(r['share'] >= target)}"
+        rows.append(("machine", label.format(envs=res["eval_envs"], B=res["B"]), f"{1000 * r['seconds']:.1f} ms",
+                     f"{r['flop'] / 1e9:.2f} GFLOP at {r['flop_per_s'] / 1e9:.0f} GFLOP/s = {r['share']:.0%} of mm; "
+                     f"its kernels alone {1000 * r['kernels_alone_s']:.1f} ms = {r['kernels_share']:.0%}, the "
+                     f"shapes' ceiling{goal}"))
+        if "overhead" in r:
+            rows.append(("machine", f"  per denoiser pass ({r['passes']} a query)", f"{r['pass_ms']:.2f} ms",
+                         f"{r['overhead']:.1f}x its FLOPs' time at the mm rate"))
     return rows
 
 
@@ -597,7 +766,8 @@ def main(cfg: Config, given=()) -> dict:
     t0, rep = time.time(), {}
     sections = [("caching", lambda: caching(cfg, hs)), ("verification", lambda: verification(cfg)),
                 ("rolling_buffer", lambda: rolling_buffer(cfg)), ("environment", lambda: environment(cfg)),
-                ("stages", lambda: stages(cfg))] + ([("levers", lambda: levers(cfg))] if cfg.levers else [])
+                ("stages", lambda: stages(cfg)), ("peers", lambda: peer_comparison(cfg)),
+                ("machine", lambda: machine(cfg))] + ([("levers", lambda: levers(cfg))] if cfg.levers else [])
     for name, fn in sections:
         t1 = time.time()
         rep[name] = fn()

@@ -36,7 +36,7 @@ import predictability
 import train
 import variants
 from conftest import ROOT, TINY_HEAD, bench_quick_args, run_script, tiny_table_args
-from repro import bench, diagram, experiments, jobs, mechanism, plots, records, render, report
+from repro import bench, diagram, experiments, jobs, mechanism, peers, plots, records, render, report, roofline
 from repro import (exp_ablations, exp_budget, exp_caching, exp_diagnostic, exp_main, exp_predictability, exp_scale,
                    exp_verify)
 
@@ -125,7 +125,7 @@ def test_bench_quick_writes_every_section(bench_quick):
     assert re.fullmatch(r"\d{4}-\d\d-\d\d \d\d:\d\d", saved["finished"])  # the report dates its rows by it
     assert saved["table"] == json.loads(json.dumps(bench.table_rows(saved, (16,))))   # the table is the JSON's
     tags = {"caching": "caching", "verification": "verify", "rolling_buffer": "rolling", "environment": "env",
-            "stages": "stages"}  # JSON section -> its rows' tag in the table
+            "stages": "stages", "peers": "peers", "machine": "machine"}  # JSON section -> its rows' tag in the table
     for section, tag in tags.items():
         assert section in saved and any(row[0] == tag for row in saved["table"]), section
 
@@ -174,6 +174,68 @@ def test_bench_levers_time_the_real_training_step():
     assert rows[1][3].endswith(f"; {bf16['speedup']:.2f}x as it is")
     with pytest.raises(cli.UserError, match="--levers"):
         bench.check_config(bench.Config(levers="bf16,fused"))
+
+
+def test_diffusers_loops_match_our_sampler():
+    """diffusers' DDPMScheduler and DDIMScheduler, configured as repro.peers does, driving our denoiser from the same
+    generator, give our sampler's actions to 1e-5: the same betas, clipping, variance and steps."""
+    pytest.importorskip("diffusers")
+    model, _, To, H = bench.default_head()
+    obs = torch.randn(3, To, model.cfg.obs_dim, generator=torch.Generator().manual_seed(1))
+    with torch.no_grad():
+        memory = model.encode_obs(obs)
+        denoise = lambda x, t: model(x, t, memory)
+        for method in ("ddpm", "ddim"):
+            sched = diffusion.DiffusionSchedule(method=method)
+            ours = sched.sample(denoise, (3, H, bench.A), torch.Generator().manual_seed(0))
+            theirs = peers.diffusers_sample(sched, denoise, (3, H, bench.A), torch.Generator().manual_seed(0))
+            assert ours.abs().max() > 0.5 and (ours - theirs).abs().max() < 1e-5, method
+        # diffusers' DDIM runs our 10 timesteps, 11 apart (its own spacings would step 10 apart)
+        ddim = peers.diffusers_scheduler(diffusion.DiffusionSchedule(method="ddim"))[0]
+        assert ddim.timesteps.tolist() == [99, 88, 77, 66, 55, 44, 33, 22, 11, 0]
+
+
+def test_peer_network_has_the_heads_size_and_masks():
+    """The TransformerForDiffusion-style peer: within 0.1% of our parameters, and its memory mask is ours, so a past
+    token cannot read later frames there either (its output at token 0 ignores observation 1 onwards)."""
+    model, _, To, H = bench.default_head()
+    peer = peers.TFDPeer(model.cfg).eval()
+    n_ours, n_peer = (sum(p.numel() for p in m.parameters()) for m in (model, peer))
+    assert abs(n_peer - n_ours) / n_ours < 1e-3
+    obs = torch.randn(2, To, model.cfg.obs_dim)
+    later = obs.clone()
+    later[:, 1:] += 1.0
+    x, t = torch.randn(2, H, bench.A), torch.tensor([5, 50])
+    with torch.no_grad():
+        a, b = peer(x, t, obs), peer(x, t, later)
+    assert torch.allclose(a[:, 0], b[:, 0], atol=1e-6) and not torch.allclose(a[:, -1], b[:, -1], atol=1e-3)
+
+
+def test_bench_peers_without_diffusers_say_they_skipped(monkeypatch):
+    """No diffusers: the peer rows keep our network against the peer's, and one row says the loops were skipped."""
+    monkeypatch.setattr(peers, "have_diffusers", lambda: False)
+    cfg = bench.Config(peer_sizes="32x1", peer_reps=1)
+    rows = bench.peer_rows(bench.peer_comparison(cfg))
+    assert any("TFD peer" in r[1] for r in rows) and not any("diffusers" in r[1] and "ours" in r[1] for r in rows)
+    assert rows[-1][0] == "peers" and "skipped" in rows[-1][3]
+    for bad in ("64", "64x", "30x2", "64x3,0x1"):
+        with pytest.raises(cli.UserError, match="--peer-sizes"):
+            bench.check_config(bench.Config(peer_sizes=bad))
+
+
+def test_roofline_counts_the_cpu_attention_and_replays_every_kernel():
+    """FlopCounterMode knows only CUDA's attention kernels: roofline registers the CPU's, so a query's FLOPs are
+    its matmuls' plus its attention's, and the replay of its kernels takes time."""
+    from torch.utils.flop_counter import FlopCounterMode
+    q = torch.randn(2, 4, 32, 16)
+    with FlopCounterMode(display=False) as fc:
+        torch.nn.functional.scaled_dot_product_attention(q, q, q, is_causal=True)
+    assert fc.get_total_flops() == 4 * 2 * 4 * 32 * 32 * 16  # QK^T and AV
+    query = roofline.query(2, 3)
+    calls = roofline.record_kernels(query)
+    ops = {str(func.overloadpacket) for func, _, _ in calls}
+    assert {"aten.addmm", "aten._scaled_dot_product_flash_attention_for_cpu"} <= ops
+    assert roofline.count_flops(query) > 0 and roofline.replay_seconds(calls, 1) > 0 and query.passes == 10
 
 
 def test_pipeline_png_is_what_diagram_py_draws():
