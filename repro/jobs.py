@@ -53,7 +53,20 @@ SCALE_DROPOUT = 0.3                  # scale: the dropout of the paper's code in
                                      # bench.py's dropout lever too
 ENCODER_DROPOUT_RUNS = "scale_encoder_dropout"  # runs/<this>/<task>/: a stage-1 encoder with SCALE_DROPOUT, its heads
 OWN_ENCODERS = {ABLATION_RUNS: {"no_ptp": True},  # such a folder -> the encoder.Config fields its encoder changes
-                ENCODER_DROPOUT_RUNS: {"dropout": SCALE_DROPOUT}}
+                ENCODER_DROPOUT_RUNS: {"dropout": SCALE_DROPOUT}}  # ("step_fraction": of --encoder-steps)
+RECIPE_ENCODERS = {"today": {},  # performance: the quickstart's stage 1 as it is, and two levers on it
+                   "enc_b64": {"step_fraction": 0.5, "batch_size": 2 * encoder.Config.batch_size},  # same samples seen
+                   "enc_half": {"step_fraction": 0.5}}
+RECIPE_SEEDS = 3  # encoder seeds of each; seed 0 of today's recipe is the main runs folder's own encoder
+
+
+def recipe_runs(lever: str, seed: int) -> str:
+    """The folder name (under --runs) of a performance encoder: recipe_enc_b64_e1; today's seed 0 has none."""
+    return f"recipe_{lever}_e{seed}"
+
+
+OWN_ENCODERS.update({recipe_runs(k, s): {**v, "seed": s} for k, v in RECIPE_ENCODERS.items()
+                     for s in range(RECIPE_SEEDS) if (k, s) != ("today", 0)})
 MAIN = [  # (label, head.Config fields): the paper's Table 1 rows, main's; predictability and budget use them too
     ("Diffusion PTP", dict(history=16)),
     ("Diffusion no-PTP", dict(history=16, past_tokens=0)),
@@ -222,8 +235,9 @@ class Plan:
     def encoder(self, task, exp, runs=None):
         runs = runs or self.cfg.runs
         path = os.path.join(runs, task, "encoder.pt")
-        own = OWN_ENCODERS.get(os.path.basename(os.path.normpath(runs)), {})  # A.1's encoder, scale's
-        ecfg = encoder.Config(task=task, runs=runs, steps=self.cfg.encoder_steps, **own)
+        own = dict(OWN_ENCODERS.get(os.path.basename(os.path.normpath(runs)), {}))  # A.1's encoder, scale's, ...
+        steps = max(1, round(self.cfg.encoder_steps * own.pop("step_fraction", 1.0)))
+        ecfg = encoder.Config(task=task, runs=runs, steps=steps, **own)
 
         def check():
             ck, demos = load_checkpoint(path), data.demos_path(runs, task)

@@ -9,6 +9,8 @@
 
 Shapes as in policy.py: N queries, B candidates, H action tokens, A action dim, To obs steps, D width.
 """
+import importlib.util
+
 import torch
 import torch.nn as nn
 
@@ -70,11 +72,7 @@ def train_step(forward, opt, batch, generator, sched):
 # ------------------------------------------------------------------------------ diffusers' schedulers
 
 def have_diffusers() -> bool:
-    try:
-        import diffusers  # noqa: F401
-        return True
-    except ImportError:
-        return False
+    return importlib.util.find_spec("diffusers") is not None
 
 
 def diffusers_scheduler(sched: diffusion.DiffusionSchedule, eta: float = 0.0):

@@ -37,8 +37,8 @@ import train
 import variants
 from conftest import ROOT, TINY_HEAD, bench_quick_args, run_script, tiny_table_args
 from repro import bench, diagram, experiments, jobs, mechanism, peers, plots, records, render, report, roofline
-from repro import (exp_ablations, exp_budget, exp_caching, exp_diagnostic, exp_main, exp_predictability, exp_scale,
-                   exp_verify)
+from repro import (exp_ablations, exp_budget, exp_caching, exp_diagnostic, exp_main, exp_performance,
+                   exp_predictability, exp_scale, exp_verify)
 
 README = open(os.path.join(ROOT, "README.md")).read()
 REPRO_MODULES = ["repro.experiments", "repro.report", "repro.bench", "repro.diagram"]  # the ones with a command line
@@ -297,7 +297,13 @@ def test_experiments_plan_pairs_every_policy_and_shares_jobs(monkeypatch):
         if ddim:
             assert argv[argv.index("--method") + 1:argv.index("--method") + 4] == ["ddim", "--denoise-steps", "10"]
         assert cli.parse_config(infer.Config, argv[1:]).method == ("ddim" if ddim else "ddpm")
-    assert {e["sampler"] for e in plan.evals if e["exp"] != "verify"} == {"ddpm"}
+    assert {e["sampler"] for e in plan.evals if e["exp"] not in ("verify", "performance")} == {"ddpm"}
+    # performance: each recipe lever at each encoder seed, B = 5 as the quickstart; today's seed 0 is main's own
+    perf = [e for e in plan.evals if e["exp"] == "performance"]
+    assert len(perf) == len(exp_performance.LEVERS) * jobs.RECIPE_SEEDS and {e["samples"] for e in perf} == {5}
+    assert perf[0]["runs"] == plan.cfg.runs and perf[1]["runs"] == os.path.join(plan.cfg.runs, jobs.recipe_runs("enc_b64", 0))
+    b64 = plan.jobs[f"{plan.cfg.runs}/{jobs.recipe_runs('enc_b64', 1)}/lh_aloha encoder"].argv
+    assert b64[b64.index("--batch-size") + 1] == "64" and b64[b64.index("--steps") + 1] == "2500" and "--seed" in b64
     # budget: the three diffusion rows again at each of BUDGETS, beside the main heads' own (shared) evals
     budget = [e for e in plan.evals if e["exp"] == "budget"]
     assert {e["task"] for e in budget} == set(jobs.BUDGET_TASKS)
@@ -417,6 +423,11 @@ PLAN_COMMANDS = [
      'python encoder.py --task lh_square --dropout 0.3 --runs runs/scale_encoder_dropout'),
     ('runs/lh_square head h16_noptp_do0.3_s2', 'scale',
      'python head.py --task lh_square --history 16 --past-tokens 0 --seed 2 --dropout 0.3 --runs runs'),
+    ('runs/recipe_today_e1/lh_aloha eval eval_h16_ptp_s0_5_ddim10', 'performance',
+     'python infer.py --task lh_aloha --head runs/recipe_today_e1/lh_aloha/head_h16_ptp_s0.pt --samples 5 --method'
+     ' ddim --denoise-steps 10 --episodes 50 --gifs 8 --runs runs/recipe_today_e1'),
+    ('runs/recipe_enc_b64_e2/lh_aloha encoder', 'performance',
+     'python encoder.py --task lh_aloha --batch-size 64 --seed 2 --steps 2500 --runs runs/recipe_enc_b64_e2'),
 ]
 
 
@@ -439,7 +450,7 @@ def test_full_plan_commands_are_the_recorded_ones():
     assert [(exp, heading) for exp, _, heading in render.sections()] == [  # the document's order, as before the split
         ("main", "## 1. "), ("main", "## 1b. "), ("main", "## The mechanism"), ("predictability", "## 2. "),
         ("history", "## 3. "), ("verify", "## 4. "), ("caching", "## 5. "), ("ablations", "## 6. "),
-        ("diagnostic", "## 7. "), ("budget", "## 8. "), ("scale", "## 9. ")]
+        ("diagnostic", "## 7. "), ("budget", "## 8. "), ("scale", "## 9. "), ("performance", "## 10. ")]
 
 
 def test_stage_commands_round_trip_through_their_configs():

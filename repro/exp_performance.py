@@ -1,0 +1,98 @@
+"""Performance (ours): the bench's peers and shares of the machine, and the quickstart's recipe levers (section 10).
+
+A recipe lever changes what is learned or how it is sampled, so it is measured here and never taken by
+default: each against today's quickstart (encoder.py, cache.py, head.py --history 16, infer.py --samples 5)
+at the same encoder seed, on the same 50 held-out episodes.
+"""
+from __future__ import annotations
+
+import os
+
+import encoder
+from repro.jobs import CLOSED_LOOP_SAMPLER, RECIPE_SEEDS, recipe_runs
+from repro.render import bench_lines, cell, paired_line, table
+
+NAME = "performance"
+PLAN_TASKS = ("lh_aloha",)  # the quickstart's task
+SAMPLES = 5                 # the quickstart's infer.py --samples 5
+HEAD_FRACTION = 0.5         # the head lever: half of --head-steps
+LEVERS = (  # (label, encoder folder key of RECIPE_ENCODERS, head steps fraction, sampler or None: the default)
+    ("today's quickstart", "today", 1.0, None),
+    (f"encoder: half the steps at twice the batch ({encoder.Config.batch_size * 2})", "enc_b64", 1.0, None),
+    ("encoder: half the steps", "enc_half", 1.0, None),
+    ("head: half the steps", "today", HEAD_FRACTION, None),
+    ("evaluation: DDIM in 10 steps instead of DDPM in 100", "today", 1.0, CLOSED_LOOP_SAMPLER))
+
+
+def runs_of(p_runs, lever, seed):
+    return p_runs if (lever, seed) == ("today", 0) else os.path.join(p_runs, recipe_runs(lever, seed))
+
+
+def head_kw(p, fraction):
+    steps = max(1, round(p.cfg.head_steps * fraction))
+    return {} if fraction == 1.0 else {"steps": steps, "name": f"h16_ptp_s0_{steps}steps"}  # caching's name
+
+
+def plan(p, task):
+    for seed in range(RECIPE_SEEDS):  # seed by seed: a stopped run keeps whole pairs
+        for _, lever, fraction, sampler in LEVERS:
+            runs = runs_of(p.cfg.runs, lever, seed)
+            kw = {"sampler": sampler} if sampler else {}
+            p.eval(task, NAME, p.head(task, NAME, 16, runs=runs, **head_kw(p, fraction)), samples=SAMPLES,
+                   runs=runs, **kw)
+
+
+def performance_section(doc) -> list:
+    """Section 10: the bench's peers and machine shares, then the recipe levers against today's quickstart."""
+    R, task = doc.R, PLAN_TASKS[0]
+    md = ["\n## 10. Performance (ours): the peers, the machine, and the quickstart's recipe levers\n\n"
+          "Our denoiser and sampler against what a user would pick instead: a Diffusion Policy "
+          "TransformerForDiffusion-style network built from torch's `nn.TransformerDecoder` (the same width, layers, "
+          "heads, tokens and masks), and diffusers' DDPM / DDIM schedulers driving our network. Ratios are ours "
+          "over the peer's.\n"]
+    md += bench_lines(R, "peers")
+    md.append("\nEach stage's FLOPs (torch's FlopCounterMode, with the CPU attention kernels counted) over its time, "
+              "as a share of the CPU's large fp32 matmul rate measured in the same run. Its kernels alone are the "
+              "same matmuls, convolutions and attention calls replayed one by one at their own shapes: what those "
+              "shapes allow. The rest of a stage's time is the code around its kernels: elementwise ops, copies, "
+              "Python.\n")
+    md += bench_lines(R, "machine")
+    md.append("\n**Recipe levers, measured and not taken.** Each changes what is learned or how it samples, so "
+              "taking one would make every result above stale. Each lever against today's quickstart with the same "
+              f"encoder seed, on the same 50 held-out episodes, B = {SAMPLES}; minutes are the jobs' own recorded "
+              "wall time (encoder + head + evaluation).\n\n")
+    rows, base = [], {}
+    for label, lever, fraction, sampler in LEVERS:
+        cells, minutes, pairs = [], [], []
+        for seed in range(RECIPE_SEEDS):
+            runs = runs_of(doc.cfg.runs, lever, seed)
+            name = head_kw(doc.plan, fraction).get("name", "h16_ptp_s0")
+            want = dict(task=task, exp=NAME, name=name, runs=runs, samples=SAMPLES)
+            if sampler:
+                want["sampler"] = "ddim10"
+            res = R.get(**want)
+            cells.append(cell(res))
+            if label == LEVERS[0][0]:
+                base[seed] = res
+            elif res and base.get(seed):
+                pairs.append((res, base[seed]))
+            minutes.append(job_minutes(R, R.find(**want)))
+        done = [m for m in minutes if m is not None]
+        rows.append([label] + cells + ["—" if not done else f"{sum(done) / len(done):.1f}",
+                                       "" if label == LEVERS[0][0] else paired_line(pairs)])
+    md.append(table(["recipe", *(f"encoder seed {s}" for s in range(RECIPE_SEEDS)), "minutes (mean)",
+                     "against today's, paired by encoder seed"], rows) + "\n")
+    return md
+
+
+def job_minutes(R, e):
+    """An eval's minutes with its head's and encoder's (their records' seconds), or None when one is missing."""
+    if e is None:
+        return None
+    keys = [e["key"], e["head_key"]]
+    keys.append(R.plan.jobs[e["head_key"]].deps[0].replace(" cache", " encoder"))  # head <- cache <- encoder
+    secs = [(R.record(k) or {}).get("meta", {}).get("seconds") for k in keys]
+    return None if None in secs else sum(secs) / 60
+
+
+SECTIONS = ((10, "## 10. ", performance_section),)  # (place in the document, how its heading starts, its writer)
