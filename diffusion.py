@@ -26,8 +26,9 @@ class DiffusionSchedule:
     clip_sample=True) and DDIMScheduler(eta=0, set_alpha_to_one=True) stepped with use_clipped_model_output=True;
     only DDIM's step spacing differs."""
 
-    def __init__(self, n_steps=100, method=SAMPLER, steps=DDIM_STEPS):
+    def __init__(self, n_steps=100, method=SAMPLER, steps=DDIM_STEPS, eta=0.0):
         self.T, self.method, self.steps = n_steps, method, steps  # the sampler: ddpm (all T steps) or ddim (steps)
+        self.eta = eta  # DDIM's noise: 0 deterministic, 1 the DDPM posterior's variance at DDIM's steps
         abar_fn = lambda u: math.cos((u + 0.008) / 1.008 * math.pi / 2) ** 2  # Nichol & Dhariwal eq. 17
         # on the CPU whatever the model's device: the steps read it with Python ints (a float each), and
         # add_noise moves the rows it needs to the actions' device
@@ -55,15 +56,20 @@ class DiffusionSchedule:
         var = max((1 - a_prev) / (1 - a) * beta, 1e-20)  # beta-tilde_t ("fixed_small")
         return mean + var ** 0.5 * randn(x.shape, generator)
 
-    def ddim_step(self, x, eps, t, t_prev):
-        """DDIM eq. 12 with sigma = 0: x_prev = sqrt(abar_prev) x0_hat + sqrt(1 - abar_prev) eps_hat, where eps_hat
-        is the noise that the CLIPPED x0_hat implies (diffusers' use_clipped_model_output=True).
+    def ddim_step(self, x, eps, t, t_prev, generator=None):
+        """DDIM eq. 12: x_prev = sqrt(abar_prev) x0_hat + sqrt(1 - abar_prev - sigma^2) eps_hat + sigma z, where
+        eps_hat is the noise that the CLIPPED x0_hat implies (diffusers' use_clipped_model_output=True) and
+        sigma = eta * sqrt(beta-tilde) (eq. 16): eta = 0 is deterministic, eta = 1 adds DDPM's posterior noise.
         PITFALL: with the raw eps instead (diffusers' default), every step where the clip bites (the gripper
         dimension sits at +-1) pushes x off the path of its own x0_hat, so more steps do more harm."""
         a, a_prev = float(self.abar[t]), float(self.abar[t_prev]) if t_prev >= 0 else 1.0
         x0 = self.predict_x0(x, eps, t)
         eps = (x - a ** 0.5 * x0) / (1 - a) ** 0.5  # eq. 4 solved for the noise, given the clipped x0
-        return a_prev ** 0.5 * x0 + (1 - a_prev) ** 0.5 * eps
+        if self.eta == 0:
+            return a_prev ** 0.5 * x0 + (1 - a_prev) ** 0.5 * eps
+        sigma = self.eta * ((1 - a_prev) / (1 - a) * (1 - a / a_prev)) ** 0.5
+        # a draw at every step, the last (sigma = 0) included, as diffusers draws: the same stream of noise
+        return a_prev ** 0.5 * x0 + max(1 - a_prev - sigma ** 2, 0.0) ** 0.5 * eps + sigma * randn(x.shape, generator)
 
     def sample(self, denoise_fn, shape, generator, noise=None):
         """Reverse process from x_T ~ N(0, I). denoise_fn(x (B,...), t (B,)) -> eps. The generator (or the list
@@ -79,7 +85,7 @@ class DiffusionSchedule:
         # training saw at t = T-1; diffusers' default "leading" spacing would start at t = 90 for 10 steps)
         ts = torch.linspace(self.T - 1, 0, self.steps, device="cpu").round().long().tolist()  # [99, 88, ..., 11, 0]
         for t, t_prev in zip(ts, ts[1:] + [-1]):
-            x = self.ddim_step(x, denoise_fn(x, t_of(t)), t, t_prev)
+            x = self.ddim_step(x, denoise_fn(x, t_of(t)), t, t_prev, generator)
         return x
 
 

@@ -71,6 +71,8 @@ class Config(variants.EvalVariants):
                 "deterministic steps: cheaper, but it can mistime grasps; see diffusion.py)",
         "choices": ["ddpm", "ddim"]})
     denoise_steps: int = field(default=diffusion.DDIM_STEPS, metadata={"help": "DDIM steps (DDPM always uses all T)"})
+    eta: float = field(default=0.0, metadata={"help": "DDIM's noise: 0 deterministic, 1 DDPM-like stochastic "
+                                                      "candidates in --denoise-steps steps (--method ddim only)"})
     seed: int = field(default=0, metadata={"help": "seed of the diffusion noise and random picks"})
     gifs: int = field(default=4, metadata={"help": "write GIFs of the first N episodes"})
     gif_size: int = field(default=160, metadata={"help": "GIF frame size"})
@@ -87,15 +89,15 @@ def wilson(k: int, n: int, z: float = 1.96):
     return max(0.0, mid - half), min(1.0, mid + half)
 
 
-def sampler_name(method: str, denoise_steps: int) -> str:
-    """ddpm (always all T steps, whatever denoise_steps says), or ddim<steps>."""
-    return "ddpm" if method == "ddpm" else f"ddim{denoise_steps}"
+def sampler_name(method: str, denoise_steps: int, eta: float = 0.0) -> str:
+    """ddpm (always all T steps, whatever denoise_steps says), or ddim<steps>, with _eta<eta> when it is stochastic."""
+    return "ddpm" if method == "ddpm" else f"ddim{denoise_steps}" + (f"_eta{eta:g}" if eta else "")
 
 
 def output_stem(cfg: Config, head_name: str) -> str:
     extra = "" if cfg.select == Config.select else f"_{cfg.select}"
     extra += "" if cfg.chunk == Config.chunk else f"_chunk{cfg.chunk}"
-    sampler = sampler_name(cfg.method, cfg.denoise_steps)
+    sampler = sampler_name(cfg.method, cfg.denoise_steps, cfg.eta)
     extra += "" if sampler == sampler_name(Config.method, Config.denoise_steps) else f"_{sampler}"
     extra += variants.eval_name_part(cfg)  # _shuffle, _truncate, _pastgiven
     extra += "" if cfg.seed == Config.seed else f"_seed{cfg.seed}"
@@ -111,6 +113,9 @@ def check_config(cfg: Config):
     cli.check_range("--samples", cfg.samples, 1, 256)
     cli.check_range("--episodes", cfg.episodes, 1, 10_000)
     cli.check_range("--denoise-steps", cfg.denoise_steps, 1, diffusion.DiffusionSchedule().T)
+    cli.check_range("--eta", cfg.eta, 0.0, 1.0)
+    if cfg.eta and cfg.method != "ddim":
+        raise cli.UserError(f"--eta {cfg.eta:g} is DDIM's noise: add --method ddim (DDPM is stochastic already)")
     cli.check_range("--gifs", cfg.gifs, 0)
     cli.check_range("--gif-size", cfg.gif_size, 16, 1024)
     cli.check_range("--chunk", cfg.chunk, 1)  # the upper bound, F + 1, comes with the head
@@ -164,7 +169,7 @@ def load_policy(cfg: Config, device):
     if ckpt.get("encoder_hash") != cli.file_hash(enc_path):
         raise cli.UserError(f"{path} was trained on features of another encoder than {enc_path}; retrain it "
                             f"with: python head.py --task {cfg.task} --history {hc['history']}")
-    return path, model, diffusion.DiffusionSchedule(method=cfg.method, steps=cfg.denoise_steps), ckpt, enc
+    return path, model, diffusion.DiffusionSchedule(method=cfg.method, steps=cfg.denoise_steps, eta=cfg.eta), ckpt, enc
 
 
 def head_name_of(path: str) -> str:  # runs/x/head_h16_ptp_s0.pt -> h16_ptp_s0; other names: the file stem

@@ -75,29 +75,34 @@ def have_diffusers() -> bool:
     return importlib.util.find_spec("diffusers") is not None
 
 
-def diffusers_scheduler(sched: diffusion.DiffusionSchedule, eta: float = 0.0):
+def diffusers_scheduler(sched: diffusion.DiffusionSchedule):
     """diffusers' scheduler with our betas (cosine, capped at 0.999), clipping to [-1, 1] and epsilon
-    prediction, ready for a loop of sched.method's steps. -> (scheduler, step kwargs)."""
+    prediction, ready for a loop of sched.method's steps (DDIM with sched.eta). -> (scheduler, step kwargs)."""
     from diffusers import DDIMScheduler, DDPMScheduler
     common = dict(num_train_timesteps=sched.T, beta_schedule="squaredcos_cap_v2", clip_sample=True,
                   clip_sample_range=1.0, prediction_type="epsilon")
     if sched.method == "ddpm":
         s = DDPMScheduler(**common, variance_type="fixed_small")
         s.set_timesteps(sched.T)  # [T-1, ..., 0], each step to t - 1
+    else:
+        s = DDIMScheduler(**common, set_alpha_to_one=True)
+        s.set_timesteps(sched.steps)
+    # diffusers keeps the schedule in float32; at eta = 1 the first DDIM step's sqrt(1 - abar_prev - sigma^2)
+    # cancels there to about 1e-4 of error, so it gets our float64 alpha-bars: the same numbers, unrounded
+    s.alphas_cumprod = sched.abar.clone()
+    if sched.method == "ddpm":
         return s, {}
-    s = DDIMScheduler(**common, set_alpha_to_one=True)
-    s.set_timesteps(sched.steps)
     # PITFALL: diffusers' DDIM steps from t to t - T // num_inference_steps, so it cannot take our evenly
     # spaced 99 -> 0 (stride 11 for 10 steps) by itself: hand it our timesteps and the count whose stride is 11
     ours = torch.linspace(sched.T - 1, 0, sched.steps).round().long()
     s.timesteps, s.num_inference_steps = ours, sched.T // int(ours[0] - ours[1])
-    return s, {"eta": eta, "use_clipped_model_output": True}
+    return s, {"eta": sched.eta, "use_clipped_model_output": True}
 
 
-def diffusers_sample(sched: diffusion.DiffusionSchedule, denoise_fn, shape, generator, eta: float = 0.0):
+def diffusers_sample(sched: diffusion.DiffusionSchedule, denoise_fn, shape, generator):
     """The loop diffusers' docs show, with the scheduler diffusers_scheduler builds: x_T ~ N(0, I), then
     x = scheduler.step(eps, t, x).prev_sample. Same generator, same order of draws as sched.sample."""
-    s, kwargs = diffusers_scheduler(sched, eta)
+    s, kwargs = diffusers_scheduler(sched)
     x = diffusion.randn(shape, generator)
     for t in s.timesteps:
         eps = denoise_fn(x, torch.full((shape[0],), int(t), dtype=torch.long))

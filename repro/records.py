@@ -193,8 +193,9 @@ def same_eval(got: dict, head_config: dict, want) -> bool:
     flag = lambda k: got.get(k, getattr(type(want), k))
     keys = ("samples", "select", "chunk", "episodes", "corrupt_history", "past_given", "seed")
     same = all(_same(flag(k), getattr(want, k)) for k in keys)
-    sampler = infer.sampler_name(flag("method"), flag("denoise_steps"))
-    return same and (head_config.get("regression") or sampler == infer.sampler_name(want.method, want.denoise_steps))
+    sampler = infer.sampler_name(flag("method"), flag("denoise_steps"), flag("eta"))
+    return same and (head_config.get("regression") or
+                     sampler == infer.sampler_name(want.method, want.denoise_steps, want.eta))
 
 
 def matches(job, record) -> bool:

@@ -185,11 +185,11 @@ def test_diffusers_loops_match_our_sampler():
     with torch.no_grad():
         memory = model.encode_obs(obs)
         denoise = lambda x, t: model(x, t, memory)
-        for method in ("ddpm", "ddim"):
-            sched = diffusion.DiffusionSchedule(method=method)
+        for method, eta in (("ddpm", 0.0), ("ddim", 0.0), ("ddim", 1.0), ("ddim", 0.5)):  # infer.py --eta: DDIM's
+            sched = diffusion.DiffusionSchedule(method=method, eta=eta)
             ours = sched.sample(denoise, (3, H, bench.A), torch.Generator().manual_seed(0))
             theirs = peers.diffusers_sample(sched, denoise, (3, H, bench.A), torch.Generator().manual_seed(0))
-            assert ours.abs().max() > 0.5 and (ours - theirs).abs().max() < 1e-5, method
+            assert ours.abs().max() > 0.5 and (ours - theirs).abs().max() < 1e-5, (method, eta)
         # diffusers' DDIM runs our 10 timesteps, 11 apart (its own spacings would step 10 apart)
         ddim = peers.diffusers_scheduler(diffusion.DiffusionSchedule(method="ddim"))[0]
         assert ddim.timesteps.tolist() == [99, 88, 77, 66, 55, 44, 33, 22, 11, 0]
