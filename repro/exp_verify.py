@@ -14,14 +14,19 @@ PLAN_TASKS = TASKS  # the tasks it runs on
 SAMPLES = (1, 3, 5, 10)              # verification budgets
 UNDER_TRAINED_STEPS = 1000           # the "under-trained checkpoint" of the verification experiment
 UNDER_TRAINED = f"h16_ptp_s0_{UNDER_TRAINED_STEPS}steps"
+HIDDEN = "h16_ptp_hideprop_s0"       # head.py --hide-past-proprio: a past the observations cannot show
+STOCHASTIC = (*CLOSED_LOOP_SAMPLER, 1.0)  # DDIM-10 with eta = 1: DDPM-like stochastic candidates in 10 steps
 VERIFY_SETTINGS = (  # verify's evals, in the report's order: (label, head, chunk, sampler, budgets B)
     ("closed loop", "h16_ptp_s0", 1, CLOSED_LOOP_SAMPLER, SAMPLES),
     ("closed loop, no obs mask", "h16_ptp_nomask_s0", 1, CLOSED_LOOP_SAMPLER, SAMPLES),  # head.py --no-obs-mask
-    ("under-trained", UNDER_TRAINED, 8, DEFAULT_SAMPLER, SAMPLES))
+    ("under-trained", UNDER_TRAINED, 8, DEFAULT_SAMPLER, SAMPLES),
+    ("past proprio hidden, closed loop", HIDDEN, 1, CLOSED_LOOP_SAMPLER, SAMPLES),
+    ("past proprio hidden, closed loop", HIDDEN, 1, STOCHASTIC, SAMPLES),
+    ("past proprio hidden", HIDDEN, 8, DEFAULT_SAMPLER, SAMPLES))  # the card's own chunk and sampler
 VERIFY_SEEDED = ("h16_ptp_s0", "h16_ptp_nomask_s0")  # the closed-loop pair takes --seeds (seed N: _sN); the
                                      # under-trained head stays seed 0's
 HEADS = {"h16_ptp_s0": {}, "h16_ptp_nomask_s0": dict(no_obs_mask=True),  # a setting's head -> head.Config fields
-         UNDER_TRAINED: dict(steps=UNDER_TRAINED_STEPS, name=UNDER_TRAINED)}
+         UNDER_TRAINED: dict(steps=UNDER_TRAINED_STEPS, name=UNDER_TRAINED), HIDDEN: dict(hide_past_proprio=True)}
 
 
 def plan(p, task):

@@ -219,7 +219,7 @@ def eval_args(cfg: infer.Config) -> list:
     --denoise-steps whenever DDIM samples, every other field that differs from infer.Config's default."""
     always = ("task", "head", "samples", "episodes", "gifs", "runs") + (("denoise_steps",) * (cfg.method == "ddim"))
     return config_argv("infer.py", cfg, ("task", "head", "samples", "select", "chunk", "method", "denoise_steps",
-                                         "corrupt_history"), ("episodes", "gifs", "runs"), always)
+                                         "eta", "corrupt_history"), ("episodes", "gifs", "runs"), always)
 
 
 class Plan:
@@ -277,11 +277,11 @@ class Plan:
              sampler=DEFAULT_SAMPLER):
         runs = runs or self.cfg.runs
         head_key, name = head_key_name
-        method, steps = sampler
-        sampler_name = infer.sampler_name(method, steps)
+        method, steps, eta = (*sampler, 0.0)[:3]  # (method, steps[, DDIM's eta])
+        sampler_name = infer.sampler_name(method, steps, eta)
         icfg = infer.Config(task=task, runs=runs, head=head_file(runs, task, name), samples=samples, select=select,
                             chunk=chunk, episodes=self.cfg.episodes, corrupt_history=corrupt, gifs=self.cfg.gifs,
-                            method=method, denoise_steps=steps)
+                            method=method, denoise_steps=steps, eta=eta)
         stem = infer.output_stem(icfg, name)
 
         def check():

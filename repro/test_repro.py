@@ -284,19 +284,21 @@ def test_experiments_plan_pairs_every_policy_and_shares_jobs(monkeypatch):
     # verify: closed loop (chunk 1) samples with DDIM-10 for its cost, in its own files, for the PTP head and its
     # no-mask twin; the under-trained head at chunk 8 keeps DDPM
     verify = [e for e in plan.evals if e["exp"] == "verify" and e["task"] == "lh_aloha"]
-    assert len(verify) == 21 and {e["sampler"] for e in verify if e["chunk"] == 1} == {"ddim10"}
+    assert len(verify) == 42 and {e["sampler"] for e in verify if e["chunk"] == 1} == {"ddim10", "ddim10_eta1"}
     assert sorted((e["name"], e["chunk"], e["sampler"]) for e in verify) == sorted(
         [("h16_ptp_s0", 1, "ddim10")] * 7 + [("h16_ptp_nomask_s0", 1, "ddim10")] * 7
-        + [("h16_ptp_s0_1000steps", 8, "ddpm")] * 7)
+        + [("h16_ptp_s0_1000steps", 8, "ddpm")] * 7 + [("h16_ptp_hideprop_s0", 1, "ddim10")] * 7
+        + [("h16_ptp_hideprop_s0", 1, "ddim10_eta1")] * 7 + [("h16_ptp_hideprop_s0", 8, "ddpm")] * 7)
     nomask = plan.jobs[next(e["head_key"] for e in verify if e["name"] == "h16_ptp_nomask_s0")].argv
     assert "--no-obs-mask" in nomask and "--past-tokens" not in nomask
     for e in verify:
         argv = plan.jobs[e["key"]].argv
-        ddim = e["sampler"] == "ddim10"
-        assert ("--method" in argv) == ddim and e["stem"].endswith("_ddim10") == ddim, argv
+        ddim, eta = e["sampler"].startswith("ddim10"), e["sampler"].endswith("_eta1")
+        assert ("--method" in argv) == ddim and e["stem"].endswith("_" + e["sampler"]) == ddim, argv
         if ddim:
             assert argv[argv.index("--method") + 1:argv.index("--method") + 4] == ["ddim", "--denoise-steps", "10"]
-        assert cli.parse_config(infer.Config, argv[1:]).method == ("ddim" if ddim else "ddpm")
+        parsed = cli.parse_config(infer.Config, argv[1:])
+        assert (parsed.method, parsed.eta) == ("ddim" if ddim else "ddpm", 1.0 if eta else 0.0)
     assert {e["sampler"] for e in plan.evals if e["exp"] not in ("verify", "performance")} == {"ddpm"}
     # performance: each recipe lever at each encoder seed, B = 5 as the quickstart; today's seed 0 is main's own
     perf = [e for e in plan.evals if e["exp"] == "performance"]
