@@ -16,12 +16,12 @@ NAME = "performance"
 PLAN_TASKS = ("lh_aloha",)  # the quickstart's task
 SAMPLES = 5                 # the quickstart's infer.py --samples 5
 HEAD_FRACTION = 0.5         # the head lever: half of --head-steps
-LEVERS = (  # (label, encoder folder key of RECIPE_ENCODERS, head steps fraction, sampler or None: the default)
-    ("today's quickstart", "today", 1.0, None),
-    (f"encoder: half the steps at twice the batch ({encoder.Config.batch_size * 2})", "enc_b64", 1.0, None),
-    ("encoder: half the steps", "enc_half", 1.0, None),
+LEVERS = (  # (label, encoder folder key of RECIPE_ENCODERS, head steps fraction, sampler or None: the default),
+    ("today's quickstart", "today", 1.0, None),  # cheapest first: a stopped run keeps the most levers
+    ("evaluation: DDIM in 10 steps instead of DDPM in 100", "today", 1.0, CLOSED_LOOP_SAMPLER),
     ("head: half the steps", "today", HEAD_FRACTION, None),
-    ("evaluation: DDIM in 10 steps instead of DDPM in 100", "today", 1.0, CLOSED_LOOP_SAMPLER))
+    ("encoder: half the steps", "enc_half", 1.0, None),
+    (f"encoder: half the steps at twice the batch ({encoder.Config.batch_size * 2})", "enc_b64", 1.0, None))
 
 
 def runs_of(p_runs, lever, seed):
