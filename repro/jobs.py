@@ -215,9 +215,10 @@ def head_name(cfg: head.Config) -> str:
 
 
 def eval_args(cfg: infer.Config) -> list:
-    """The infer.py command of cfg: --task, --head, --samples and --episodes, --gifs, --runs always (these last),
+    """The infer.py command of cfg: --task, --head (when given), --samples and --episodes, --gifs, --runs always (these last),
     --denoise-steps whenever DDIM samples, every other field that differs from infer.Config's default."""
-    always = ("task", "head", "samples", "episodes", "gifs", "runs") + (("denoise_steps",) * (cfg.method == "ddim"))
+    always = ("task", *("head",) * bool(cfg.head), "samples", "episodes", "gifs", "runs") + (
+        ("denoise_steps",) * (cfg.method == "ddim"))  # no --head: infer.py's default head
     return config_argv("infer.py", cfg, ("task", "head", "samples", "select", "chunk", "method", "denoise_steps",
                                          "eta", "corrupt_history"), ("episodes", "gifs", "runs"), always)
 

@@ -113,3 +113,15 @@ def test_results_md_is_what_the_committed_records_render(tmp_path):
     out = report.main(report.Config(docs=str(tmp_path)))
     committed = open(os.path.join(records.ROOT, "docs", "results.md")).read()
     assert open(out).read() == committed, "docs/results.md is stale: run `python -m repro.report` and commit it"
+
+
+def test_an_evaluation_by_hand_keeps_its_command():
+    """An evaluation run without --head (infer.py's default head, as the quickstart runs it) is recorded with a
+    command that runs it again: no empty --head, and it parses back to the same Config."""
+    import cli
+    from repro.jobs import eval_args
+    cfg = infer.Config(task="lh_aloha", samples=5)
+    argv = eval_args(cfg)
+    assert "--head" not in argv and "" not in argv
+    assert cli.parse_config(infer.Config, argv[1:]) == cfg
+    assert eval_args(replace(cfg, head="runs/x/head_a.pt"))[3:5] == ["--head", "runs/x/head_a.pt"]
