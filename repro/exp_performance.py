@@ -34,7 +34,8 @@ def head_kw(p, fraction):
 
 
 def plan(p, task):
-    for seed in range(RECIPE_SEEDS):  # seed by seed: a stopped run keeps whole pairs
+    """Each lever at encoder seeds 0 .. --seeds - 1 (at most RECIPE_SEEDS; the issue's 3: `--seeds 3`)."""
+    for seed in range(min(p.cfg.seeds, RECIPE_SEEDS)):  # seed by seed: a stopped run keeps whole pairs
         for _, lever, fraction, sampler in LEVERS:
             runs = runs_of(p.cfg.runs, lever, seed)
             kw = {"sampler": sampler} if sampler else {}

@@ -302,10 +302,11 @@ def test_experiments_plan_pairs_every_policy_and_shares_jobs(monkeypatch):
     assert {e["sampler"] for e in plan.evals if e["exp"] not in ("verify", "performance")} == {"ddpm"}
     # performance: each recipe lever at each encoder seed, B = 5 as the quickstart; today's seed 0 is main's own
     perf = [e for e in plan.evals if e["exp"] == "performance"]
-    assert len(perf) == len(exp_performance.LEVERS) * jobs.RECIPE_SEEDS and {e["samples"] for e in perf} == {5}
+    assert len(perf) == len(exp_performance.LEVERS) * min(plan.cfg.seeds, jobs.RECIPE_SEEDS) > 0
+    assert {e["samples"] for e in perf} == {5}
     assert perf[0]["runs"] == plan.cfg.runs and perf[3]["runs"] == os.path.join(plan.cfg.runs, jobs.recipe_runs("enc_half", 0))
-    b64 = plan.jobs[f"{plan.cfg.runs}/{jobs.recipe_runs('enc_b64', 1)}/lh_aloha encoder"].argv
-    assert b64[b64.index("--batch-size") + 1] == "64" and b64[b64.index("--steps") + 1] == "2500" and "--seed" in b64
+    b64 = plan.jobs[f"{plan.cfg.runs}/{jobs.recipe_runs('enc_b64', 0)}/lh_aloha encoder"].argv
+    assert b64[b64.index("--batch-size") + 1] == "64" and b64[b64.index("--steps") + 1] == "2500" and "--seed" not in b64
     # budget: the three diffusion rows again at each of BUDGETS, beside the main heads' own (shared) evals
     budget = [e for e in plan.evals if e["exp"] == "budget"]
     assert {e["task"] for e in budget} == set(jobs.BUDGET_TASKS)
