@@ -85,7 +85,12 @@ def verification_section(doc) -> list:
           f"passes a query, too many for a 2-core CPU at chunk 1 and B = 10); the same head trained with "
           f"`--no-obs-mask` (our variant: each past token also reads the frames after its time), in the same "
           f"closed loop; and an under-trained head ({UNDER_TRAINED_STEPS} steps instead of "
-          f"{doc.cfg.head_steps}) at chunk 8 with the default sampler. B = 1 is plain sampling. The closed-loop "
+          f"{doc.cfg.head_steps}) at chunk 8 with the default sampler. Then a past the observations cannot show: "
+          f"the head trained with `--hide-past-proprio` (its past tokens see no proprio, so the frames alone must "
+          f"give the past away), in closed loop with {closed_sampler.upper()}, with the same at eta = 1 "
+          f"(`infer.py --eta 1`: stochastic candidates, as the paper's code samples them with DDPM), and at the "
+          f"card's chunk 8 with {default_sampler.upper()}. The score compares normalised actions, the 0/1 gripper "
+          f"at ±1 as the paper's code keeps it. B = 1 is plain sampling. The closed-loop "
           f"heads take head seeds 1, 2 with `--only verify --seeds 3`: a cell with ± is the mean ± std over the "
           f"seeds its row names, and every pair stays within a seed.\n"]
     pooled = {(s[0], c): {} for s in verify_settings() for c in VERIFY_COMPARISONS}  # -> {which B: pairs}
