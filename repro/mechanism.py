@@ -101,9 +101,22 @@ def verify_gain(model, sched, obs, true, valid, cur, B, generator):
     pick = score.argmin(dim=1)  # (n,): infer.verify_select's pick
     chunk = ((cands[:, :, cur] - true[:, None, cur]) ** 2).mean((-1, -2))  # (n, B)
     z = lambda v: (v - v.mean(1, keepdim=True)) / (v.std(1, keepdim=True) + 1e-12)
-    return {"samples": B, "chunk_mse_picked": float(chunk[torch.arange(len(pick)), pick].mean()),
-            "chunk_mse_random": float(chunk.mean()), "chunk_mse_best": float(chunk.min(1).values.mean()),
-            "score_chunk_r": float((z(score) * z(chunk)).sum(1).div(B - 1).mean())}
+    ranks = lambda v: v.argsort(1).argsort(1).float()  # (n, B): each candidate's rank within its window
+    picked, rand, best = chunk[torch.arange(len(pick)), pick], chunk.mean(1), chunk.min(1).values  # (n,) each
+    return {"samples": B, "chunk_mse_picked": float(picked.mean()), "chunk_mse_random": float(rand.mean()),
+            "chunk_mse_best": float(best.mean()), "score_chunk_r": float((z(score) * z(chunk)).sum(1).div(B - 1).mean()),
+            "score_chunk_rank_r": float((z(ranks(score)) * z(ranks(chunk))).sum(1).div(B - 1).mean()),
+            "past_err_spread": float((score / k).std(1).mean()),  # how far the candidates' pasts differ
+            "captured": captured(picked, rand, best, generator)}
+
+
+def captured(picked, rand, best, generator, n_boot=1000):
+    """The share of the headroom (a random candidate's error minus the oracle's) the pick removes, with a 95%
+    bootstrap interval over the windows. picked, rand, best (n,) -> [share, low, high]."""
+    share = lambda i: float((rand[i] - picked[i]).sum() / (rand[i] - best[i]).sum().clamp(min=1e-12))
+    n = len(picked)
+    boot = sorted(share(torch.randint(0, n, (n,), generator=generator)) for _ in range(n_boot))
+    return [share(torch.arange(n)), boot[int(0.025 * n_boot)], boot[int(0.975 * n_boot) - 1]]
 
 
 @torch.no_grad()
@@ -186,7 +199,8 @@ def main(cfg: Config):
         if "verify" in r:
             v = r["verify"]
             print(f"{'':28s} verify B={v['samples']}: chunk picked {v['chunk_mse_picked']:.4f}, random "
-                  f"{v['chunk_mse_random']:.4f}, best {v['chunk_mse_best']:.4f}; score-chunk r {v['score_chunk_r']:+.2f}")
+                  f"{v['chunk_mse_random']:.4f}, best {v['chunk_mse_best']:.4f}; score-chunk r {v['score_chunk_r']:+.2f}"
+                  + (f"; captured {v['captured'][0]:+.0%} of the headroom" if "captured" in v else ""))
     cli.atomic_write_bytes(out, json.dumps({"config": vars(cfg), "results": results}, indent=1).encode())
     print(f"-> {out}")
 

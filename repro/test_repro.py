@@ -1099,6 +1099,10 @@ def test_mechanism_end_to_end(tiny_runs):
     v = got["verify"]  # the best of B can only beat the mean candidate, which the verified pick may or may not
     assert v["samples"] == 10 and 0 < v["chunk_mse_best"] <= v["chunk_mse_random"] and v["chunk_mse_picked"] > 0
     assert v["chunk_mse_best"] <= v["chunk_mse_picked"] and -1 <= v["score_chunk_r"] <= 1
+    share, lo, hi = v["captured"]  # (random - picked) / (random - best), inside its bootstrap interval
+    room = v["chunk_mse_random"] - v["chunk_mse_best"]
+    assert abs(share - (v["chunk_mse_random"] - v["chunk_mse_picked"]) / room) < 1e-4 and lo <= share <= hi <= 1
+    assert -1 <= v["score_chunk_rank_r"] <= 1 and v["past_err_spread"] >= 0
     assert "chunk_mse_past_actions_swapped" not in got  # no past actions in its tokens: nothing to swap
     with pytest.raises(cli.UserError, match="python head.py"):
         mechanism.main(mechanism.Config(task="lh_aloha", runs=tiny_runs, heads="nope"))
