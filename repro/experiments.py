@@ -145,21 +145,62 @@ class run_lock:
             pass
 
 
-def stop_jobs(running):
-    """Pass a Ctrl-C / SIGTERM on to the running jobs and wait for them: a training job finishes its step and
-    saves its resumable state (train.deferred_interrupt). Without this, killing experiments.py would leave its
-    jobs training on as orphans, beside whatever ran next."""
-    for proc, *_ in running.values():
+STOP_SECONDS = 120  # how long a stopped job may take to save its state before it is killed
+
+
+class LocalPool:
+    """Where the jobs run by default: child processes of this one, --jobs at a time, each with cores/jobs threads."""
+
+    def __init__(self, cfg: Config):
+        self.slots, self.threads = cfg.jobs, cfg.threads or max(1, (os.cpu_count() or 2) // cfg.jobs)
+
+    def start(self, argv, log, env):
+        """Run `python <argv>` with its output in log and env over this environment -> its handle."""
+        fh = open(log, "w")
+        # a process group of its own: a terminal's Ctrl-C reaches experiments.py alone, which passes ONE
+        # SIGTERM on (stop); a second signal would make a training job quit without saving its last steps
+        proc = subprocess.Popen([sys.executable, *argv], stdout=fh, stderr=subprocess.STDOUT,
+                                env={**os.environ, **env}, process_group=0)
+        return proc, fh, time.time()
+
+    def poll(self, handle):
+        """-> (exit code, seconds) once the job has ended, else None."""
+        proc, fh, t0 = handle
         if proc.poll() is None:
-            proc.send_signal(signal.SIGTERM)
-    for k, (proc, t0, fh, log) in running.items():
-        try:
-            proc.wait(timeout=120)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-            proc.wait()
+            return None
         fh.close()
-        print(f"[{time.strftime('%H:%M:%S')}] stopped {k} (exit {proc.returncode}; log {log})", flush=True)
+        return proc.returncode, time.time() - t0
+
+    def stop(self, running) -> dict:
+        """Pass a Ctrl-C / SIGTERM on to the running jobs and wait for them -> {key: exit code}: a training job
+        finishes its step and saves its resumable state (train.deferred_interrupt). Without this, killing
+        experiments.py would leave its jobs training on as orphans, beside whatever ran next."""
+        for proc, *_ in running.values():
+            if proc.poll() is None:
+                proc.send_signal(signal.SIGTERM)
+        for proc, fh, _ in running.values():
+            try:
+                proc.wait(timeout=STOP_SECONDS)
+            except subprocess.TimeoutExpired:
+                proc.kill()
+                proc.wait()
+            fh.close()
+        return {k: proc.returncode for k, (proc, *_) in running.items()}
+
+    def close(self):
+        pass
+
+
+def job_pool(cfg):
+    """Where the jobs run: LocalPool. A pool has slots and threads, and starts, polls and stops jobs."""
+    return LocalPool(cfg)
+
+
+def stop_jobs(pool, running):
+    """Ctrl-C / SIGTERM: the pool stops its running jobs, each saving its progress, and each is named."""
+    for k, code in pool.stop({k: handle for k, (handle, _) in running.items()}).items():
+        ended = "not started" if code is None else f"exit {code}"
+        print(f"[{time.strftime('%H:%M:%S')}] stopped {k} ({ended}; log {running[k][1]})", flush=True)
 
 
 def _raise_interrupt(signum, frame):
@@ -172,8 +213,9 @@ def log_path(runs, key):
 
 
 def run_jobs(cfg: Config, plan: Plan, ledger_path: str) -> list:
-    """Run the pending jobs, cfg.jobs at a time, in plan order as their dependencies finish. -> failed keys.
-    Ctrl-C or SIGTERM stops the running jobs too (each saves its progress) before experiments.py exits."""
+    """Run the pending jobs in the pool (job_pool), as many at a time as it has slots, in plan order as their
+    dependencies finish. -> failed keys. Ctrl-C or SIGTERM stops the running jobs too (each saves its progress)
+    before experiments.py exits."""
     pending = [k for k, j in plan.jobs.items() if not j.check()]
     print(f"{len(plan.jobs)} jobs planned, {len(plan.jobs) - len(pending)} already done, {len(pending)} to run")
     below = {k: dependents(plan, k) for k in plan.jobs}  # every job downstream of k
@@ -184,8 +226,8 @@ def run_jobs(cfg: Config, plan: Plan, ledger_path: str) -> list:
         for k in pending:
             print(f"  [{plan.jobs[k].experiment}] {plan.jobs[k].command}")
         return []
-    threads = cfg.threads or max(1, (os.cpu_count() or 2) // cfg.jobs)
-    env = {**os.environ, "OMP_NUM_THREADS": str(threads), "LP_NUM_THREADS": str(threads),
+    pool = job_pool(cfg)
+    env = {"OMP_NUM_THREADS": str(pool.threads), "LP_NUM_THREADS": str(pool.threads),
            "MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl")}
     running, failed, done_keys, t_start = {}, [], set(plan.jobs) - set(pending), time.time()
     commit_id = records.commit()  # the code every job of this run runs (a later edit is the next run's)
@@ -200,7 +242,7 @@ def run_jobs(cfg: Config, plan: Plan, ledger_path: str) -> list:
                 failed.append(k)
                 print(f"skip {k}: an input failed")
             ready = start_order(plan, [k for k in pending if all(d in done_keys for d in plan.jobs[k].deps)], waiting)
-            while ready and len(running) < cfg.jobs:
+            while ready and len(running) < pool.slots:
                 k = ready.pop(0)
                 pending.remove(k)
                 job = plan.jobs[k]
@@ -209,30 +251,24 @@ def run_jobs(cfg: Config, plan: Plan, ledger_path: str) -> list:
                     pending = requeue(plan, pending, redo_after(plan, k, done_keys))
                     print(f"[{time.strftime('%H:%M:%S')}] done meanwhile, skipped: {job.command}", flush=True)
                     continue
-                log = log_path(cfg.runs, k)
-                fh = open(log, "w")
-                argv = job_argv(job)
-                # a process group of its own: a terminal's Ctrl-C reaches experiments.py alone, which passes ONE
-                # SIGTERM on (stop_jobs); a second signal would make a training job quit without saving its last steps
-                proc = subprocess.Popen([sys.executable, os.path.join(ROOT, argv[0]), *argv[1:]], stdout=fh,
-                                        stderr=subprocess.STDOUT, env=env, process_group=0)
-                running[k] = (proc, time.time(), fh, log)
+                log, argv = log_path(cfg.runs, k), job_argv(job)
+                running[k] = (pool.start([os.path.join(ROOT, argv[0]), *argv[1:]], log, env), log)
                 how = "resume" if argv != job.argv else "start "
                 print(f"[{time.strftime('%H:%M:%S')}] {how} {job.command}  (log {log})", flush=True)
             time.sleep(0.5)
-            for k, (proc, t0, fh, log) in list(running.items()):
-                if proc.poll() is None:
+            for k, (handle, log) in list(running.items()):
+                ended = pool.poll(handle)
+                if ended is None:
                     continue
-                fh.close()
                 del running[k]
-                seconds, job = time.time() - t0, plan.jobs[k]
-                ok = proc.returncode == 0 and job.check()
+                (returncode, seconds), job = ended, plan.jobs[k]
+                ok = returncode == 0 and job.check()
                 (done_keys.add if ok else failed.append)(k)
                 if ok:  # its new artefact may make a done job stale
                     pending = requeue(plan, pending, redo_after(plan, k, done_keys))
                 n_done += 1
                 entry = {"command": job.command, "experiment": job.experiment, "seconds": round(seconds, 1),
-                         "returncode": proc.returncode, "threads": threads, "parallel_jobs": cfg.jobs,
+                         "returncode": returncode, "threads": pool.threads, "parallel_jobs": pool.slots,
                          "finished": time.strftime("%Y-%m-%d %H:%M:%S"), "commit": commit_id}
                 record(ledger_path, "jobs", {k: entry})
                 if ok:  # the small record that keeps the job's outcome once runs/ is gone
@@ -242,13 +278,14 @@ def run_jobs(cfg: Config, plan: Plan, ledger_path: str) -> list:
                       f"({n_done} finished, {left} left, {(time.time() - t_start) / 60:.1f} min so far)"
                       + ("" if ok else f": see {log}"), flush=True)
     except KeyboardInterrupt:
-        stop_jobs(running)
+        stop_jobs(pool, running)
         raise
     finally:
         signal.signal(signal.SIGTERM, old_term)
+        pool.close()
     run = {"finished": time.strftime("%Y-%m-%d %H:%M:%S"), "wall_seconds": round(time.time() - t_start, 1),
            "experiments": sorted({plan.jobs[k].experiment for k in plan.jobs}), "jobs_run": n_done,
-           "failed": failed, "parallel_jobs": cfg.jobs, "argv": sys.argv[1:], "commit": commit_id,
+           "failed": failed, "parallel_jobs": pool.slots, "argv": sys.argv[1:], "commit": commit_id,
            "cpu": records.cpu_model()}
     record(ledger_path, "invocations", [run])
     if n_done:
