@@ -40,6 +40,7 @@ Run from the repository root:
     python -m repro.experiments                               # everything (see README for the times)
     python -m repro.experiments --report                      # only rewrite docs/results.md and its figures
     python -m repro.experiments --dry-run                     # list the jobs still to run, run nothing
+    python -m repro.experiments --ray auto                    # each job a task of this machine's Ray cluster
 
 Writes  docs/records/<the artefact's path under runs/>.json (a job's record as it finishes: the command, commit,
         CPU, seconds, inputs' hashes and outcome; --runs other than runs: <runs>/records/, or --records),
@@ -47,16 +48,19 @@ Writes  docs/records/<the artefact's path under runs/>.json (a job's record as i
         (every job: command, seconds, exit code), runs/logs/<job>.log (each job's own output)
 Jobs run --jobs at a time, each with cores/jobs threads: on a small CPU two 1-thread jobs side by side
 train more steps per second in total than one 2-thread job.
+With --ray, each job is a task of --threads CPUs on a Ray cluster instead (repro/ray_runner.py), as many at
+once as its CPUs hold: the same command, log and record, on a filesystem every node shares.
 """
 from __future__ import annotations
 
+import importlib
 import json
 import os
 import signal
 import subprocess
 import sys
 import time
-from dataclasses import replace
+from dataclasses import dataclass, field, replace
 
 import cli
 import train
@@ -65,6 +69,18 @@ from repro.jobs import (TASKS, VARIANT_TASKS, Config, Job, Plan, build_plan, can
                         check_plan_flags, parse_list, read_json, row_names)
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))  # the repository: where the stage scripts are
+
+
+@dataclass
+class RunConfig(Config):
+    __doc__ = Config.__doc__  # --help's description
+    ray: str = field(default="", metadata={"help": "run every job as a task of the Ray cluster at this address "
+                                                   "('auto', host:port, ray://host:port; 'local' starts one on "
+                                                   "this machine), asking --threads CPUs (0: 1) a task; the "
+                                                   "cluster's CPUs, not --jobs, set how many run at once. Every "
+                                                   "node must see this checkout, the working directory and "
+                                                   "--runs at the same paths (a shared filesystem); empty: "
+                                                   "run the jobs on this machine"})
 
 
 # ------------------------------------------------------------------------------------------- RUNNING
@@ -192,8 +208,12 @@ class LocalPool:
 
 
 def job_pool(cfg):
-    """Where the jobs run: LocalPool. A pool has slots and threads, and starts, polls and stops jobs."""
-    return LocalPool(cfg)
+    """Where the jobs run: LocalPool, or with --ray the tasks of a Ray cluster (repro/ray_runner.py, imported only
+    then). A pool has slots and threads, and starts, polls and stops jobs."""
+    if not getattr(cfg, "ray", ""):  # a plain jobs.Config (the tests, report.py's plan) has no --ray
+        return LocalPool(cfg)
+    from repro import ray_runner
+    return ray_runner.RayPool(cfg.ray, cfg.threads or 1, STOP_SECONDS)
 
 
 def stop_jobs(pool, running):
@@ -226,7 +246,7 @@ def run_jobs(cfg: Config, plan: Plan, ledger_path: str) -> list:
         for k in pending:
             print(f"  [{plan.jobs[k].experiment}] {plan.jobs[k].command}")
         return []
-    pool = job_pool(cfg)
+    pool = job_pool(cfg)  # before the SIGTERM handler below: ray.init installs one of its own
     env = {"OMP_NUM_THREADS": str(pool.threads), "LP_NUM_THREADS": str(pool.threads),
            "MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl")}
     running, failed, done_keys, t_start = {}, [], set(plan.jobs) - set(pending), time.time()
@@ -355,6 +375,8 @@ def main(cfg: Config):
     cli.check_range("--threads", cfg.threads, 0, 64)
     cli.check_writable(cfg.runs)
     report.check_docs_writable(cfg)  # now, not after hours of jobs
+    if getattr(cfg, "ray", "") and not (cfg.dry_run or cfg.report):
+        importlib.import_module("repro.ray_runner")  # is ray installed? now, not after the plan is built
     ledger_path = os.path.join(cfg.runs, "experiments.json")
     failed = []
     if cfg.dry_run:
@@ -371,4 +393,4 @@ def main(cfg: Config):
 
 if __name__ == "__main__":
     sys.argv[0] = "python -m repro.experiments"  # argparse names the command in --help as it is typed
-    cli.run_main(main, cli.parse_config(Config))
+    cli.run_main(main, cli.parse_config(RunConfig))
