@@ -741,11 +741,12 @@ def test_report_verification_pools_the_closed_loop_head_seeds(tmp_path, monkeypa
             ("h16_ptp_nomask", "random"): [0, 0, 0, 0]}                      # 4 episodes, the same at every seed
     os.makedirs(os.path.join(runs, "lh_aloha"))
     verify = [e for e in plan.evals if e["exp"] == "verify" and e["task"] == "lh_aloha"]
-    assert sorted({e["name"] for e in verify}) == ["h16_ptp_nomask_s0", "h16_ptp_nomask_s1", "h16_ptp_nomask_s2",
-                                                   "h16_ptp_s0", "h16_ptp_s0_1000steps", "h16_ptp_s1", "h16_ptp_s2"]
+    assert sorted({e["name"] for e in verify}) == ["h16_ptp_hideprop_s0", "h16_ptp_nomask_s0", "h16_ptp_nomask_s1",
+                                                   "h16_ptp_nomask_s2", "h16_ptp_s0", "h16_ptp_s0_1000steps",
+                                                   "h16_ptp_s1", "h16_ptp_s2"]
     for e in verify:
         kind, seed = e["name"].rsplit("_s", 1)
-        if seed == "0_1000steps" or e["name"] == "h16_ptp_nomask_s2":
+        if seed == "0_1000steps" or e["name"] in ("h16_ptp_nomask_s2", exp_verify.HIDDEN):
             continue                                                          # not run
         w = wins[kind, 1 if e["samples"] == 1 else e["select"]]
         eps = [{"seed": i, "success": x, "outcome": "success" if x else "never at the centre"} for i, x in enumerate(w)]
