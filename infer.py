@@ -251,7 +251,9 @@ def query(cfg: Config, st, ti, idx, t, model, sched, hc):
     st.run.query_s += time.perf_counter() - q0
     st.run.n_queries += 1
     st.run.episode_queries += len(idx)
-    st.chosen[ti] = cand[torch.arange(len(idx), device=ti.device), pick, To - 1:To - 1 + cfg.chunk]
+    plan = cand[torch.arange(len(idx), device=ti.device), pick, To - 1:]      # (n, F+1, A): from step t on
+    st.chosen[ti] = plan[:, :cfg.chunk]
+    variants.note_plan(st.run, ti, plan, cfg.chunk)                           # ours: does the pick switch plans?
 
 
 def step_envs(cfg: Config, st, pool, seeds, ti, idx, t, stats):
@@ -321,7 +323,8 @@ def save_results(cfg: Config, path, head_hash, ckpt, run, quiet=False) -> dict:
                "rollouts_hash": cli.file_hash(stem + ".npz"), "head_config": ckpt["config"], "success_rate": k / N,
                "ci95": [lo, hi], "episodes": result,
                "query_ms_batched": 1000 * run.query_s / max(1, run.n_queries),
-               "query_ms_per_episode": 1000 * run.query_s / max(1, run.episode_queries)}
+               "query_ms_per_episode": 1000 * run.query_s / max(1, run.episode_queries),
+               "plan_change": variants.plan_change(run)}
     cli.atomic_write_bytes(stem + ".json", json.dumps(summary, indent=1).encode())
     if not quiet:
         print(f"{cfg.task} {head_name} B={cfg.samples} select={cfg.select} chunk={cfg.chunk}: success "

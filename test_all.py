@@ -911,6 +911,20 @@ def test_verify_select_skips_untrained_tokens():
     assert infer.verify_select(cand, executed, torch.ones(1, 3, dtype=torch.bool)).item() == 1
 
 
+def test_note_plan_measures_the_switch_on_the_shared_steps():
+    from types import SimpleNamespace
+    run = SimpleNamespace(done_act=torch.zeros(3, 10, 2))     # 3 episodes
+    plan = torch.arange(5.0)[None, :, None].expand(2, 5, 2)   # (n, F+1, A): the action at step t+k is t+k
+    variants.note_plan(run, torch.tensor([0, 2]), plan, 2)   # first queries: nothing to compare with
+    assert variants.plan_change(run) is None
+    later = plan + 2                                          # the same plan, 2 steps on: no switch ...
+    later[1, :3] += torch.tensor([[0.0], [3.0], [0.0]])      # ... but episode 2 moves one shared step by 3
+    variants.note_plan(run, torch.tensor([0, 2]), later, 2)
+    assert math.isclose(variants.plan_change(run), (0 + math.sqrt(9 / 3)) / 2, rel_tol=1e-6)
+    variants.note_plan(run, torch.tensor([1]), plan[:1], 5)  # chunk >= the plan: no shared step, no change
+    assert run.plan_change[1] == 2
+
+
 def test_tiny_end_to_end_artefacts(tiny_runs):
     d = os.path.join(tiny_runs, "lh_aloha")
     demos = data.load_demos(os.path.join(d, "demos.npz"), images=True)

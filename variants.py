@@ -8,6 +8,7 @@ seams, and the core names none of them but where it calls this module:
   the zeroed inputs of the tokens without a loss (--zero-unsupervised), every observation read by every
   action token (--no-obs-mask), the given past (infer.py --past-given) and the untrained slots kept
   (repro/mechanism.py).
+Beside them, one measurement of a rollout: how far the chosen plan moves between queries (note_plan).
 The flags live in HeadVariants and EvalVariants, which head.Config and infer.Config inherit. A head's
 checkpoint stores its denoiser as VariantConfig (the keys it always had); build_denoiser rebuilds it.
 
@@ -130,6 +131,31 @@ def corrupt(ct, valid, mode, s, gens):
         valid = valid & ~old
     return seen, valid
 
+
+
+def note_plan(run, ti, plan, chunk):
+    """Ours, for verification: how far each query's chosen plan moves from the one before it, on the steps
+    both cover. A random pick among B candidates can switch plans from one query to the next; a pick that
+    must agree with the executed past should keep to one (B = 1 gives sampling's own jitter, the control).
+    plan (n, F+1, A) normalised actions from the query's step on; adds each episode's RMS difference over the
+    F+1-chunk shared steps to run.plan_change = [sum, count]."""
+    shared = plan.shape[1] - chunk
+    if shared <= 0:
+        return
+    if not hasattr(run, "plans"):  # (N, F+1, A): each episode's last chosen plan, NaN before its first query
+        run.plans, run.plan_change = torch.full((run.done_act.shape[0], *plan.shape[1:]), float("nan")), [0.0, 0]
+    prev = run.plans[ti.cpu(), chunk:].to(plan.device)                         # (n, shared, A), the same steps
+    d = (plan[:, :shared] - prev).pow(2).mean((1, 2)).sqrt()                   # (n,) NaN: no previous plan
+    seen = ~torch.isnan(d)
+    run.plan_change[0] += float(d[seen].sum())
+    run.plan_change[1] += int(seen.sum())
+    run.plans[ti.cpu()] = plan.detach().cpu()
+
+
+def plan_change(run):
+    """The mean of note_plan's differences over a rollout's queries, or None (chunk too long, no queries)."""
+    total, n = getattr(run, "plan_change", (0.0, 0))
+    return total / n if n else None
 
 # ------------------------------------------------------------------- SEAM 2: THE DENOISER'S INPUT
 @dataclass
