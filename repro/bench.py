@@ -678,7 +678,7 @@ def table_rows(rep: dict, hs: tuple) -> list:
     for task, r in rep["environment"].items():
         rows.append(("env", f"{task} step + 64-px render", f"{r['steps_per_s']:,.0f} steps/s",
                      f"target >= 500: {verdict(r['steps_per_s'] >= 500)}"))
-    rows += peer_rows(rep["peers"]) + machine_rows(rep["machine"])
+    rows += peer_rows(rep["peers"]) + machine_rows(rep["roofline"])
     rows += lever_rows(rep["levers"]) if "levers" in rep else []
     for stage in ("demos", "encoder", "cache", "head", "eval"):
         s = rep["stages"][stage]
@@ -767,7 +767,7 @@ def main(cfg: Config, given=()) -> dict:
     sections = [("caching", lambda: caching(cfg, hs)), ("verification", lambda: verification(cfg)),
                 ("rolling_buffer", lambda: rolling_buffer(cfg)), ("environment", lambda: environment(cfg)),
                 ("stages", lambda: stages(cfg)), ("peers", lambda: peer_comparison(cfg)),
-                ("machine", lambda: machine(cfg))] + ([("levers", lambda: levers(cfg))] if cfg.levers else [])
+                ("roofline", lambda: machine(cfg))] + ([("levers", lambda: levers(cfg))] if cfg.levers else [])
     for name, fn in sections:
         t1 = time.time()
         rep[name] = fn()

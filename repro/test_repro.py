@@ -125,9 +125,10 @@ def test_bench_quick_writes_every_section(bench_quick):
     assert re.fullmatch(r"\d{4}-\d\d-\d\d \d\d:\d\d", saved["finished"])  # the report dates its rows by it
     assert saved["table"] == json.loads(json.dumps(bench.table_rows(saved, (16,))))   # the table is the JSON's
     tags = {"caching": "caching", "verification": "verify", "rolling_buffer": "rolling", "environment": "env",
-            "stages": "stages", "peers": "peers", "machine": "machine"}  # JSON section -> its rows' tag in the table
+            "stages": "stages", "peers": "peers", "roofline": "machine"}  # JSON section -> its rows' tag in the table
     for section, tag in tags.items():
         assert section in saved and any(row[0] == tag for row in saved["table"]), section
+    assert {"threads", "cores", "load_at_start"} <= set(saved["machine"])  # the host, which the report cites
 
     def numbers(x):
         if isinstance(x, dict):
