@@ -259,8 +259,9 @@ def query(cfg: Config, st, ti, idx, t, model, sched, hc):
 def step_envs(cfg: Config, st, pool, seeds, ti, idx, t, stats):
     """Run action t % chunk of each live episode's chunk; record the ended episodes."""
     a_norm = st.chosen[ti, t % cfg.chunk]                                                    # (n, A)
-    st.run.done_act[ti, t] = a_norm
     act = data.unnormalize(a_norm, stats["action"]).cpu().numpy()
+    act, a_norm = variants.executed(cfg, st, seeds, idx, act, a_norm, stats["action"])       # ours: --action-noise
+    st.run.done_act[ti, t] = a_norm                                                          # what was done
     for j, i in enumerate(idx):
         st.obs[i], _, terminated, truncated, info = pool[i].step(act[j])
         if i in st.run.frames:

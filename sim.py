@@ -31,6 +31,7 @@ import numpy as np
 CONTROL_DT = 0.1                  # seconds per control step (10 Hz)
 PHYSICS_DT = 0.004
 SUBSTEPS = round(CONTROL_DT / PHYSICS_DT)
+HAND_DIMS, GRIP = 4, 3  # a hand's action is [x, y, z, grip]: 4 numbers, the gripper command at index 3
 MAX_SPEED = 0.4                   # m/s: a target farther than MAX_SPEED * CONTROL_DT is approached over several steps
 FINGER_OPEN = 0.035               # half-gap between the finger pads when open (m)
 FINGER_MAX = 0.04                 # each finger's joint range: [0, FINGER_MAX] (m)
@@ -129,7 +130,7 @@ class Env:
         self._hand_body = [m.body(h).id for h in self.hands]
         self._finger_qadr = [m.jnt_qposadr[m.joint(f"{h}_fl").id] for h in self.hands]
         self._grip_act = [m.actuator(f"{h}_grip").id for h in self.hands]
-        self.action_dim = 4 * len(self.hands)
+        self.action_dim = HAND_DIMS * len(self.hands)
         self.proprio_dim = 4 * len(self.hands)
         self.action_low = np.tile(np.r_[WORKSPACE_LO, 0.0], len(self.hands)).astype(np.float32)
         self.action_high = np.tile(np.r_[WORKSPACE_HI, 1.0], len(self.hands)).astype(np.float32)
@@ -166,15 +167,15 @@ class Env:
         return self._obs(), self._info()
 
     def step(self, action):
-        a = np.clip(np.asarray(action, dtype=np.float64).reshape(len(self.hands), 4),
-                    self.action_low.reshape(-1, 4), self.action_high.reshape(-1, 4))
+        a = np.clip(np.asarray(action, dtype=np.float64).reshape(len(self.hands), HAND_DIMS),
+                    self.action_low.reshape(-1, HAND_DIMS), self.action_high.reshape(-1, HAND_DIMS))
         d = self.data
         start = d.mocap_pos[self._mocap].copy()                        # (n_hands, 3)
         delta = a[:, :3] - start
         dist = np.linalg.norm(delta, axis=1, keepdims=True)
         step_max = MAX_SPEED * CONTROL_DT
         end = start + delta * np.minimum(1.0, step_max / np.maximum(dist, 1e-9))
-        d.ctrl[self._grip_act] = a[:, 3] * FINGER_OPEN
+        d.ctrl[self._grip_act] = a[:, GRIP] * FINGER_OPEN
         for k in range(SUBSTEPS):                                       # move the targets smoothly
             d.mocap_pos[self._mocap] = start + (end - start) * (k + 1) / SUBSTEPS
             mujoco.mj_step(self.model, d)

@@ -925,6 +925,28 @@ def test_note_plan_measures_the_switch_on_the_shared_steps():
     assert run.plan_change[1] == 2
 
 
+def test_action_noise_is_correlated_per_episode_and_spares_the_gripper():
+    from types import SimpleNamespace
+    stats = {"min": np.full(8, -0.5), "max": np.full(8, 0.5)}
+    act = np.zeros((2, 8))                                   # two hands: [x, y, z, grip] each
+    off = SimpleNamespace(action_noise=0.0)
+    a_norm = torch.zeros(2, 8)
+    assert variants.executed(off, SimpleNamespace(), [5, 6], [0, 1], act, a_norm, stats)[1] is a_norm  # off: as planned
+
+    def drift(seeds, idx, steps=400):
+        st, cfg, out = SimpleNamespace(), SimpleNamespace(action_noise=0.01), []
+        for _ in range(steps):
+            done, done_norm = variants.executed(cfg, st, seeds, idx, act[:len(idx)], a_norm[:len(idx)], stats)
+            assert torch.allclose(done_norm, data.normalize(torch.as_tensor(done, dtype=torch.float32), stats))
+            out.append(done)
+        return np.stack(out)                                 # (steps, n, 8) metres
+    d = drift([5, 6], [0, 1])
+    assert np.all(d[..., [3, 7]] == 0)                       # the gripper commands as planned
+    x = d[:, 0, 0]
+    assert 0.005 < x.std() < 0.02 and np.corrcoef(x[1:], x[:-1])[0, 1] > 0.7   # std 0.01 m, correlated in time
+    assert np.array_equal(drift([6], [0])[:, 0], d[:, 1])   # episode 6's noise does not depend on the batch
+
+
 def test_tiny_end_to_end_artefacts(tiny_runs):
     d = os.path.join(tiny_runs, "lh_aloha")
     demos = data.load_demos(os.path.join(d, "demos.npz"), images=True)
@@ -1334,6 +1356,7 @@ BAD_INPUT = [  # (script, arguments, runs variant, words the one-line error must
     ("infer.py", "--history 1", "ok", "--history"),
     ("infer.py", "--seed -1", "ok", "--seed must be >= 0"),
     ("infer.py", "--past-given --samples 3", "ok", "pass --samples 1, not --samples 3"),
+    ("infer.py", "--action-noise 0.5", "ok", "--action-noise"),
     ("infer.py", "", "ok", "make it with: python head.py --task lh_aloha --history 16"),
     ("infer.py", "--head {root}/other/head_lh_square.pt", "ok", "a head for task 'lh_square', not --task 'lh_aloha'"),
     ("infer.py", "--history 2 --head {runs}/lh_aloha/head_h4_ptp_w16_l1_nh2_s0.pt", "ok", "--history 4, not --history 2"),

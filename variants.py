@@ -8,7 +8,8 @@ seams, and the core names none of them but where it calls this module:
   the zeroed inputs of the tokens without a loss (--zero-unsupervised), every observation read by every
   action token (--no-obs-mask), the given past (infer.py --past-given) and the untrained slots kept
   (repro/mechanism.py).
-Beside them, one measurement of a rollout: how far the chosen plan moves between queries (note_plan).
+Beside them, at test time: noisy execution (infer.py --action-noise, executed), and one measurement of a
+rollout, how far the chosen plan moves between queries (note_plan).
 The flags live in HeadVariants and EvalVariants, which head.Config and infer.Config inherit. A head's
 checkpoint stores its denoiser as VariantConfig (the keys it always had); build_denoiser rebuilds it.
 
@@ -21,10 +22,14 @@ import numpy as np
 import torch
 
 import cli
+import data
 import diffusion
 import policy
+import sim
 
 NUISANCE_STREAM = 7  # episode_nuisance's generator: (this, the episode's seed), apart from the env's and the demos'
+EXEC_NOISE_STREAM = 11  # --action-noise's generator: (this, the episode's seed), apart from the policy's
+EXEC_NOISE_RHO = 0.9    # --action-noise's AR(1) correlation a control step: it drifts over about a second at 10 Hz
 
 
 @dataclass
@@ -51,6 +56,10 @@ class EvalVariants:
     past_given: bool = field(default=False, metadata={
         "help": "diagnostic: at every denoising step the past slots hold the executed actions noised to that "
                 "step (a no-PTP head's training input), closing its train/test gap"})
+    action_noise: float = field(default=0.0, metadata={
+        "help": "noisy execution: temporally correlated noise (AR(1), correlation 0.9 a step) of this std in "
+                "metres on every executed tool-centre target, so what is done differs from what was planned; "
+                "the verifier compares with what was done (0: off)"})
 
 
 def check_head(cfg):
@@ -58,6 +67,7 @@ def check_head(cfg):
 
 
 def check_eval(cfg):
+    cli.check_range("--action-noise", cfg.action_noise, 0.0, 0.05)
     if cfg.past_given and cfg.samples > 1:  # every candidate's past slots would be the given actions
         raise cli.UserError(f"--past-given gives every candidate the executed past, so verification has nothing "
                             f"to pick by; pass --samples 1, not --samples {cfg.samples}")
@@ -73,9 +83,9 @@ def head_name_parts(cfg):
     return mid, f"_nz{cfg.nuisance}" if getattr(cfg, "nuisance", 0) else ""
 
 
-def eval_name_part(cfg):  # infer.output_stem's part for our diagnostics: _shuffle, _pastgiven
+def eval_name_part(cfg):  # infer.output_stem's part for our diagnostics: _shuffle, _pastgiven, _actnoise0.005
     extra = "" if cfg.corrupt_history == EvalVariants.corrupt_history else f"_{cfg.corrupt_history}"
-    return extra + ("_pastgiven" if cfg.past_given else "")
+    return extra + ("_pastgiven" if cfg.past_given else "") + (f"_actnoise{cfg.action_noise:g}" if cfg.action_noise else "")
 
 
 # ------------------------------------------------------------------- SEAM 1: THE OBSERVATION FEATURES
@@ -156,6 +166,25 @@ def plan_change(run):
     """The mean of note_plan's differences over a rollout's queries, or None (chunk too long, no queries)."""
     total, n = getattr(run, "plan_change", (0.0, 0))
     return total / n if n else None
+
+
+def executed(cfg, st, seeds, idx, act, a_norm, stats):
+    """--action-noise: what the live episodes idx really execute. act (n, A) planned targets in metres, a_norm
+    the same normalised -> (act, a_norm) with each episode's AR(1) noise on its tool-centre targets (the gripper
+    commands as planned), or both unchanged when the flag is off. The noise of episode i comes from its own
+    generator, seeded by (EXEC_NOISE_STREAM, its seed), so it does not depend on the batch."""
+    if not cfg.action_noise:
+        return act, a_norm
+    if not hasattr(st, "exec_noise"):
+        st.exec_noise = np.zeros((len(seeds), act.shape[1]))                     # (N, A), 0 before the first step
+        st.exec_gens = [np.random.default_rng([EXEC_NOISE_STREAM, int(sd)]) for sd in seeds]
+    positions = np.arange(act.shape[1]) % sim.HAND_DIMS != sim.GRIP             # (A,) x, y, z of every hand
+    rho = EXEC_NOISE_RHO
+    for i in idx:  # stationary AR(1): std cfg.action_noise at every step
+        e = st.exec_gens[i].standard_normal(act.shape[1]) * positions
+        st.exec_noise[i] = rho * st.exec_noise[i] + np.sqrt(1 - rho ** 2) * cfg.action_noise * e
+    done = act + st.exec_noise[idx]
+    return done, data.normalize(torch.as_tensor(done, dtype=a_norm.dtype, device=a_norm.device), stats)
 
 # ------------------------------------------------------------------- SEAM 2: THE DENOISER'S INPUT
 @dataclass
