@@ -12,33 +12,42 @@ NAME = "verify"
 PLAN_TASKS = TASKS  # the tasks it runs on
 
 SAMPLES = (1, 3, 5, 10)              # verification budgets
-UNDER_TRAINED_STEPS = 1000           # the "under-trained checkpoint" of the verification experiment
+UNDER_TRAINED_STEPS = 1000           # the "under-trained checkpoint" of the verification experiment: 25%
 UNDER_TRAINED = f"h16_ptp_s0_{UNDER_TRAINED_STEPS}steps"
+CONSTRAINED_STEPS = (200, 400)       # constrained compute: 5% and 10% of the head's steps besides the 25% above
 HIDDEN = "h16_ptp_hideprop_s0"       # head.py --hide-past-proprio: a past the observations cannot show
+STRIDE1 = "h16_ptp_st1_s0"           # head.py --subsample 1: past tokens at consecutive steps, as the paper's code
 STOCHASTIC = (*CLOSED_LOOP_SAMPLER, 1.0)  # DDIM-10 with eta = 1: DDPM-like stochastic candidates in 10 steps
-VERIFY_SETTINGS = (  # verify's evals, in the report's order: (label, head, chunk, sampler, budgets B)
-    ("closed loop", "h16_ptp_s0", 1, CLOSED_LOOP_SAMPLER, SAMPLES),
-    ("closed loop, no obs mask", "h16_ptp_nomask_s0", 1, CLOSED_LOOP_SAMPLER, SAMPLES),  # head.py --no-obs-mask
-    ("under-trained", UNDER_TRAINED, 8, DEFAULT_SAMPLER, SAMPLES),
-    ("past proprio hidden, closed loop", HIDDEN, 1, CLOSED_LOOP_SAMPLER, SAMPLES),
-    ("past proprio hidden, closed loop", HIDDEN, 1, STOCHASTIC, SAMPLES),
-    ("past proprio hidden", HIDDEN, 8, DEFAULT_SAMPLER, SAMPLES))  # the card's own chunk and sampler
+NOISE = 0.005  # infer.py --action-noise (m): what is done drifts from the plan; a few times the expert's own
+               # route noise, under the nut's 6.75 mm hole slack
+VERIFY_SETTINGS = (  # verify's evals, in the report's order: (label, head, chunk, sampler, budgets B, action noise)
+    ("closed loop", "h16_ptp_s0", 1, CLOSED_LOOP_SAMPLER, SAMPLES, 0.0),
+    ("closed loop, no obs mask", "h16_ptp_nomask_s0", 1, CLOSED_LOOP_SAMPLER, SAMPLES, 0.0),  # --no-obs-mask
+    *((f"under-trained, {round(100 * n / 4000)}% of the steps", f"h16_ptp_s0_{n}steps", 8, DEFAULT_SAMPLER, SAMPLES,
+       0.0) for n in (*CONSTRAINED_STEPS, UNDER_TRAINED_STEPS)),
+    ("past proprio hidden, closed loop", HIDDEN, 1, CLOSED_LOOP_SAMPLER, SAMPLES, 0.0),
+    ("past proprio hidden, closed loop", HIDDEN, 1, STOCHASTIC, SAMPLES, 0.0),
+    ("past proprio hidden", HIDDEN, 8, DEFAULT_SAMPLER, SAMPLES, 0.0),  # the card's own chunk and sampler
+    ("noisy execution", "h16_ptp_s0", 8, DEFAULT_SAMPLER, SAMPLES, NOISE),
+    ("noisy execution, closed loop", "h16_ptp_s0", 1, CLOSED_LOOP_SAMPLER, SAMPLES, NOISE),
+    ("the paper code's verifier: s = 1, closed loop", STRIDE1, 1, STOCHASTIC, SAMPLES, 0.0))
 VERIFY_SEEDED = ("h16_ptp_s0", "h16_ptp_nomask_s0")  # the closed-loop pair takes --seeds (seed N: _sN); the
-                                     # under-trained head stays seed 0's
+                                     # other heads stay seed 0's
 HEADS = {"h16_ptp_s0": {}, "h16_ptp_nomask_s0": dict(no_obs_mask=True),  # a setting's head -> head.Config fields
-         UNDER_TRAINED: dict(steps=UNDER_TRAINED_STEPS, name=UNDER_TRAINED), HIDDEN: dict(hide_past_proprio=True)}
-
+         **{f"h16_ptp_s0_{n}steps": dict(steps=n, name=f"h16_ptp_s0_{n}steps")
+            for n in (*CONSTRAINED_STEPS, UNDER_TRAINED_STEPS)},
+         HIDDEN: dict(hide_past_proprio=True), STRIDE1: dict(subsample=1)}
 
 def plan(p, task):
     """Each setting of VERIFY_SETTINGS at each budget B, the PTP pick and (B > 1) the random one; the closed-loop
     pair at each of --seeds."""
     p.head(task, NAME, 16)  # the shared PTP h16 head first, as every experiment but main and scale
-    for _, name, chunk, sampler, budgets in VERIFY_SETTINGS:
-        for seed in range(p.cfg.seeds if name in VERIFY_SEEDED else 1):
+    for _, name, chunk, sampler, budgets, noise in VERIFY_SETTINGS:
+        for seed in range(p.cfg.seeds if name in VERIFY_SEEDED and not noise else 1):
             h = p.head(task, NAME, 16, seed=seed, **HEADS[name])
             for b in budgets:
                 for sel in ("ptp", "random") if b > 1 else ("ptp",):
-                    p.eval(task, NAME, h, samples=b, select=sel, chunk=chunk, sampler=sampler)
+                    p.eval(task, NAME, h, samples=b, select=sel, chunk=chunk, sampler=sampler, action_noise=noise)
 
 
 VERIFY_COMPARISONS = ("PTP pick against random pick", "PTP pick against B = 1 (plain sampling; at B = 5 the paper "
@@ -71,9 +80,9 @@ def groups_line(groups) -> str:
 
 
 def verify_settings() -> list:
-    """[(label, head name, chunk, sampler name, budgets B)]: jobs.VERIFY_SETTINGS as the report names them."""
+    """[(label, head name, chunk, sampler name, budgets B, noise)]: VERIFY_SETTINGS as the report names them."""
     return [(f"{label}, {infer.sampler_name(*sm).upper()}" if chunk == 1 else label, name, chunk,
-             infer.sampler_name(*sm), budgets) for label, name, chunk, sm, budgets in VERIFY_SETTINGS]
+             infer.sampler_name(*sm), budgets, noise) for label, name, chunk, sm, budgets, noise in VERIFY_SETTINGS]
 
 
 def verification_section(doc) -> list:
@@ -84,12 +93,19 @@ def verification_section(doc) -> list:
           f"{closed_sampler.upper()}: the default sampler, {default_sampler.upper()}, costs 10x as many denoiser "
           f"passes a query, too many for a 2-core CPU at chunk 1 and B = 10); the same head trained with "
           f"`--no-obs-mask` (our variant: each past token also reads the frames after its time), in the same "
-          f"closed loop; and an under-trained head ({UNDER_TRAINED_STEPS} steps instead of "
-          f"{doc.cfg.head_steps}) at chunk 8 with the default sampler. Then a past the observations cannot show: "
+          f"closed loop; and under-trained heads (constrained compute, the paper's setting: "
+          f"{', '.join(map(str, (*CONSTRAINED_STEPS, UNDER_TRAINED_STEPS)))} steps instead of {doc.cfg.head_steps}) "
+          f"at chunk 8 with the default sampler. Then a past the observations cannot show: "
           f"the head trained with `--hide-past-proprio` (its past tokens see no proprio, so the frames alone must "
           f"give the past away), in closed loop with {closed_sampler.upper()}, with the same at eta = 1 "
           f"(`infer.py --eta 1`: stochastic candidates, as the paper's code samples them with DDPM), and at the "
-          f"card's chunk 8 with {default_sampler.upper()}. The score compares normalised actions, the 0/1 gripper "
+          f"card's chunk 8 with {default_sampler.upper()}. Then noisy execution (`infer.py --action-noise {NOISE:g}`: "
+          f"AR(1) noise of {1000 * NOISE:g} mm on every executed target, so what was done is not what was "
+          f"planned, and the verifier compares with what was done), at chunk 8 and in closed loop. Last, the "
+          f"verifier as the paper's code runs it: a head trained at s = 1 (`head.py --subsample 1`), whose past "
+          f"tokens are the last 15 executed actions, in closed loop with stochastic candidates (eta = 1). "
+          f"A cell's plan change is the RMS distance between consecutive queries' chosen plans on the steps "
+          f"both cover (normalised actions): does a pick keep to one plan? The score compares normalised actions, the 0/1 gripper "
           f"at ±1 as the paper's code keeps it. B = 1 is plain sampling. The closed-loop "
           f"heads take head seeds 1, 2 with `--only verify --seeds 3`: a cell with ± is the mean ± std over the "
           f"seeds its row names, and every pair stays within a seed.\n"]
@@ -110,14 +126,15 @@ def verification_task(doc, task):
     """One task's verification table, pairs, outcomes and figure -> (markdown lines, {(setting, comparison): pairs}).
     A closed-loop setting's head seeds (VERIFY_SEEDED) pool: a cell is the mean over the seeds that exist, pairs
     stay within a seed, and the episodes of every seed count in the outcomes."""
-    rows, series, outcomes, pairs, lines = [], {}, {}, {}, []
+    rows, changes, series, outcomes, pairs, lines = [], [], {}, {}, {}, []
     picked = {}  # head name -> {seed: its PTP pick at each B}: the mask's own comparison, at the same seed and B
-    for setting, name, chunk, sampler, budgets in verify_settings():
-        seeds = range(REPORT_SEEDS if name in VERIFY_SEEDED else 1)
+    for setting, name, chunk, sampler, budgets, noise in verify_settings():
+        seeds = range(REPORT_SEEDS if name in VERIFY_SEEDED and not noise else 1)
         got = {s: {sel: [doc.R.get(task=task, exp="verify", name=seeded(name, s), chunk=chunk, samples=b,
-                                   sampler=sampler, select="ptp" if b == 1 else sel) for b in budgets]
+                                   sampler=sampler, select="ptp" if b == 1 else sel, action_noise=noise)
+                         for b in budgets]
                    for sel in ("ptp", "random")} for s in seeds}
-        picked[name] = {s: g["ptp"] for s, g in got.items()}
+        picked.setdefault(name, {s: g["ptp"] for s, g in got.items()})  # the first setting of each head
         for g in got.values():  # each seed's pairs, pooled group by group
             for c, groups in verify_pairs(g, budgets).items():
                 for which, ps in groups.items():
@@ -133,11 +150,16 @@ def verification_task(doc, task):
             series[f"{setting}, {sel}"] = [(b, float(np.mean(r)) if r else None) for b, r in rates.items()]
             rows.append([setting if n == 1 else f"{setting} ({n} seeds)", sel] + [
                 "" if b not in rates else rate_cell(rates[b]) for b in SAMPLES])
+            changes.append(rows[-1][:2] + [change_cell([g[sel][i] for g in got.values()]) for i in range(len(budgets))])
     masked, unmasked = picked["h16_ptp_s0"], picked["h16_ptp_nomask_s0"]
     both = [pair for s in masked if s in unmasked for pair in zip(masked[s], unmasked[s])]
     lines.append(f"- the observation mask against none, PTP pick, every B, seed by seed: {paired_line(both)}\n")
     md = [f"**{TASK_TITLE[task]}**\n", table(["setting", "pick"] + [f"B={b}" for b in SAMPLES], rows) + "\n",
           "Paired by seed:\n\n" + "".join(lines)]
+    if any(c != "—" for row in changes for c in row[2:]):
+        md.append("\nPlan change, the RMS distance between consecutive queries' chosen plans on the steps both "
+                  "cover (normalised actions; B = 1: sampling's own jitter, the control):\n\n"
+                  + table(["setting", "pick"] + [f"B={b}" for b in SAMPLES], changes) + "\n")
     if any(r for rs in outcomes.values() for r in rs):
         md.append("\nHow the episodes ended, each pick's B > 1 pooled (does a pick remove the memory failures, "
                   "WRONG ..., or the manipulation ones?):\n\n" + outcome_table(outcomes, first="setting") + "\n")
@@ -145,6 +167,12 @@ def verification_task(doc, task):
         plots.lines(doc.fig(f"verify_{task}"), f"Verification budget: {TASK_TITLE[task]}", series, "samples B")
         md.append(f"![verify {task}](fig_verify_{task}.png)\n")
     return md, pairs
+
+
+def change_cell(results) -> str:
+    """The evals of one cell (one per head seed, None: missing) -> the mean of their plan_change, or '—'."""
+    got = [r["plan_change"] for r in results if r and r.get("plan_change") is not None]
+    return f"{np.mean(got):.3f}" if got else "—"
 
 
 def rate_cell(rates) -> str:

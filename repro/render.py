@@ -45,6 +45,7 @@ class Results:
         return self.record(key) is not None
 
     def find(self, **want):
+        want = {"action_noise": 0.0, **want}  # asked for without noise: the eval that executes as planned
         for e in self.plan.evals:
             if all(e[k] == v for k, v in want.items()):
                 return e

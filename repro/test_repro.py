@@ -744,20 +744,22 @@ def test_report_verification_pools_the_closed_loop_head_seeds(tmp_path, monkeypa
     verify = [e for e in plan.evals if e["exp"] == "verify" and e["task"] == "lh_aloha"]
     assert sorted({e["name"] for e in verify}) == ["h16_ptp_hideprop_s0", "h16_ptp_nomask_s0", "h16_ptp_nomask_s1",
                                                    "h16_ptp_nomask_s2", "h16_ptp_s0", "h16_ptp_s0_1000steps",
-                                                   "h16_ptp_s1", "h16_ptp_s2"]
+                                                   "h16_ptp_s0_200steps", "h16_ptp_s0_400steps", "h16_ptp_s1",
+                                                   "h16_ptp_s2", "h16_ptp_st1_s0"]
     for e in verify:
         kind, seed = e["name"].rsplit("_s", 1)
-        if seed == "0_1000steps" or e["name"] in ("h16_ptp_nomask_s2", exp_verify.HIDDEN):
+        if seed.endswith("steps") or e["action_noise"] or e["name"] in ("h16_ptp_nomask_s2", exp_verify.HIDDEN,
+                                                                         exp_verify.STRIDE1):
             continue                                                          # not run
         w = wins[kind, 1 if e["samples"] == 1 else e["select"]]
         eps = [{"seed": i, "success": x, "outcome": "success" if x else "never at the centre"} for i, x in enumerate(w)]
-        json.dump({"success_rate": float(np.mean(w)), "ci95": infer.wilson(sum(w), len(w)), "episodes": eps},
-                  open(e["stem"] + ".json", "w"))
+        json.dump({"success_rate": float(np.mean(w)), "ci95": infer.wilson(sum(w), len(w)), "episodes": eps,
+                   "plan_change": 0.1 if e["select"] == "random" else 0.05}, open(e["stem"] + ".json", "w"))
     md = "".join(exp_verify.verification_task(render.Doc(render.Results(plan), plan, runs), "lh_aloha")[0])
     assert "| closed loop, DDIM10 (3 seeds) | ptp | 0.75 ± 0.00 | 1.00 ± 0.00 | 1.00 ± 0.00 | 1.00 ± 0.00 |" in md
     assert "| closed loop, DDIM10 (3 seeds) | random | 0.75 ± 0.00 | 0.50 ± 0.00 |" in md  # B = 1: plain sampling
     assert "| closed loop, no obs mask, DDIM10 (2 seeds) | ptp | 0.25 ± 0.00 |" in md
-    assert "| under-trained | ptp | — | — | — | — |" in md                      # one seed, not run: no count
+    assert "| under-trained, 25% of the steps | ptp | — | — | — | — |" in md  # one seed, not run: no count
     # the pick against random: 2:0 at each B of each seed; the B = 1 control: each seed's own B = 1
     assert "closed loop, DDIM10: PTP pick against random pick: 9 paired evals, mean gain +50.0 pts, " \
            "discordant episodes 18:0" in md
@@ -767,6 +769,7 @@ def test_report_verification_pools_the_closed_loop_head_seeds(tmp_path, monkeypa
     assert "the observation mask against none, PTP pick, every B, seed by seed: 8 paired evals, mean gain " \
            "+68.8 pts, discordant episodes 22:0" in md
     assert "| closed loop, DDIM10, B=1 | 12 | 9 | 3 |" in md                   # every seed's episodes
+    assert "| closed loop, DDIM10 (3 seeds) | random | 0.050 | 0.100 | 0.100 | 0.100 |" in md  # the plan change
 
 
 def test_ablation_pairs_compare_columns_of_the_ablation_table():
