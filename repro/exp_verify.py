@@ -114,11 +114,12 @@ def verification_section(doc) -> list:
         lines, pairs = verification_task(doc, task)
         md += lines
         for key, groups in pooled.items():
-            for g, p in pairs[key].items():
+            for g, p in pairs.get(key, {}).items():
                 groups.setdefault(g, []).extend(p)
     md.append("Each setting, all tasks pooled (this treats the same held-out seeds at several B as independent "
               "episodes, which they are not quite: read it as a summary, not an exact test):\n\n"
-              + "".join(f"- {setting}: {c}: {groups_line(groups)}\n" for (setting, c), groups in pooled.items()))
+              + "".join(f"- {setting}: {c}: {groups_line(groups)}\n" for (setting, c), groups in pooled.items()
+                        if groups))
     return md + bench_lines(doc.R, "verify")
 
 
@@ -126,7 +127,7 @@ def verification_task(doc, task):
     """One task's verification table, pairs, outcomes and figure -> (markdown lines, {(setting, comparison): pairs}).
     A closed-loop setting's head seeds (VERIFY_SEEDED) pool: a cell is the mean over the seeds that exist, pairs
     stay within a seed, and the episodes of every seed count in the outcomes."""
-    rows, changes, series, outcomes, pairs, lines = [], [], {}, {}, {}, []
+    rows, changes, series, outcomes, pairs, lines, missing = [], [], {}, {}, {}, [], []
     picked = {}  # head name -> {seed: its PTP pick at each B}: the mask's own comparison, at the same seed and B
     for setting, name, chunk, sampler, budgets, noise in verify_settings():
         seeds = range(REPORT_SEEDS if name in VERIFY_SEEDED and not noise else 1)
@@ -135,6 +136,9 @@ def verification_task(doc, task):
                          for b in budgets]
                    for sel in ("ptp", "random")} for s in seeds}
         picked.setdefault(name, {s: g["ptp"] for s, g in got.items()})  # the first setting of each head
+        if not any(r for g in got.values() for rs in g.values() for r in rs):
+            missing.append(setting)                                   # nothing run yet: one line, not 3 + 2 rows
+            continue
         for g in got.values():  # each seed's pairs, pooled group by group
             for c, groups in verify_pairs(g, budgets).items():
                 for which, ps in groups.items():
@@ -154,8 +158,12 @@ def verification_task(doc, task):
     masked, unmasked = picked["h16_ptp_s0"], picked["h16_ptp_nomask_s0"]
     both = [pair for s in masked if s in unmasked for pair in zip(masked[s], unmasked[s])]
     lines.append(f"- the observation mask against none, PTP pick, every B, seed by seed: {paired_line(both)}\n")
-    md = [f"**{TASK_TITLE[task]}**\n", table(["setting", "pick"] + [f"B={b}" for b in SAMPLES], rows) + "\n",
-          "Paired by seed:\n\n" + "".join(lines)]
+    md = [f"**{TASK_TITLE[task]}**\n"]
+    md += [table(["setting", "pick"] + [f"B={b}" for b in SAMPLES], rows) + "\n",
+           "Paired by seed:\n\n" + "".join(lines)] if rows else []
+    if missing:
+        md.append(f"\nNot run yet on this task: {'; '.join(missing)} (`python -m repro.experiments --only verify "
+                  f"--task {task}`).\n")
     if any(c != "—" for row in changes for c in row[2:]):
         md.append("\nPlan change, the RMS distance between consecutive queries' chosen plans on the steps both "
                   "cover (normalised actions; B = 1: sampling's own jitter, the control):\n\n"

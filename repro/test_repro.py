@@ -759,7 +759,7 @@ def test_report_verification_pools_the_closed_loop_head_seeds(tmp_path, monkeypa
     assert "| closed loop, DDIM10 (3 seeds) | ptp | 0.75 ± 0.00 | 1.00 ± 0.00 | 1.00 ± 0.00 | 1.00 ± 0.00 |" in md
     assert "| closed loop, DDIM10 (3 seeds) | random | 0.75 ± 0.00 | 0.50 ± 0.00 |" in md  # B = 1: plain sampling
     assert "| closed loop, no obs mask, DDIM10 (2 seeds) | ptp | 0.25 ± 0.00 |" in md
-    assert "| under-trained, 25% of the steps | ptp | — | — | — | — |" in md  # one seed, not run: no count
+    assert "| under-trained" not in md and "Not run yet on this task: under-trained, 5% of the steps; " in md
     # the pick against random: 2:0 at each B of each seed; the B = 1 control: each seed's own B = 1
     assert "closed loop, DDIM10: PTP pick against random pick: 9 paired evals, mean gain +50.0 pts, " \
            "discordant episodes 18:0" in md
