@@ -6,8 +6,6 @@ Its rows (jobs.MAIN) are shared: predictability and budget train them too.
 """
 from __future__ import annotations
 
-import os
-
 import numpy as np
 
 import head
@@ -15,7 +13,7 @@ import infer
 from repro import plots
 from repro.jobs import DEFAULT_SAMPLER, MAIN, TASKS, VARIANT_TASKS, main_row_name, plan_name
 from repro.render import (TASK_TITLE, MECHANISM_COLUMNS, gif_links, mechanism_cells, outcome_table, paired_line,
-                          past_given_lines, seeds_cell, table)
+                          past_given_lines, seeds_cell, table, verify_gain_lines)
 
 NAME = "main"
 PLAN_TASKS = TASKS + VARIANT_TASKS  # the tasks it runs on: the variant tasks run this experiment only
@@ -142,43 +140,7 @@ def mechanism_section(doc) -> list:
             md.append(f"**{TASK_TITLE[task]}**: — (`python -m repro.mechanism --task {task}`)\n")
         md += past_given_lines(doc, task, [plan_name(doc.plan, task, dict(MAIN)["Diffusion no-PTP"], s)
                                            for s in range(doc.cfg.seeds)])
-    return md + verify_gain_lines(doc)
-
-
-def verify_gain_lines(doc) -> list:
-    """What verification can pick among B candidates on the mechanism's held-out windows, for every head measured."""
-    rows = []
-    for task in TASKS + VARIANT_TASKS:
-        prefix = os.path.join(task, "mechanism_")
-        names = sorted(rel[len(prefix):-len(".json")] for rel in doc.R.store.all if rel.startswith(prefix))
-        for name in names:
-            rec = doc.R.extra(doc.cfg.runs, task, f"mechanism_{name}.json", name)
-            if rec and "verify" in rec["outcome"]:
-                v = rec["outcome"]["verify"]
-                rows.append([TASK_TITLE[task], name, v["samples"]] + [f"{v[k]:.4f}" for k in (
-                    "chunk_mse_picked", "chunk_mse_random", "chunk_mse_best")] + [captured_cell(v)] + [
-                    f"{v['score_chunk_r']:+.2f}"] + [f"{v[k]:+.2f}" if k in v else "—" for k in ("score_chunk_rank_r",)]
-                    + [f"{v['past_err_spread']:.4f}" if "past_err_spread" in v else "—"])
-    if not rows:
-        return []
-    return ["\nWhat verification can pick, on the same windows: B candidates each, and the executed chunk's error "
-            "of the candidate whose past tokens best match the true past (`picked`), of a random candidate "
-            "(`random`, the mean) and of the best one (`best`, an oracle); `r` is how well the verification score "
-            "ranks the candidates' chunks (Pearson, per window, averaged; 0: not at all), `rank r` the same on ranks "
-            "(Spearman); `captured` is the share of the headroom (random minus best) the pick removes, with a 95% "
-            "bootstrap interval over the windows; `past spread` how far the candidates' past errors differ (their "
-            "std per window, averaged). A `—`: its record predates that column (`python -m repro.mechanism`).\n",
-            table(["task", "head", "B", "picked", "random", "best", "captured", "r", "rank r", "past spread"], rows)
-            + "\n"]
-
-
-def captured_cell(v) -> str:
-    """The headroom's share the pick takes: from the record's interval when it has one, else from its means."""
-    if "captured" in v:
-        share, lo, hi = v["captured"]
-        return f"{share:+.0%} ({lo:+.0%} to {hi:+.0%})"
-    room = v["chunk_mse_random"] - v["chunk_mse_best"]
-    return f"{(v['chunk_mse_random'] - v['chunk_mse_picked']) / room:+.0%}" if room > 0 else "—"
+    return md + verify_gain_lines(doc, TASKS + VARIANT_TASKS)
 
 
 SECTIONS = ((1, "## 1. ", main_table), (1.1, "## 1b. ", variant_section),  # (place in the document, how its

@@ -25,7 +25,7 @@ LEVERS = (  # (label, encoder folder key of RECIPE_ENCODERS, head steps fraction
 
 
 def runs_of(p_runs, lever, seed):
-    return p_runs if (lever, seed) == ("today", 0) else os.path.join(p_runs, recipe_runs(lever, seed))
+    return os.path.join(p_runs, recipe_runs(lever, seed))
 
 
 def head_kw(p, fraction):

@@ -1,12 +1,14 @@
 """Verify (paper Fig. 7): B candidates, the PTP pick against a random pick (section 4)."""
 from __future__ import annotations
 
+import os
+
 import numpy as np
 
 import infer
 from repro import plots
-from repro.jobs import CLOSED_LOOP_SAMPLER, DEFAULT_SAMPLER, REPORT_SEEDS, TASKS
-from repro.render import TASK_TITLE, bench_lines, outcome_table, paired_line, seeded, table
+from repro.jobs import CLOSED_LOOP_SAMPLER, DEFAULT_SAMPLER, REPORT_SEEDS, TASKS, VERIFY_RUNS
+from repro.render import TASK_TITLE, bench_lines, outcome_table, paired_line, seeded, table, verify_gain_lines
 
 NAME = "verify"
 PLAN_TASKS = TASKS  # the tasks it runs on
@@ -41,13 +43,15 @@ HEADS = {"h16_ptp_s0": {}, "h16_ptp_nomask_s0": dict(no_obs_mask=True),  # a set
 def plan(p, task):
     """Each setting of VERIFY_SETTINGS at each budget B, the PTP pick and (B > 1) the random one; the closed-loop
     pair at each of --seeds."""
-    p.head(task, NAME, 16)  # the shared PTP h16 head first, as every experiment but main and scale
+    runs = os.path.join(p.cfg.runs, VERIFY_RUNS)  # its own encoder: rebuilding it never touches main's files
+    p.head(task, NAME, 16, runs=runs)  # its PTP h16 head first
     for _, name, chunk, sampler, budgets, noise in VERIFY_SETTINGS:
         for seed in range(p.cfg.seeds if name in VERIFY_SEEDED and not noise else 1):
-            h = p.head(task, NAME, 16, seed=seed, **HEADS[name])
+            h = p.head(task, NAME, 16, runs=runs, seed=seed, **HEADS[name])
             for b in budgets:
                 for sel in ("ptp", "random") if b > 1 else ("ptp",):
-                    p.eval(task, NAME, h, samples=b, select=sel, chunk=chunk, sampler=sampler, action_noise=noise)
+                    p.eval(task, NAME, h, samples=b, select=sel, chunk=chunk, sampler=sampler, action_noise=noise,
+                           runs=runs)
 
 
 VERIFY_COMPARISONS = ("PTP pick against random pick", "PTP pick against B = 1 (plain sampling; at B = 5 the paper "
@@ -120,7 +124,7 @@ def verification_section(doc) -> list:
               "episodes, which they are not quite: read it as a summary, not an exact test):\n\n"
               + "".join(f"- {setting}: {c}: {groups_line(groups)}\n" for (setting, c), groups in pooled.items()
                         if groups))
-    return md + bench_lines(doc.R, "verify")
+    return md + verify_gain_lines(doc, TASKS, VERIFY_RUNS) + bench_lines(doc.R, "verify")
 
 
 def verification_task(doc, task):
@@ -129,10 +133,11 @@ def verification_task(doc, task):
     stay within a seed, and the episodes of every seed count in the outcomes."""
     rows, changes, series, outcomes, pairs, lines, missing = [], [], {}, {}, {}, [], []
     picked = {}  # head name -> {seed: its PTP pick at each B}: the mask's own comparison, at the same seed and B
+    runs = os.path.join(doc.cfg.runs, VERIFY_RUNS)
     for setting, name, chunk, sampler, budgets, noise in verify_settings():
         seeds = range(REPORT_SEEDS if name in VERIFY_SEEDED and not noise else 1)
         got = {s: {sel: [doc.R.get(task=task, exp="verify", name=seeded(name, s), chunk=chunk, samples=b,
-                                   sampler=sampler, select="ptp" if b == 1 else sel, action_noise=noise)
+                                   sampler=sampler, select="ptp" if b == 1 else sel, action_noise=noise, runs=runs)
                          for b in budgets]
                    for sel in ("ptp", "random")} for s in seeds}
         picked.setdefault(name, {s: g["ptp"] for s, g in got.items()})  # the first setting of each head

@@ -57,16 +57,17 @@ OWN_ENCODERS = {ABLATION_RUNS: {"no_ptp": True},  # such a folder -> the encoder
 RECIPE_ENCODERS = {"today": {},  # performance: the quickstart's stage 1 as it is, and two levers on it
                    "enc_b64": {"step_fraction": 0.5, "batch_size": 2 * encoder.Config.batch_size},  # same samples seen
                    "enc_half": {"step_fraction": 0.5}}
-RECIPE_SEEDS = 3  # encoder seeds of each; seed 0 of today's recipe is the main runs folder's own encoder
+RECIPE_SEEDS = 3  # encoder seeds of each, today's recipe included: its pairs never touch the main table's files
+VERIFY_RUNS = "verify"  # verification's folder (under --runs): its own encoder and heads, apart from main's
 
 
 def recipe_runs(lever: str, seed: int) -> str:
-    """The folder name (under --runs) of a performance encoder: recipe_enc_b64_e1; today's seed 0 has none."""
+    """The folder name (under --runs) of a performance encoder: recipe_enc_b64_e1, recipe_today_e0."""
     return f"recipe_{lever}_e{seed}"
 
 
 OWN_ENCODERS.update({recipe_runs(k, s): {**v, "seed": s} for k, v in RECIPE_ENCODERS.items()
-                     for s in range(RECIPE_SEEDS) if (k, s) != ("today", 0)})
+                     for s in range(RECIPE_SEEDS)})
 MAIN = [  # (label, head.Config fields): the paper's Table 1 rows, main's; predictability and budget use them too
     ("Diffusion PTP", dict(history=16)),
     ("Diffusion no-PTP", dict(history=16, past_tokens=0)),

@@ -391,3 +391,40 @@ def wall_times(doc) -> list:
     if listed:
         md += ["\nRuns of `python -m repro.experiments` (elapsed wall time):\n"] + listed
     return md
+
+
+def verify_gain_lines(doc, tasks, folder="") -> list:
+    """What verification can pick among B candidates on the mechanism's held-out windows, for every head measured
+    under --runs/<folder>/<task>/ (folder "": the main table's heads)."""
+    rows, runs = [], os.path.join(doc.cfg.runs, folder) if folder else doc.cfg.runs
+    for task in tasks:
+        prefix = os.path.join(folder, task, "mechanism_")
+        names = sorted(rel[len(prefix):-len(".json")] for rel in doc.R.store.all if rel.startswith(prefix))
+        for name in names:
+            rec = doc.R.extra(runs, task, f"mechanism_{name}.json", name)
+            if rec and "verify" in rec["outcome"]:
+                v = rec["outcome"]["verify"]
+                rows.append([TASK_TITLE[task], name, v["samples"]] + [f"{v[k]:.4f}" for k in (
+                    "chunk_mse_picked", "chunk_mse_random", "chunk_mse_best")] + [captured_cell(v)] + [
+                    f"{v['score_chunk_r']:+.2f}"] + [f"{v[k]:+.2f}" if k in v else "—" for k in ("score_chunk_rank_r",)]
+                    + [f"{v['past_err_spread']:.4f}" if "past_err_spread" in v else "—"])
+    if not rows:
+        return []
+    return ["\nWhat verification can pick, on the same windows: B candidates each, and the executed chunk's error "
+            "of the candidate whose past tokens best match the true past (`picked`), of a random candidate "
+            "(`random`, the mean) and of the best one (`best`, an oracle); `r` is how well the verification score "
+            "ranks the candidates' chunks (Pearson, per window, averaged; 0: not at all), `rank r` the same on ranks "
+            "(Spearman); `captured` is the share of the headroom (random minus best) the pick removes, with a 95% "
+            "bootstrap interval over the windows; `past spread` how far the candidates' past errors differ (their "
+            "std per window, averaged). A `—`: its record predates that column (`python -m repro.mechanism`).\n",
+            table(["task", "head", "B", "picked", "random", "best", "captured", "r", "rank r", "past spread"], rows)
+            + "\n"]
+
+
+def captured_cell(v) -> str:
+    """The headroom's share the pick takes: from the record's interval when it has one, else from its means."""
+    if "captured" in v:
+        share, lo, hi = v["captured"]
+        return f"{share:+.0%} ({lo:+.0%} to {hi:+.0%})"
+    room = v["chunk_mse_random"] - v["chunk_mse_best"]
+    return f"{(v['chunk_mse_random'] - v['chunk_mse_picked']) / room:+.0%}" if room > 0 else "—"

@@ -740,7 +740,7 @@ def test_report_verification_pools_the_closed_loop_head_seeds(tmp_path, monkeypa
     wins = {("h16_ptp", 1): [1, 1, 1, 0], ("h16_ptp", "ptp"): [1, 1, 1, 1], ("h16_ptp", "random"): [1, 1, 0, 0],
             ("h16_ptp_nomask", 1): [1, 0, 0, 0], ("h16_ptp_nomask", "ptp"): [1, 0, 0, 0],
             ("h16_ptp_nomask", "random"): [0, 0, 0, 0]}                      # 4 episodes, the same at every seed
-    os.makedirs(os.path.join(runs, "lh_aloha"))
+    os.makedirs(os.path.join(runs, jobs.VERIFY_RUNS, "lh_aloha"))
     verify = [e for e in plan.evals if e["exp"] == "verify" and e["task"] == "lh_aloha"]
     assert sorted({e["name"] for e in verify}) == ["h16_ptp_hideprop_s0", "h16_ptp_nomask_s0", "h16_ptp_nomask_s1",
                                                    "h16_ptp_nomask_s2", "h16_ptp_s0", "h16_ptp_s0_1000steps",
