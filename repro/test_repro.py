@@ -262,7 +262,10 @@ def test_experiments_plan_pairs_every_policy_and_shares_jobs(monkeypatch):
     plan = jobs.build_plan(cfg, jobs.EXPERIMENTS, jobs.TASKS)
     assert len({e["key"] for e in plan.evals}) == sum(1 for j in plan.jobs.values() if j.argv[0] == "infer.py")
     users = {e["exp"] for e in plan.evals if e["head_key"] == "runs/lh_aloha head h16_ptp_s0"}
-    assert users == set(jobs.EXPERIMENTS) - {"scale"}              # all but scale use it; it is trained once
+    assert users == set(jobs.EXPERIMENTS) - {"scale", "verify", "performance"}  # trained once; those three have
+    own = {"verify": "runs/verify/lh_aloha head h16_ptp_s0",                     # folders of their own
+           "performance": "runs/recipe_today_e0/lh_aloha head h16_ptp_s0"}
+    assert all(any(e["exp"] == x and e["head_key"] == k for e in plan.evals) for x, k in own.items())
     for e in plan.evals:                                                 # every eval: the same held-out seeds
         argv = plan.jobs[e["key"]].argv
         assert argv[argv.index("--episodes") + 1] == "50" and "--seed" not in argv
@@ -285,27 +288,32 @@ def test_experiments_plan_pairs_every_policy_and_shares_jobs(monkeypatch):
     # verify: closed loop (chunk 1) samples with DDIM-10 for its cost, in its own files, for the PTP head and its
     # no-mask twin; the under-trained head at chunk 8 keeps DDPM
     verify = [e for e in plan.evals if e["exp"] == "verify" and e["task"] == "lh_aloha"]
-    assert len(verify) == 42 and {e["sampler"] for e in verify if e["chunk"] == 1} == {"ddim10", "ddim10_eta1"}
-    assert sorted((e["name"], e["chunk"], e["sampler"]) for e in verify) == sorted(
-        [("h16_ptp_s0", 1, "ddim10")] * 7 + [("h16_ptp_nomask_s0", 1, "ddim10")] * 7
-        + [("h16_ptp_s0_1000steps", 8, "ddpm")] * 7 + [("h16_ptp_hideprop_s0", 1, "ddim10")] * 7
-        + [("h16_ptp_hideprop_s0", 1, "ddim10_eta1")] * 7 + [("h16_ptp_hideprop_s0", 8, "ddpm")] * 7)
+    assert len(verify) == 77 and {e["sampler"] for e in verify if e["chunk"] == 1} == {"ddim10", "ddim10_eta1"}
+    assert sorted((e["name"], e["chunk"], e["sampler"], e["action_noise"]) for e in verify) == sorted(
+        [("h16_ptp_s0", 1, "ddim10", 0.0)] * 7 + [("h16_ptp_nomask_s0", 1, "ddim10", 0.0)] * 7
+        + [(f"h16_ptp_s0_{n}steps", 8, "ddpm", 0.0) for n in (200, 400, 1000)] * 7
+        + [("h16_ptp_hideprop_s0", 1, "ddim10", 0.0)] * 7
+        + [("h16_ptp_hideprop_s0", 1, "ddim10_eta1", 0.0)] * 7 + [("h16_ptp_hideprop_s0", 8, "ddpm", 0.0)] * 7
+        + [("h16_ptp_s0", 8, "ddpm", exp_verify.NOISE)] * 7 + [("h16_ptp_s0", 1, "ddim10", exp_verify.NOISE)] * 7
+        + [("h16_ptp_st1_s0", 1, "ddim10_eta1", 0.0)] * 7)
+    assert {e["runs"] for e in verify} == {os.path.join("runs", jobs.VERIFY_RUNS)}   # apart from main's files
     nomask = plan.jobs[next(e["head_key"] for e in verify if e["name"] == "h16_ptp_nomask_s0")].argv
     assert "--no-obs-mask" in nomask and "--past-tokens" not in nomask
     for e in verify:
         argv = plan.jobs[e["key"]].argv
         ddim, eta = e["sampler"].startswith("ddim10"), e["sampler"].endswith("_eta1")
-        assert ("--method" in argv) == ddim and e["stem"].endswith("_" + e["sampler"]) == ddim, argv
+        stem = e["stem"].removesuffix(f"_actnoise{e['action_noise']:g}")  # a noisy eval's name ends with its noise
+        assert ("--method" in argv) == ddim and stem.endswith("_" + e["sampler"]) == ddim, argv
         if ddim:
             assert argv[argv.index("--method") + 1:argv.index("--method") + 4] == ["ddim", "--denoise-steps", "10"]
         parsed = cli.parse_config(infer.Config, argv[1:])
         assert (parsed.method, parsed.eta) == ("ddim" if ddim else "ddpm", 1.0 if eta else 0.0)
     assert {e["sampler"] for e in plan.evals if e["exp"] not in ("verify", "performance")} == {"ddpm"}
-    # performance: each recipe lever at each encoder seed, B = 5 as the quickstart; today's seed 0 is main's own
+    # performance: each recipe lever at each encoder seed, B = 5 as the quickstart; today's too in a folder of its own
     perf = [e for e in plan.evals if e["exp"] == "performance"]
     assert len(perf) == len(exp_performance.LEVERS) * min(plan.cfg.seeds, jobs.RECIPE_SEEDS) > 0
     assert {e["samples"] for e in perf} == {5}
-    assert perf[0]["runs"] == plan.cfg.runs and perf[3]["runs"] == os.path.join(plan.cfg.runs, jobs.recipe_runs("enc_half", 0))
+    assert perf[0]["runs"] == os.path.join(plan.cfg.runs, jobs.recipe_runs("today", 0)) and perf[3]["runs"] == os.path.join(plan.cfg.runs, jobs.recipe_runs("enc_half", 0))
     b64 = plan.jobs[f"{plan.cfg.runs}/{jobs.recipe_runs('enc_b64', 0)}/lh_aloha encoder"].argv
     assert b64[b64.index("--batch-size") + 1] == "64" and b64[b64.index("--steps") + 1] == "2500" and "--seed" not in b64
     # budget: the three diffusion rows again at each of BUDGETS, beside the main heads' own (shared) evals
