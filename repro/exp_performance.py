@@ -58,6 +58,8 @@ def performance_section(doc) -> list:
               "shapes allow. The rest of a stage's time is the code around its kernels: elementwise ops, copies, "
               "Python.\n")
     md += bench_lines(R, "machine")
+    md.append("\nNo lever that keeps the math is taken, so the grid's jobs keep their times (the wall-time table "
+              "below).\n")
     md.append("\n**Recipe levers, measured and not taken.** Each changes what is learned or how it samples, so "
               "taking one would make every result above stale. Each lever against today's quickstart with the same "
               f"encoder seed, on the same 50 held-out episodes, B = {SAMPLES}; minutes are the jobs' own recorded "

@@ -92,8 +92,9 @@ def verify_settings() -> list:
 def verification_section(doc) -> list:
     """Section 4: B candidates, PTP pick vs random pick, per task and pooled over the tasks."""
     closed_sampler, default_sampler = (infer.sampler_name(*sm) for sm in (CLOSED_LOOP_SAMPLER, DEFAULT_SAMPLER))
-    md = [f"\n## 4. Verification budget (paper Fig. 7): B candidates, PTP pick vs random pick\n\nThree settings "
-          f"where a pick can matter: the h16 PTP head run closed loop (chunk 1, sampled with "
+    md = [f"\n## 4. Verification budget (paper Fig. 7): B candidates, PTP pick vs random pick\n\nVerification "
+          f"trains its own encoder and heads (`runs/{VERIFY_RUNS}/`, the main table's recipe), so its grid never "
+          f"touches the main table's files. The settings, each where a pick could matter: the h16 PTP head run closed loop (chunk 1, sampled with "
           f"{closed_sampler.upper()}: the default sampler, {default_sampler.upper()}, costs 10x as many denoiser "
           f"passes a query, too many for a 2-core CPU at chunk 1 and B = 10); the same head trained with "
           f"`--no-obs-mask` (our variant: each past token also reads the frames after its time), in the same "
