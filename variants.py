@@ -153,7 +153,8 @@ def note_plan(run, ti, plan, chunk):
     if shared <= 0:
         return
     if not hasattr(run, "plans"):  # (N, F+1, A): each episode's last chosen plan, NaN before its first query
-        run.plans, run.plan_change = torch.full((run.done_act.shape[0], *plan.shape[1:]), float("nan")), [0.0, 0]
+        run.plans = torch.full((run.done_act.shape[0], *plan.shape[1:]), float("nan"), device="cpu")  # CPU on purpose
+        run.plan_change = [0.0, 0]
     prev = run.plans[ti.cpu(), chunk:].to(plan.device)                         # (n, shared, A), the same steps
     d = (plan[:, :shared] - prev).pow(2).mean((1, 2)).sqrt()                   # (n,) NaN: no previous plan
     seen = ~torch.isnan(d)
