@@ -391,14 +391,14 @@ PLAN_COMMANDS = [
      ' --chunk 1 --method ddim --denoise-steps 10 --episodes 50 --gifs 8 --runs runs/verify'),
     ('runs/verify/lh_aloha head h16_ptp_nomask_s2', 'verify',
      'python head.py --task lh_aloha --history 16 --seed 2 --no-obs-mask --runs runs/verify'),
+    ('runs/verify/lh_aloha eval eval_h16_ptp_s0_5_random_chunk1_ddim10_actnoise0.005', 'verify',
+     'python infer.py --task lh_aloha --head runs/verify/lh_aloha/head_h16_ptp_s0.pt --samples 5 --select random'
+     ' --chunk 1 --method ddim --denoise-steps 10 --action-noise 0.005 --episodes 50 --gifs 8 --runs runs/verify'),
     ('runs/verify/lh_square head h16_ptp_s0_1000steps', 'verify',
      'python head.py --task lh_square --history 16 --steps 1000 --name h16_ptp_s0_1000steps --runs runs/verify'),
     ('runs/verify/square eval eval_h16_ptp_s0_1000steps_5', 'verify',
      'python infer.py --task square --head runs/verify/square/head_h16_ptp_s0_1000steps.pt --samples 5 --episodes'
      ' 50 --gifs 8 --runs runs/verify'),
-    ('runs/verify/lh_aloha eval eval_h16_ptp_s0_5_random_chunk1_ddim10_actnoise0.005', 'verify',
-     'python infer.py --task lh_aloha --head runs/verify/lh_aloha/head_h16_ptp_s0.pt --samples 5 --select random'
-     ' --chunk 1 --method ddim --denoise-steps 10 --action-noise 0.005 --episodes 50 --gifs 8 --runs runs/verify'),
     ('runs/lh_aloha head h16_ptp_c7_s0', 'predictability',
      'python head.py --task lh_aloha --history 16 --past-tokens 7 --runs runs'),
     ('runs/lh_aloha predictability', 'predictability',
