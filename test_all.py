@@ -1168,11 +1168,12 @@ def test_main_rejects_bad_flags(tmp_path, kw):
         head.main(head.Config(runs=str(tmp_path), **kw))
 
 
-def test_same_seed_same_rollouts_and_each_episode_its_own_draws(tiny_runs):
+def test_same_seed_same_rollouts_and_each_episode_its_own_draws(tiny_runs, monkeypatch):
     """Stronger than equal successes: two runs with one seed save byte-identical rollouts (DDPM, the default
     sampler, draws fresh noise at every step). And each episode draws from its own generators: episode 0 of
     the 2-episode run is the 1-episode run's (up to float rounding of the larger batch); with one shared
-    generator it would not be."""
+    generator it would not be. Episodes of 3 queries: every query after the first draws from the same streams."""
+    monkeypatch.setattr(envs.LhAloha, "max_steps", 48)
     head = os.path.join(tiny_runs, "lh_aloha", "head_h4_ptp_w16_l1_nh2_s0.pt")
     cfg = infer.Config(task="lh_aloha", runs=tiny_runs, head=head, episodes=2, samples=3, chunk=16, gifs=0, seed=5)
     a = infer.evaluate(cfg, quiet=True)

@@ -22,12 +22,13 @@ STRIDE1 = "h16_ptp_st1_s0"           # head.py --subsample 1: past tokens at con
 STOCHASTIC = (*CLOSED_LOOP_SAMPLER, 1.0)  # DDIM-10 with eta = 1: DDPM-like stochastic candidates in 10 steps
 NOISE = 0.005  # infer.py --action-noise (m): what is done drifts from the plan; a few times the expert's own
                # route noise, under the nut's 6.75 mm hole slack
+HIDDEN_CLOSED = ("past proprio hidden, closed loop", HIDDEN, 1, CLOSED_LOOP_SAMPLER, SAMPLES, 0.0)
 VERIFY_SETTINGS = (  # verify's evals, in the report's order: (label, head, chunk, sampler, budgets B, action noise)
     ("closed loop", "h16_ptp_s0", 1, CLOSED_LOOP_SAMPLER, SAMPLES, 0.0),
     ("closed loop, no obs mask", "h16_ptp_nomask_s0", 1, CLOSED_LOOP_SAMPLER, SAMPLES, 0.0),  # --no-obs-mask
     *((f"under-trained, {round(100 * n / 4000)}% of the steps", f"h16_ptp_s0_{n}steps", 8, DEFAULT_SAMPLER, SAMPLES,
        0.0) for n in (*CONSTRAINED_STEPS, UNDER_TRAINED_STEPS)),
-    ("past proprio hidden, closed loop", HIDDEN, 1, CLOSED_LOOP_SAMPLER, SAMPLES, 0.0),
+    HIDDEN_CLOSED,
     ("past proprio hidden, closed loop", HIDDEN, 1, STOCHASTIC, SAMPLES, 0.0),
     ("past proprio hidden", HIDDEN, 8, DEFAULT_SAMPLER, SAMPLES, 0.0),  # the card's own chunk and sampler
     ("noisy execution", "h16_ptp_s0", 8, DEFAULT_SAMPLER, SAMPLES, NOISE),
@@ -35,6 +36,9 @@ VERIFY_SETTINGS = (  # verify's evals, in the report's order: (label, head, chun
     ("the paper code's verifier: s = 1, closed loop", STRIDE1, 1, STOCHASTIC, SAMPLES, 0.0))
 VERIFY_SEEDED = ("h16_ptp_s0", "h16_ptp_nomask_s0")  # the closed-loop pair takes --seeds (seed N: _sN); the
                                      # other heads stay seed 0's
+CONFIRM_SEEDS, CONFIRM_EPISODES = 3, 200  # where a pick leads or trails random by more than a few of 50 episodes
+                                          # at one head seed: 3 head seeds x 200 paired episodes, so 5 points show
+CONFIRMED = (("lh_square", HIDDEN_CLOSED),)  # (task, setting): fixed by its 50 episodes, the pick 10:1 at B = 10
 HEADS = {"h16_ptp_s0": {}, "h16_ptp_nomask_s0": dict(no_obs_mask=True),  # a setting's head -> head.Config fields
          **{f"h16_ptp_s0_{n}steps": dict(steps=n, name=f"h16_ptp_s0_{n}steps")
             for n in (*CONSTRAINED_STEPS, UNDER_TRAINED_STEPS)},
@@ -52,6 +56,13 @@ def plan(p, task):
                 for sel in ("ptp", "random") if b > 1 else ("ptp",):
                     p.eval(task, NAME, h, samples=b, select=sel, chunk=chunk, sampler=sampler, action_noise=noise,
                            runs=runs)
+    for _, name, chunk, sampler, budgets, noise in (s for t, s in CONFIRMED if t == task):
+        for seed in range(CONFIRM_SEEDS):
+            h = p.head(task, NAME, 16, runs=runs, seed=seed, **HEADS[name])
+            for b in budgets:
+                for sel in ("ptp", "random") if b > 1 else ("ptp",):
+                    p.eval(task, NAME, h, samples=b, select=sel, chunk=chunk, sampler=sampler, action_noise=noise,
+                           runs=runs, episodes=CONFIRM_EPISODES)
 
 
 VERIFY_COMPARISONS = ("PTP pick against random pick", "PTP pick against B = 1 (plain sampling; at B = 5 the paper "
@@ -125,7 +136,7 @@ def verification_section(doc) -> list:
               "episodes, which they are not quite: read it as a summary, not an exact test):\n\n"
               + "".join(f"- {setting}: {c}: {groups_line(groups)}\n" for (setting, c), groups in pooled.items()
                         if groups))
-    return md + verify_gain_lines(doc, TASKS, VERIFY_RUNS) + bench_lines(doc.R, "verify")
+    return md + confirmation_lines(doc) + verify_gain_lines(doc, TASKS, VERIFY_RUNS) + bench_lines(doc.R, "verify")
 
 
 def verification_task(doc, task):
@@ -181,6 +192,40 @@ def verification_task(doc, task):
         plots.lines(doc.fig(f"verify_{task}"), f"Verification budget: {TASK_TITLE[task]}", series, "samples B")
         md.append(f"![verify {task}](fig_verify_{task}.png)\n")
     return md, pairs
+
+
+def confirmation_lines(doc) -> list:
+    """CONFIRMED's settings at CONFIRM_SEEDS head seeds x CONFIRM_EPISODES episodes: one row per seed (B = 1, then
+    the pick / random at each B), the pairs pooled over the seeds, and what is not run yet."""
+    md, runs = [], os.path.join(doc.cfg.runs, VERIFY_RUNS)
+    for task, (label, name, chunk, sampler, budgets, noise) in CONFIRMED:
+        setting = next(v[0] for v in verify_settings() if v[0].startswith(label) and v[1:3] == (name, chunk)
+                       and v[3] == infer.sampler_name(*sampler))
+        get = lambda s, b, sel: doc.R.get(task=task, exp="verify", name=seeded(name, s), chunk=chunk, samples=b,
+                                          sampler=infer.sampler_name(*sampler), select=sel, action_noise=noise,
+                                          runs=runs, episodes=CONFIRM_EPISODES)
+        got = {s: {sel: [get(s, b, "ptp" if b == 1 else sel) for b in budgets] for sel in ("ptp", "random")}
+               for s in range(CONFIRM_SEEDS)}
+        head = f"\n**Confirmation, {TASK_TITLE[task]}: {setting}**, at {CONFIRM_SEEDS} head seeds x " \
+               f"{CONFIRM_EPISODES} held-out episodes each (`python -m repro.experiments --only verify --task {task}`"
+        if not any(r for g in got.values() for rs in g.values() for r in rs):
+            md.append(f"{head}): not run yet.\n")
+            continue
+        cell = lambda r: f"{r['success_rate']:.3f}" if r else "—"
+        rows = [[f"seed {s}", cell(g["ptp"][0])] + [f"{cell(p)} / {cell(r)}" for p, r in
+                                                    zip(g["ptp"][1:], g["random"][1:])] for s, g in got.items()]
+        md.append(f"{head}; its first 50 episodes are the table's). A setting is confirmed here where its pick "
+                  f"leads or trails random by more than a few of 50 episodes:\n\n"
+                  + table(["head", "B=1"] + [f"B={b}: pick / random" for b in budgets[1:]], rows) + "\n\n")
+        pooled = {}
+        for g in got.values():
+            for c, groups in verify_pairs(g, budgets).items():
+                for which, ps in groups.items():
+                    pooled.setdefault(c, {}).setdefault(which, []).extend(ps)
+        left = [f"seed {s}" for s, g in got.items() if not all(r for rs in g.values() for r in rs)]
+        md.append("".join(f"- {c}, head seeds pooled: {groups_line(pooled[c])}\n" for c in VERIFY_COMPARISONS)
+                  + (f"- not run yet at every B: {', '.join(left)}\n" if left else ""))
+    return md
 
 
 def change_cell(results) -> str:

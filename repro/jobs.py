@@ -276,13 +276,13 @@ class Plan:
                             path)), name
 
     def eval(self, task, exp, head_key_name, samples=1, select="ptp", chunk=8, corrupt="none", runs=None,
-             sampler=DEFAULT_SAMPLER, action_noise=0.0):
-        runs = runs or self.cfg.runs
+             sampler=DEFAULT_SAMPLER, action_noise=0.0, episodes=None):
+        runs, episodes = runs or self.cfg.runs, episodes or self.cfg.episodes
         head_key, name = head_key_name
         method, steps, eta = (*sampler, 0.0)[:3]  # (method, steps[, DDIM's eta])
         sampler_name = infer.sampler_name(method, steps, eta)
         icfg = infer.Config(task=task, runs=runs, head=head_file(runs, task, name), samples=samples, select=select,
-                            chunk=chunk, episodes=self.cfg.episodes, corrupt_history=corrupt, gifs=self.cfg.gifs,
+                            chunk=chunk, episodes=episodes, corrupt_history=corrupt, gifs=self.cfg.gifs,
                             method=method, denoise_steps=steps, eta=eta, action_noise=action_noise)
         stem = infer.output_stem(icfg, name)
 
@@ -295,7 +295,7 @@ class Plan:
                            config=icfg, want=icfg, output=stem + ".json"))
         self.evals.append(dict(task=task, exp=exp, name=name, samples=samples, select=select, chunk=chunk,
                                corrupt=corrupt, runs=runs, stem=stem, key=key, head_key=head_key,
-                               sampler=sampler_name, action_noise=action_noise))
+                               sampler=sampler_name, action_noise=action_noise, episodes=episodes))
         self.eval_key[stem] = key
         return stem
 

@@ -45,7 +45,8 @@ class Results:
         return self.record(key) is not None
 
     def find(self, **want):
-        want = {"action_noise": 0.0, **want}  # asked for without noise: the eval that executes as planned
+        # unless asked for: the eval that executes as planned, on --episodes held-out seeds
+        want = {"action_noise": 0.0, "episodes": self.plan.cfg.episodes, **want}
         for e in self.plan.evals:
             if all(e[k] == v for k, v in want.items()):
                 return e

@@ -266,10 +266,16 @@ def test_experiments_plan_pairs_every_policy_and_shares_jobs(monkeypatch):
     own = {"verify": "runs/verify/lh_aloha head h16_ptp_s0",                     # folders of their own
            "performance": "runs/recipe_today_e0/lh_aloha head h16_ptp_s0"}
     assert all(any(e["exp"] == x and e["head_key"] == k for e in plan.evals) for x, k in own.items())
-    for e in plan.evals:                                                 # every eval: the same held-out seeds
-        argv = plan.jobs[e["key"]].argv
-        assert argv[argv.index("--episodes") + 1] == "50" and "--seed" not in argv
+    confirmed = {(t, s[1]) for t, s in exp_verify.CONFIRMED}
+    for e in plan.evals:  # every eval: the same held-out seeds, the first 50 of them where a result is confirmed
+        argv, confirming = plan.jobs[e["key"]].argv, e["episodes"] != 50
+        assert argv[argv.index("--episodes") + 1] == str(e["episodes"]) and "--seed" not in argv
+        assert not confirming or (e["episodes"] == exp_verify.CONFIRM_EPISODES and e["exp"] == "verify"
+                                  and (e["task"], e["name"][:-3] + "_s0") in confirmed)
         assert e["head_key"] in plan.jobs[e["key"]].deps
+    confirming = [e for e in plan.evals if e["episodes"] == exp_verify.CONFIRM_EPISODES]  # each B, both picks
+    assert len(confirming) == len(confirmed) * exp_verify.CONFIRM_SEEDS * (2 * len(exp_verify.SAMPLES) - 1)
+    assert {e["name"][-3:] for e in confirming} == {f"_s{s}" for s in range(exp_verify.CONFIRM_SEEDS)}
     with pytest.raises(cli.UserError, match="--only"):
         jobs.parse_list("main,nope", jobs.EXPERIMENTS, "--only")
     rows = jobs.build_plan(jobs.Config(seeds=3, rows="h16_ptp,h16_reg_noptp"), ["main"], ["lh_square"])
@@ -783,6 +789,32 @@ def test_report_verification_pools_the_closed_loop_head_seeds(tmp_path, monkeypa
     assert "| closed loop, DDIM10 (3 seeds) | random | 0.050 | 0.100 | 0.100 | 0.100 |" in md  # the plan change
 
 
+def test_report_confirmation_pools_its_head_seeds_apart_from_the_50_episode_table(tmp_path, monkeypatch):
+    """A confirmed setting's evals at CONFIRM_EPISODES: a row per head seed, the pairs pooled over the seeds that
+    exist, the seeds still missing named; the setting's 50-episode row never reads them."""
+    runs = str(tmp_path)
+    plan = report.full_plan(jobs.Config(runs=runs))
+    records_of_files(monkeypatch)
+    task, (label, name, *_) = exp_verify.CONFIRMED[0]
+    os.makedirs(os.path.join(runs, jobs.VERIFY_RUNS, task))
+    wins = {1: [1, 1, 0, 0], "ptp": [1, 1, 1, 0], "random": [1, 0, 0, 0]}  # 4 episodes stand for 200
+    for e in plan.evals:
+        if e["episodes"] == exp_verify.CONFIRM_EPISODES and not e["name"].endswith("_s2"):
+            w = wins[1 if e["samples"] == 1 else e["select"]]
+            eps = [{"seed": i, "success": x, "outcome": "success"} for i, x in enumerate(w)]
+            json.dump({"success_rate": float(np.mean(w)), "episodes": eps}, open(e["stem"] + ".json", "w"))
+    doc = render.Doc(render.Results(plan), plan, runs)
+    md = "".join(exp_verify.confirmation_lines(doc))
+    assert f"**Confirmation, LH Square: {label}, DDIM10**, at 3 head seeds x 200" in md
+    assert "| seed 0 | 0.500 | 0.750 / 0.250 | 0.750 / 0.250 | 0.750 / 0.250 |" in md
+    assert "| seed 2 | — | — / — | — / — | — / — |" in md and "not run yet at every B: seed 2" in md
+    assert "PTP pick against random pick, head seeds pooled: 6 paired evals, mean gain +50.0 pts, discordant " \
+           "episodes 12:0" in md
+    assert "B = 10: 2 paired evals, mean gain +25.0 pts, discordant episodes 2:0" in md  # against each seed's B = 1
+    table = "".join(exp_verify.verification_task(doc, task)[0])
+    assert "past proprio hidden, closed loop, DDIM10 | ptp |" not in table  # its 50-episode row: none run here
+
+
 def test_ablation_pairs_compare_columns_of_the_ablation_table():
     """Each paired comparison of the ablations section names two of its columns, and each A.1-A.3 question
     is asked once: a renamed column would otherwise leave its pair printing '—' without a word."""
@@ -834,12 +866,12 @@ def test_experiments_lock_refuses_a_second_run_and_takes_over_a_stale_one(tmp_pa
         assert open(lock).read().strip() == str(os.getpid())
 
 
-def test_experiments_sigterm_stops_its_jobs_which_save_their_state(tmp_path):
+def test_experiments_sigterm_stops_its_jobs_which_save_their_state(tmp_path, tiny_runs):
     """SIGTERM to experiments.py reaches its running training job, which saves its resumable state before
     experiments.py exits (no orphan trains on), and the lock is released."""
     runs = str(tmp_path)
-    assert run_script(os.path.join(ROOT, "data.py"), "--task", "lh_aloha", "--episodes", "3", "--runs", runs,
-                      "--gif-size", "32").returncode == 0
+    os.makedirs(os.path.join(runs, "lh_aloha"))
+    shutil.copy(os.path.join(tiny_runs, "lh_aloha", "demos.npz"), os.path.join(runs, "lh_aloha"))  # conftest's 3
     log = experiments.log_path(runs, f"{runs}/lh_aloha encoder")
     proc = subprocess.Popen([sys.executable, "-m", "repro.experiments", "--only", "main", "--task",
                              "lh_aloha", "--encoder-steps", "100000", "--jobs", "1", "--runs", runs], cwd=ROOT,
