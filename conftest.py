@@ -1,16 +1,20 @@
 """What test_all.py and repro/test_repro.py share: tiny runs of the real command lines, built in the background.
 
-pytest runs the tests one at a time, on one core. The slow chains of subprocesses (every stage once,
-experiments.py's main table, a quick bench) run in one child process on the other core, started as soon as
-collection shows that a chosen test needs them, in the order the tests need them; a fixture waits for its
-folder.
+pytest runs the tests one at a time, on one core. The slow chains of commands (every stage once,
+experiments.py's main table, a quick bench, the README's commands) run in one child process (one interpreter)
+on the other core, started as soon as collection shows that a chosen test needs them, in the order the tests need
+them; a fixture waits for its folder, and the tests that wait on no build run first.
 """
+import contextlib
+import io
 import os
+import runpy
 import shutil
 import subprocess
 import sys
 import tempfile
 import time
+import traceback
 
 import pytest
 
@@ -58,30 +62,63 @@ def bench_quick_args(runs):
             "--env-rounds", "2", "--env-steps", "10", "--peer-sizes", "32x1", "--peer-reps", "1", "--machine-reps", "1"]
 
 
-BUILDS = {  # name -> the commands that build its folder, in the order the tests need them
+BUILDS = {  # fixture name -> the commands that build its folder, in the order the tests need them
     "tiny_runs": tiny_runs_steps,                          # test_all.py's end-to-end tests
     "bench_quick": lambda runs: [bench_quick_args(runs)],  # repro's first tests; its timings are rough beside the
-    "tiny_table": lambda runs: [demos_step(runs), tiny_table_args(runs)],  # tests, and none is checked
+    "readme_run": lambda runs: [["-m", "repro.test_readme", runs]],  # tests, and none is checked; the README's
+                                         # commands in order at a tiny size, then repro.mechanism on a past-action head
+    "tiny_table": lambda runs: [demos_step(runs), tiny_table_args(runs)],  # last: the Ray test then has both cores
 }
+FAILED = ".failed"  # written into a build's folder instead of DONE: the failing command and its output
+
+
+def run_here(argv):
+    """`python <argv>` inside this process, as the shell would run it (argv, __main__, its exit code): every build
+    step shares one interpreter, so torch is imported once, not once a step -> (exit code, stdout, stderr)."""
+    out, err, code = io.StringIO(), io.StringIO(), 0
+    sys.argv = argv[1:] if argv[0] == "-m" else [os.path.join(ROOT, argv[0]), *argv[1:]]
+    with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
+        try:
+            if argv[0] == "-m":
+                runpy.run_module(argv[1], run_name="__main__", alter_sys=True)
+            else:
+                runpy.run_path(sys.argv[0], run_name="__main__")
+        except SystemExit as e:
+            code = e.code if isinstance(e.code, int) else int(e.code is not None)
+        except Exception:
+            traceback.print_exc()
+            code = 1
+    return code, out.getvalue(), err.getvalue()
 
 
 def build(root, names):
-    """Each build in turn; a failing command's output goes to stdout, and the exit code is 1."""
+    """Each build in turn: DONE with its last command's output, or FAILED with the failing command's (and the
+    builds after it still run)."""
     for name in names:
         runs = os.path.join(root, name)
         os.makedirs(runs, exist_ok=True)
         for step in BUILDS[name](runs):
-            r = run_script(*step)  # from ROOT: "head.py ..." and "-m repro.bench ..." alike
-            if r.returncode != 0:
-                print(f"{name}: {' '.join(step)} failed:\n{r.stdout[-2000:]}\n{r.stderr[-2000:]}")
-                sys.exit(1)
-            last = r.stdout
-        with open(os.path.join(runs, DONE), "w") as fh:
-            fh.write(last)  # the last command's output, for the tests to read
+            t0 = time.time()
+            code, stdout, stderr = run_here(step)  # "head.py ..." and "-m repro.bench ..." alike
+            print(f"{name}: {time.time() - t0:5.1f} s  {' '.join(step)[:100]}", flush=True)  # the build log
+            if code != 0:
+                with open(os.path.join(runs, FAILED), "w") as fh:
+                    fh.write(f"{name}: {' '.join(step)} failed:\n{stdout[-2000:]}\n{stderr[-3000:]}")
+                break
+            last = stdout
+        else:
+            with open(os.path.join(runs, DONE), "w") as fh:
+                fh.write(last)  # the last command's output, for the tests to read
+
+
+def waits_on(item) -> int:
+    """1 + the index in BUILDS of the last build a test waits for; 0: none."""
+    return max((i + 1 for i, b in enumerate(BUILDS) if b in getattr(item, "fixturenames", ())), default=0)
 
 
 @pytest.hookimpl(trylast=True)  # after -k and -m have deselected what will not run
 def pytest_collection_modifyitems(config, items):
+    items.sort(key=waits_on)  # stable: the tests that need no build first, while the builds run beside them
     wanted = [b for b in BUILDS if any(b in getattr(item, "fixturenames", ()) for item in items)]
     if wanted:
         _bg["root"] = tempfile.mkdtemp(prefix="tiny_builds_")
@@ -102,6 +139,8 @@ def wait_for(name):
     """Block until the background child has built `name` -> (its folder, the output of its last command)."""
     runs = os.path.join(_bg["root"], name)
     while not os.path.exists(os.path.join(runs, DONE)):
+        if os.path.exists(os.path.join(runs, FAILED)):
+            pytest.fail(f"the background build of {open(os.path.join(runs, FAILED)).read()}")
         if _bg["proc"].poll() is not None and not os.path.exists(os.path.join(runs, DONE)):
             _bg["log"].seek(0)
             pytest.fail(f"the background build of {name} failed:\n{_bg['log'].read()[-4000:]}")
@@ -120,6 +159,13 @@ def tiny_runs():
 def tiny_table():
     """(the folder of experiments.py's tiny main table, run once; experiments.py's output)."""
     return wait_for("tiny_table")
+
+
+@pytest.fixture
+def readme_run():
+    """(its folder, the JSON `python -m repro.test_readme` printed: the README's commands at a tiny size, run in
+    order, and the past-action head's mechanism after them)."""
+    return wait_for("readme_run")
 
 
 @pytest.fixture

@@ -43,7 +43,7 @@ import predictability
 import sim
 import train
 import variants
-from conftest import TINY_HEAD, run_script
+from conftest import TINY_HEAD
 
 torch.set_num_threads(1)  # the tests are tiny: one thread is as fast and leaves the other core free
 

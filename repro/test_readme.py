@@ -4,7 +4,8 @@
 
 The `python ...` lines of the README's ```bash blocks are parsed (split at `&&`, comments dropped) and run in one
 fresh interpreter, each with the size flags of TINY added after the README's own (argparse keeps the last value
-given): a renamed or removed flag in the README fails here, and so does a command that no longer runs.
+given): a renamed or removed flag in the README fails here, and so does a command that no longer runs. They run in
+conftest's background build, beside the other tests, and the test reads what they printed.
 test_all.py checks that the README's files exist and its stage commands parse; this file checks the rest.
 """
 import json
@@ -12,7 +13,7 @@ import os
 import re
 import shlex
 
-from conftest import ROOT, TINY_HEAD, bench_quick_args, demos_step, run_script
+from conftest import ROOT, TINY_HEAD, bench_quick_args, demos_step, run_here, run_script
 
 README = open(os.path.join(ROOT, "README.md")).read()
 MAX_LINES = 300
@@ -110,18 +111,24 @@ for argv, n_shown in json.loads(sys.argv[1]):
 """
 
 
-def test_readme_commands_run_in_order_at_a_tiny_size(tmp_path):
-    runs = str(tmp_path / "runs")
-    commands = [(argv, len(words) - 1) for words in readme_commands() if (argv := tiny(words, runs)) is not None]
-    assert [a[0] for a, _ in commands][:3] == ["encoder.py", "head.py", "infer.py"]  # the quickstart comes first
-    # encoder.py, the quickstart's first command, collects 100 demos when there are none: give it conftest's 3
-    commands = [(demos_step(runs), 0)] + commands
-    r = run_script("-c", DRIVER, json.dumps(commands), str(EVAL_STEPS))
-    ends = [line.split() for line in r.stderr.splitlines() if re.fullmatch(r"exit -?\d+ [\d.]+", line)]
+def readme_run_commands(runs):
+    """[(argv, number of words the README showed)]: conftest's 3 demos (encoder.py, the quickstart's first
+    command, would collect 100), then every README command that runs here, at its tiny size under runs."""
+    return [(demos_step(runs), 0)] + [(argv, len(words) - 1) for words in readme_commands()
+                                      if (argv := tiny(words, runs)) is not None]
+
+
+def test_readme_commands_run_in_order_at_a_tiny_size(readme_run):
+    """conftest's background build ran `python -m repro.test_readme <runs>` (below): the driver's every command
+    exits 0, in the README's order."""
+    runs, out = readme_run
+    r, commands = json.loads(out), readme_run_commands(runs)
+    assert [a[0] for a, _ in commands][1:4] == ["encoder.py", "head.py", "infer.py"]  # the quickstart comes first
+    ends = [line.split() for line in r["stderr"].splitlines() if re.fullmatch(r"exit -?\d+ [\d.]+", line)]
     for (argv, _), (_, code, seconds) in zip(commands, ends):
         assert code == "0", (f"README command `python {' '.join(argv)}` exited {code} after {seconds} s:\n"
-                             f"{r.stdout[-2000:]}\n{r.stderr[-3000:]}")
-    assert len(ends) == len(commands), f"the driver stopped after {len(ends)} commands:\n{r.stderr[-3000:]}"
+                             f"{r['stdout'][-2000:]}\n{r['stderr'][-3000:]}")
+    assert len(ends) == len(commands), f"the driver stopped after {len(ends)} commands:\n{r['stderr'][-3000:]}"
 
 
 def test_readme_bench_command_is_conftests_quick_bench():
@@ -149,3 +156,25 @@ def test_readme_is_short_and_its_links_resolve():
             headings = re.findall(r"^#+ (.+)$", open(path).read(), re.M)
             anchors = {re.sub(r"[^\w\- ]", "", h.strip().lower()).replace(" ", "-") for h in headings}
             assert anchor in anchors, f"README link ({target}): no heading of {os.path.relpath(path, ROOT)} has it"
+
+
+PAST_ACTION_HEAD = "mech_pa"
+
+
+def past_action_mechanism_commands(runs):
+    """After the README's commands: a head with past actions in its tokens (A.3), and the README's tiny
+    repro.mechanism on it alone (the same settings: its entry joins the README heads' in mechanism.json)."""
+    mech = ["-m", "repro.mechanism", "--task", "lh_aloha", *TINY["repro.mechanism"](runs)]
+    return [["head.py", "--task", "lh_aloha", "--history", "4", "--steps", "3", "--batch-size", "8", *TINY_HEAD,
+             "--past-actions", "--name", PAST_ACTION_HEAD, "--runs", runs],
+            mech + ["--heads", PAST_ACTION_HEAD, "--verify-samples", "1"]]
+
+if __name__ == "__main__":  # conftest's background build: python -m repro.test_readme <runs> -> what each printed
+    import sys
+    cmds = readme_run_commands(sys.argv[1])
+    done = run_script("-c", DRIVER, json.dumps(cmds), str(EVAL_STEPS))
+    out = {"stdout": done.stdout[-4000:], "stderr": done.stderr, "past_action": []}
+    for argv in past_action_mechanism_commands(sys.argv[1]) if done.returncode == 0 else []:
+        code, stdout, stderr = run_here(argv)  # in this interpreter, as conftest's build runs its own steps
+        out["past_action"].append({"argv": argv, "returncode": code, "stdout": stdout, "stderr": stderr[-3000:]})
+    print(json.dumps(out))

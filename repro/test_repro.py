@@ -35,8 +35,9 @@ import infer
 import predictability
 import train
 import variants
-from conftest import ROOT, TINY_HEAD, bench_quick_args, run_script, tiny_table_args
+from conftest import ROOT, run_script, tiny_table_args
 from repro import bench, diagram, experiments, jobs, mechanism, peers, plots, records, render, report, roofline
+from repro import test_readme
 from repro import (exp_ablations, exp_budget, exp_caching, exp_diagnostic, exp_main, exp_performance,
                    exp_predictability, exp_scale, exp_verify)
 
@@ -163,18 +164,18 @@ def test_bench_quick_keeps_the_flags_given_on_the_command_line():
 def test_bench_levers_time_the_real_training_step():
     """--levers: each variant runs train.fit's cached step in this process; the baseline is 1.0x by definition,
     and its rows reach the table. (compile is left out here: inductor's compilation alone takes ~20-40 s.)"""
-    cfg = bench.Config(levers="bf16", lever_steps=3, rounds=1)
+    cfg = bench.Config(levers="loops", lever_steps=3, rounds=1)  # the cheapest lever: fp32, no compile
     bench.check_config(cfg)
     res = bench.levers(cfg)
-    assert list(res["by_lever"]) == ["as it is", "bf16"] and res["To"] == 16 and res["batch"] == head.Config.batch_size
-    base, bf16 = res["by_lever"]["as it is"], res["by_lever"]["bf16"]
+    assert list(res["by_lever"]) == ["as it is", "loops"] and res["To"] == 16 and res["batch"] == head.Config.batch_size
+    base, loops = res["by_lever"]["as it is"], res["by_lever"]["loops"]
     assert base["speedup"] == 1.0 and base["step_ms"] > 0 and base["first_call_s"] > 0
-    assert math.isclose(bf16["speedup"], base["step_ms"] / bf16["step_ms"], rel_tol=1e-9)
+    assert math.isclose(loops["speedup"], base["step_ms"] / loops["step_ms"], rel_tol=1e-9)
     rows = bench.lever_rows(res)
-    assert [r[1] for r in rows] == ["To=16 cached step, as it is", "To=16 cached step, bf16"]
-    assert rows[1][3].endswith(f"; {bf16['speedup']:.2f}x as it is")
+    assert [r[1] for r in rows] == ["To=16 cached step, as it is", "To=16 cached step, loops"]
+    assert rows[1][3].endswith(f"; {loops['speedup']:.2f}x as it is")
     with pytest.raises(cli.UserError, match="--levers"):
-        bench.check_config(bench.Config(levers="bf16,fused"))
+        bench.check_config(bench.Config(levers="loops,fused"))
 
 
 def test_diffusers_loops_match_our_sampler():
@@ -1137,11 +1138,11 @@ def test_reliance_is_one_exactly_when_the_past_gets_no_input(zero_unsupervised):
     assert (r == 1.0) == zero_unsupervised, r
 
 
-def test_mechanism_end_to_end(tiny_runs):
-    r = run_script("-m", "repro.mechanism", "--task", "lh_aloha", "--runs", tiny_runs, "--episodes", "1",
-                   "--every", "25")
-    assert r.returncode == 0, r.stderr[-2000:]
-    got = json.load(open(os.path.join(tiny_runs, "lh_aloha", "mechanism.json")))["results"]["h4_ptp_w16_l1_nh2_s0"]
+def test_mechanism_end_to_end(readme_run):
+    """The README's `python -m repro.mechanism` (run at a tiny size by conftest's readme_run, which checks that it
+    exits 0): the PTP head's entry."""
+    runs = readme_run[0]
+    got = json.load(open(os.path.join(runs, "lh_aloha", "mechanism.json")))["results"]["h16_ptp_s0"]
     for k in ("past_mse", "random_past_mse", "chunk_mse", "chunk_mse_past_given", "reliance"):
         assert math.isfinite(got[k]) and got[k] > 0, (k, got)
     v = got["verify"]  # the best of B can only beat the mean candidate, which the verified pick may or may not
@@ -1153,22 +1154,16 @@ def test_mechanism_end_to_end(tiny_runs):
     assert -1 <= v["score_chunk_rank_r"] <= 1 and v["past_err_spread"] >= 0
     assert "chunk_mse_past_actions_swapped" not in got  # no past actions in its tokens: nothing to swap
     with pytest.raises(cli.UserError, match="python head.py"):
-        mechanism.main(mechanism.Config(task="lh_aloha", runs=tiny_runs, heads="nope"))
+        mechanism.main(mechanism.Config(task="lh_aloha", runs=runs, heads="nope"))
 
 
-def test_mechanism_swaps_the_past_actions_of_a_past_action_head(tiny_runs, tmp_path):
-    """A.3's heads: the chunk is measured again with another window's past actions in the tokens, at the same draws."""
-    runs = str(tmp_path)  # the tiny run's demos, encoder and cache; its shared folder gains no head
-    os.makedirs(os.path.join(runs, "lh_aloha"))
-    for f in ("demos.npz", "encoder.pt", "cache.npz"):
-        shutil.copy(os.path.join(tiny_runs, "lh_aloha", f), os.path.join(runs, "lh_aloha", f))
-    r = run_script("head.py", "--task", "lh_aloha", "--history", "4", "--steps", "3", "--batch-size", "8", *TINY_HEAD,
-                   "--past-actions", "--name", "mech_pa", "--runs", runs)
-    assert r.returncode == 0, r.stderr[-2000:]
-    r = run_script("-m", "repro.mechanism", "--task", "lh_aloha", "--runs", runs, "--episodes", "1",
-                   "--every", "25", "--heads", "mech_pa", "--verify-samples", "1")
-    assert r.returncode == 0, r.stderr[-2000:]
-    got = json.load(open(os.path.join(runs, "lh_aloha", "mechanism.json")))["results"]["mech_pa"]
-    swapped = got["chunk_mse_past_actions_swapped"]  # an untrained head reads its inputs too: other inputs, other chunk
-    assert math.isfinite(swapped) and swapped > 0 and swapped != got["chunk_mse"], got
-    assert "another window's" in r.stdout
+def test_mechanism_swaps_the_past_actions_of_a_past_action_head(readme_run):
+    """A.3's heads (after the README's commands, conftest's readme_run trains one with --past-actions and runs
+    repro.mechanism on it alone): the chunk is measured again with another window's past actions in the tokens,
+    at the same draws."""
+    runs, out = readme_run[0], json.loads(readme_run[1])["past_action"]
+    assert [r["returncode"] for r in out] == [0, 0], out
+    got = json.load(open(os.path.join(runs, "lh_aloha", "mechanism.json")))["results"]
+    swapped = got[test_readme.PAST_ACTION_HEAD]["chunk_mse_past_actions_swapped"]  # an untrained head reads its
+    assert math.isfinite(swapped) and swapped > 0 and swapped != got[test_readme.PAST_ACTION_HEAD]["chunk_mse"], got
+    assert "another window's" in out[1]["stdout"] and "h16_ptp_s0" in got   # inputs: other inputs, other chunk
