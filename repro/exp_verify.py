@@ -222,8 +222,12 @@ def confirmation_lines(doc) -> list:
             for c, groups in verify_pairs(g, budgets).items():
                 for which, ps in groups.items():
                     pooled.setdefault(c, {}).setdefault(which, []).extend(ps)
+        change = lambda sel, i: change_cell([g[sel][i] for g in got.values()])
+        changes = "; ".join([f"B = 1: {change('ptp', 0)}"] + [f"B = {b}: {change('ptp', i)} / {change('random', i)}"
+                                                              for i, b in enumerate(budgets) if b > 1])
         left = [f"seed {s}" for s, g in got.items() if not all(r for rs in g.values() for r in rs)]
         md.append("".join(f"- {c}, head seeds pooled: {groups_line(pooled[c])}\n" for c in VERIFY_COMPARISONS)
+                  + f"- plan change (as in the table above), pick / random, the seeds' mean: {changes}\n"
                   + (f"- not run yet at every B: {', '.join(left)}\n" if left else ""))
     return md
 

@@ -803,7 +803,8 @@ def test_report_confirmation_pools_its_head_seeds_apart_from_the_50_episode_tabl
         if e["episodes"] == exp_verify.CONFIRM_EPISODES and not e["name"].endswith("_s2"):
             w = wins[1 if e["samples"] == 1 else e["select"]]
             eps = [{"seed": i, "success": x, "outcome": "success"} for i, x in enumerate(w)]
-            json.dump({"success_rate": float(np.mean(w)), "episodes": eps}, open(e["stem"] + ".json", "w"))
+            json.dump({"success_rate": float(np.mean(w)), "episodes": eps,
+                       "plan_change": 0.1 if e["select"] == "random" else 0.05}, open(e["stem"] + ".json", "w"))
     doc = render.Doc(render.Results(plan), plan, runs)
     md = "".join(exp_verify.confirmation_lines(doc))
     assert f"**Confirmation, LH Square: {label}, DDIM10**, at 3 head seeds x 200" in md
@@ -812,6 +813,7 @@ def test_report_confirmation_pools_its_head_seeds_apart_from_the_50_episode_tabl
     assert "PTP pick against random pick, head seeds pooled: 6 paired evals, mean gain +50.0 pts, discordant " \
            "episodes 12:0" in md
     assert "B = 10: 2 paired evals, mean gain +25.0 pts, discordant episodes 2:0" in md  # against each seed's B = 1
+    assert "pick / random, the seeds' mean: B = 1: 0.050; B = 3: 0.050 / 0.100;" in md
     table = "".join(exp_verify.verification_task(doc, task)[0])
     assert "past proprio hidden, closed loop, DDIM10 | ptp |" not in table  # its 50-episode row: none run here
 
