@@ -46,23 +46,24 @@ HEADS = {"h16_ptp_s0": {}, "h16_ptp_nomask_s0": dict(no_obs_mask=True),  # a set
 
 def plan(p, task):
     """Each setting of VERIFY_SETTINGS at each budget B, the PTP pick and (B > 1) the random one; the closed-loop
-    pair at each of --seeds."""
+    pair at each of --seeds; each CONFIRMED setting of the task at CONFIRM_SEEDS x CONFIRM_EPISODES."""
     runs = os.path.join(p.cfg.runs, VERIFY_RUNS)  # its own encoder: rebuilding it never touches main's files
     p.head(task, NAME, 16, runs=runs)  # its PTP h16 head first
     for _, name, chunk, sampler, budgets, noise in VERIFY_SETTINGS:
         for seed in range(p.cfg.seeds if name in VERIFY_SEEDED and not noise else 1):
-            h = p.head(task, NAME, 16, runs=runs, seed=seed, **HEADS[name])
-            for b in budgets:
-                for sel in ("ptp", "random") if b > 1 else ("ptp",):
-                    p.eval(task, NAME, h, samples=b, select=sel, chunk=chunk, sampler=sampler, action_noise=noise,
-                           runs=runs)
+            setting_evals(p, task, runs, seed, name, chunk, sampler, budgets, noise)
     for _, name, chunk, sampler, budgets, noise in (s for t, s in CONFIRMED if t == task):
         for seed in range(CONFIRM_SEEDS):
-            h = p.head(task, NAME, 16, runs=runs, seed=seed, **HEADS[name])
-            for b in budgets:
-                for sel in ("ptp", "random") if b > 1 else ("ptp",):
-                    p.eval(task, NAME, h, samples=b, select=sel, chunk=chunk, sampler=sampler, action_noise=noise,
-                           runs=runs, episodes=CONFIRM_EPISODES)
+            setting_evals(p, task, runs, seed, name, chunk, sampler, budgets, noise, episodes=CONFIRM_EPISODES)
+
+
+def setting_evals(p, task, runs, seed, name, chunk, sampler, budgets, noise, episodes=None):
+    """One setting's head at one seed, and its evals: the PTP pick at every B, the random pick at B > 1."""
+    h = p.head(task, NAME, 16, runs=runs, seed=seed, **HEADS[name])
+    for b in budgets:
+        for sel in ("ptp", "random") if b > 1 else ("ptp",):
+            p.eval(task, NAME, h, samples=b, select=sel, chunk=chunk, sampler=sampler, action_noise=noise,
+                   runs=runs, episodes=episodes)
 
 
 VERIFY_COMPARISONS = ("PTP pick against random pick", "PTP pick against B = 1 (plain sampling; at B = 5 the paper "
