@@ -137,6 +137,13 @@ def flags_given(argv) -> set:
     return {a[2:].split("=")[0].replace("-", "_") for a in argv if a.startswith("--")}
 
 
+def command_line(cfg: Config, given=()) -> str:
+    """The command this run answers to: python -m repro.bench and the flags given, with their values."""
+    flag = lambda f: f"--{f.name.replace('_', '-')}" + ("" if f.type in (bool, "bool") else f" {getattr(cfg, f.name)}")
+    return " ".join(["python -m repro.bench"] + [flag(f) for f in fields(Config) if f.name in given
+                                                 and (getattr(cfg, f.name) or f.type not in (bool, "bool"))])
+
+
 def check_config(cfg: Config) -> tuple:
     try:
         hs = tuple(int(h) for h in cfg.histories.split(","))
@@ -774,7 +781,7 @@ def main(cfg: Config, given=()) -> dict:
         print(f"  {name}: {time.time() - t1:.1f} s", flush=True)
     rows = table_rows(rep, hs)
     print(format_table(rows))
-    rep = {"config": asdict(cfg), "machine": {"torch": torch.__version__, "threads": torch.get_num_threads(),
+    rep = {"config": asdict(cfg), "command": command_line(cfg, given), "machine": {"torch": torch.__version__, "threads": torch.get_num_threads(),
                                               "cores": cores, "load_at_start": load},
            "seconds": time.time() - t0, "finished": time.strftime("%Y-%m-%d %H:%M"), **rep,
            "table": [list(r) for r in rows]}

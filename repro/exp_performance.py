@@ -21,6 +21,7 @@ LEVERS = (  # (label, encoder folder key of RECIPE_ENCODERS, head steps fraction
     ("evaluation: DDIM in 10 steps instead of DDPM in 100", "today", 1.0, CLOSED_LOOP_SAMPLER),
     ("head: half the steps", "today", HEAD_FRACTION, None),
     ("encoder: half the steps", "enc_half", 1.0, None),
+    ("all three: the encoder's and the head's steps halved, DDIM-10", "enc_half", HEAD_FRACTION, CLOSED_LOOP_SAMPLER),
     (f"encoder: half the steps at twice the batch ({encoder.Config.batch_size * 2})", "enc_b64", 1.0, None))
 
 

@@ -83,6 +83,13 @@ def verify_pairs(got, samples):
     return dict(zip(VERIFY_COMPARISONS, ({budgets_label(samples[1:]): list(zip(ptp, rnd))}, per_b(ptp), per_b(rnd))))
 
 
+def pool(into, pairs):
+    """Add {key: {which B: [eval pairs]}} into `into`, group by group (new keys and groups appended in order)."""
+    for key, groups in pairs.items():
+        for which, ps in groups.items():
+            into.setdefault(key, {}).setdefault(which, []).extend(ps)
+
+
 def budgets_label(budgets) -> str:
     """(3, 5, 10) -> 'B = 3, 5, 10': how section 4 names the budgets a line or an outcome row pools."""
     return f"B = {', '.join(map(str, budgets))}"
@@ -130,9 +137,7 @@ def verification_section(doc) -> list:
     for task in TASKS:
         lines, pairs = verification_task(doc, task)
         md += lines
-        for key, groups in pooled.items():
-            for g, p in pairs.get(key, {}).items():
-                groups.setdefault(g, []).extend(p)
+        pool(pooled, pairs)
     md.append("Each setting, all tasks pooled (this treats the same held-out seeds at several B as independent "
               "episodes, which they are not quite: read it as a summary, not an exact test):\n\n"
               + "".join(f"- {setting}: {c}: {groups_line(groups)}\n" for (setting, c), groups in pooled.items()
@@ -158,9 +163,7 @@ def verification_task(doc, task):
             missing.append(setting)                                   # nothing run yet: one line, not 3 + 2 rows
             continue
         for g in got.values():  # each seed's pairs, pooled group by group
-            for c, groups in verify_pairs(g, budgets).items():
-                for which, ps in groups.items():
-                    pairs.setdefault((setting, c), {}).setdefault(which, []).extend(ps)
+            pool(pairs, {(setting, c): groups for c, groups in verify_pairs(g, budgets).items()})
         lines += [f"- {setting}: {c}: {groups_line(pairs[setting, c])}\n" for c in VERIFY_COMPARISONS]
         outcomes[f"{setting}, B=1"] = [g["ptp"][0] for g in got.values()]  # which failures a pick removes
         outcomes.update({f"{setting}, {sel} pick, {budgets_label(budgets[1:])}": [r for g in got.values()
@@ -220,9 +223,7 @@ def confirmation_lines(doc) -> list:
                   + table(["head", "B=1"] + [f"B={b}: pick / random" for b in budgets[1:]], rows) + "\n\n")
         pooled = {}
         for g in got.values():
-            for c, groups in verify_pairs(g, budgets).items():
-                for which, ps in groups.items():
-                    pooled.setdefault(c, {}).setdefault(which, []).extend(ps)
+            pool(pooled, verify_pairs(g, budgets))
         change = lambda sel, i: change_cell([g[sel][i] for g in got.values()])
         changes = "; ".join([f"B = 1: {change('ptp', 0)}"] + [f"B = {b}: {change('ptp', i)} / {change('random', i)}"
                                                               for i, b in enumerate(budgets) if b > 1])

@@ -333,7 +333,8 @@ def convert(plan, records=RECORDS, commit_id=None) -> list:
     bench = os.path.join(runs, "bench.json")
     if os.path.exists(bench):
         rec = from_bench(bench)
-        rec["meta"] = meta("python -m repro.bench", rec["outcome"].get("seconds"), commit_id)
+        rec["meta"] = meta(rec["outcome"].get("command", "python -m repro.bench"), rec["outcome"].get("seconds"),
+                           commit_id)  # the command as the bench wrote it (before it did: the bare command)
         written.append(write(records, "bench.json", rec))
     return written
 

@@ -215,7 +215,8 @@ def bench_lines(R, tag) -> list:
         return ["\nSide by side: — (`python -m repro.bench`, then `python -m repro.records`)\n"]
     R.used.append("bench.json")
     m, quick = rep["machine"], rep["config"].get("quick")
-    return [f"\nSide by side, the variants alternating in one run (`python -m repro.bench{' --quick' * bool(quick)}`, "
+    command = rep.get("command") or f"python -m repro.bench{' --quick' * bool(quick)}"
+    return [f"\nSide by side, the variants alternating in one run (`{command}`, "
             f"finished {rep.get('finished', 'at a time not recorded')} on {rec['meta']['cpu']}, {m['threads']} torch "
             f"threads on {m['cores']} cores, load {m['load_at_start']:.2f} at its start"
             f"{'; --quick: rough numbers' * bool(quick)}):\n",

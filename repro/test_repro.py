@@ -123,6 +123,7 @@ def test_bench_quick_writes_every_section(bench_quick):
     runs, stdout = bench_quick
     saved = json.load(open(os.path.join(runs, "bench.json")))
     assert "bench done in" in stdout and (saved["config"]["histories"], saved["config"]["eval_envs"]) == ("16", 4)
+    assert saved["command"].startswith("python -m repro.bench --quick --out ") and "--peer-reps 1" in saved["command"]
     assert re.fullmatch(r"\d{4}-\d\d-\d\d \d\d:\d\d", saved["finished"])  # the report dates its rows by it
     assert saved["table"] == json.loads(json.dumps(bench.table_rows(saved, (16,))))   # the table is the JSON's
     tags = {"caching": "caching", "verification": "verify", "rolling_buffer": "rolling", "environment": "env",
@@ -159,6 +160,9 @@ def test_bench_quick_keeps_the_flags_given_on_the_command_line():
     assert (cfg.lever_steps, cfg.rounds, cfg.queries) == (12, 6, bench.QUICK["queries"])
     assert bench.resolve(bench.Config(quick=True)).lever_steps == bench.QUICK["lever_steps"] != 12
     assert bench.resolve(bench.Config(lever_steps=12), given).lever_steps == 12   # no --quick: nothing changes
+    # the record's command: the flags given, with their values, and no other (--quick's own knobs stay implied)
+    assert bench.command_line(cfg, given) == "python -m repro.bench --quick --rounds 6 --lever-steps 12"
+    assert bench.command_line(bench.Config(), set()) == "python -m repro.bench"
 
 
 def test_bench_levers_time_the_real_training_step():
@@ -321,6 +325,8 @@ def test_experiments_plan_pairs_every_policy_and_shares_jobs(monkeypatch):
     assert len(perf) == len(exp_performance.LEVERS) * min(plan.cfg.seeds, jobs.RECIPE_SEEDS) > 0
     assert {e["samples"] for e in perf} == {5}
     assert perf[0]["runs"] == os.path.join(plan.cfg.runs, jobs.recipe_runs("today", 0)) and perf[3]["runs"] == os.path.join(plan.cfg.runs, jobs.recipe_runs("enc_half", 0))
+    combined = perf[4]  # all three levers: the half-steps encoder's folder, a half-steps head, DDIM-10
+    assert (combined["runs"], combined["sampler"]) == (perf[3]["runs"], "ddim10") and "2000steps" in combined["key"]
     b64 = plan.jobs[f"{plan.cfg.runs}/{jobs.recipe_runs('enc_b64', 0)}/lh_aloha encoder"].argv
     assert b64[b64.index("--batch-size") + 1] == "64" and b64[b64.index("--steps") + 1] == "2500" and "--seed" not in b64
     # budget: the three diffusion rows again at each of BUDGETS, beside the main heads' own (shared) evals
@@ -1095,10 +1101,12 @@ def test_report_caching_lines_set_the_recipes_side_by_side_at_the_same_minutes(t
         "config": {"quick": True}, "machine": {"threads": 2, "cores": 2, "load_at_start": 0.1},
         "finished": "2026-12-21 08:00", "table": [["caching", "To=16 cached / uncached", "12.0x", "MISS"],
                                                   ["verify", "ddim10 B=5 / B=1", "1.10x", ""]]}}
-    md = "".join(render.bench_lines(R, "caching"))
+    md = "".join(render.bench_lines(R, "caching"))  # a record from before the bench wrote its command
     assert "(`python -m repro.bench --quick`, finished 2026-12-21 08:00 on AMD EPYC, 2 torch threads on 2 cores, " \
            "load 0.10 at its start; --quick: rough numbers)" in md and R.used == ["bench.json"]
     assert "| To=16 cached / uncached | 12.0x | MISS |" in md and "ddim10" not in md
+    R.store.all["bench.json"]["outcome"]["command"] = "python -m repro.bench --quick --peer-reps 36"
+    assert "(`python -m repro.bench --quick --peer-reps 36`, finished" in "".join(render.bench_lines(R, "caching"))
 
 
 def test_report_shows_the_mean_and_spread_of_several_seeds():
