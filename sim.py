@@ -32,6 +32,7 @@ CONTROL_DT = 0.1                  # seconds per control step (10 Hz)
 PHYSICS_DT = 0.004
 SUBSTEPS = round(CONTROL_DT / PHYSICS_DT)
 HAND_DIMS, GRIP = 4, 3  # a hand's action is [x, y, z, grip]: 4 numbers, the gripper command at index 3
+HAND_PROPRIO = 4        # a hand's proprio is [x, y, z, opening]: its tool centre and its finger gap (observe)
 MAX_SPEED = 0.4                   # m/s: a target farther than MAX_SPEED * CONTROL_DT is approached over several steps
 FINGER_OPEN = 0.035               # half-gap between the finger pads when open (m)
 FINGER_MAX = 0.04                 # each finger's joint range: [0, FINGER_MAX] (m)
@@ -131,7 +132,7 @@ class Env:
         self._finger_qadr = [m.jnt_qposadr[m.joint(f"{h}_fl").id] for h in self.hands]
         self._grip_act = [m.actuator(f"{h}_grip").id for h in self.hands]
         self.action_dim = HAND_DIMS * len(self.hands)
-        self.proprio_dim = 4 * len(self.hands)
+        self.proprio_dim = HAND_PROPRIO * len(self.hands)
         self.action_low = np.tile(np.r_[WORKSPACE_LO, 0.0], len(self.hands)).astype(np.float32)
         self.action_high = np.tile(np.r_[WORKSPACE_HI, 1.0], len(self.hands)).astype(np.float32)
 
