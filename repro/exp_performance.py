@@ -46,7 +46,7 @@ def plan(p, task):
 
 def performance_section(doc) -> list:
     """Section 10: the bench's peers and machine shares, then the recipe levers against today's quickstart."""
-    R, task = doc.R, PLAN_TASKS[0]
+    R = doc.R
     md = ["\n## 10. Performance (ours): the peers, the machine, and the quickstart's recipe levers\n\n"
           "Our denoiser and sampler against what a user would pick instead: a Diffusion Policy "
           "TransformerForDiffusion-style network built from torch's `nn.TransformerDecoder` (the same width, layers, "
@@ -64,29 +64,39 @@ def performance_section(doc) -> list:
     md.append("\n**Recipe levers, measured and not taken.** Each changes what is learned or how it samples, so "
               "taking one would make every result above stale. Each lever against today's quickstart with the same "
               f"encoder seed, on the same 50 held-out episodes, B = {SAMPLES}; minutes are the jobs' own recorded "
-              "wall time (encoder + head + evaluation).\n\n")
-    rows, base = [], {}
+              "wall time (encoder + head + evaluation), which also depends on what else shared the cores; a lever's "
+              "minutes over today's are the ratio at the same encoder seed.\n\n")
+    return md + [levers_table(doc) + "\n"]
+
+
+def levers_table(doc) -> str:
+    """Each lever's success at each encoder seed, its minutes, and both against today's at the same seed."""
+    R, task, rows, base = doc.R, PLAN_TASKS[0], [], {}
     for label, lever, fraction, sampler in LEVERS:
-        cells, minutes, pairs = [], [], []
+        cells, minutes, pairs, ratios = [], [], [], []
         for seed in range(RECIPE_SEEDS):
             runs = runs_of(doc.cfg.runs, lever, seed)
             name = head_kw(doc.plan, fraction).get("name", "h16_ptp_s0")
             want = dict(task=task, exp=NAME, name=name, runs=runs, samples=SAMPLES)
             if sampler:
                 want["sampler"] = "ddim10"
-            res = R.get(**want)
+            res, mins = R.get(**want), job_minutes(R, R.find(**want))
             cells.append(cell(res))
+            minutes.append(mins)
             if label == LEVERS[0][0]:
-                base[seed] = res
-            elif res and base.get(seed):
-                pairs.append((res, base[seed]))
-            minutes.append(job_minutes(R, R.find(**want)))
+                base[seed] = res, mins
+                continue
+            if res and base.get(seed, (None,))[0]:
+                pairs.append((res, base[seed][0]))
+            if mins is not None and base.get(seed, (None, None))[1]:
+                ratios.append(mins / base[seed][1])
         done = [m for m in minutes if m is not None]
-        rows.append([label] + cells + ["—" if not done else f"{sum(done) / len(done):.1f}",
+        time_cell = "" if label == LEVERS[0][0] else "—" if not ratios else \
+            f"{sum(ratios) / len(ratios):.2f}x ({len(ratios)} seed{'s' * (len(ratios) > 1)})"
+        rows.append([label] + cells + ["—" if not done else f"{sum(done) / len(done):.1f}", time_cell,
                                        "" if label == LEVERS[0][0] else paired_line(pairs)])
-    md.append(table(["recipe", *(f"encoder seed {s}" for s in range(RECIPE_SEEDS)), "minutes (mean)",
-                     "against today's, paired by encoder seed"], rows) + "\n")
-    return md
+    return table(["recipe", *(f"encoder seed {s}" for s in range(RECIPE_SEEDS)), "minutes (mean)",
+                  "minutes over today's, same seed", "success against today's, paired by encoder seed"], rows)
 
 
 def job_minutes(R, e):

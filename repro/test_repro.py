@@ -824,6 +824,36 @@ def test_report_confirmation_pools_its_head_seeds_apart_from_the_50_episode_tabl
     assert "past proprio hidden, closed loop, DDIM10 | ptp |" not in table  # its 50-episode row: none run here
 
 
+def test_report_levers_table_sets_each_lever_beside_todays_at_the_same_encoder_seed(tmp_path, monkeypatch):
+    """Section 10's levers: each lever's success paired with today's quickstart at the same encoder seed, and its
+    minutes (encoder + head + evaluation records' seconds) over today's at that seed; a seed without today's
+    pairs nothing."""
+    runs = str(tmp_path)
+    plan = report.full_plan(jobs.Config(runs=runs))
+    records_of_files(monkeypatch)
+    wins = {"today": [1, 1, 1, 1], "enc_half": [1, 1, 1, 0]}  # 4 episodes stand for 50
+    secs = {"encoder.py": 600, "cache.py": 10, "head.py": 600, "infer.py": 60}  # a lever's steps: half of these
+
+    def get(self, key):
+        job = self.plan.jobs[key]
+        if job.experiment != "performance" or not any(f"_{lever}_e{s}/" in key for lever in wins for s in (0, 1)):
+            return None
+        if job.argv[0] != "infer.py":
+            return {"outcome": {"file_hash": key, "train_seconds": 1.0}, "meta": {"seconds": secs[job.argv[0]]
+                                                                                  / (2 if "--steps" in job.argv else 1)}}
+        w = wins["today" if "_today_" in key else "enc_half"]
+        return {"outcome": {"success_rate": float(np.mean(w)), "ci95": [0.0, 1.0], "episodes": [
+            {"seed": i, "success": x} for i, x in enumerate(w)]}, "meta": {"seconds": 6 if "ddim" in job.argv else 60}}
+    monkeypatch.setattr(records.Store, "get", get)
+    rows = {r.split(" | ")[0].lstrip("| "): r for r in exp_performance.levers_table(
+        render.Doc(render.Results(plan), plan, runs)).splitlines()}
+    assert rows["today's quickstart"].startswith("| today's quickstart | 1.00 (4/4, CI 0.00–1.00) | 1.00 (4/4, CI "
+                                                 "0.00–1.00) | — | 21.0 |  |  |")
+    combined = rows[exp_performance.LEVERS[4][0]]  # (300 + 300 + 6) / (600 + 600 + 60) s, at seeds 0 and 1
+    assert "| 10.1 | 0.48x (2 seeds) | 2 paired evals, mean gain -25.0 pts, discordant episodes 0:2" in combined
+    assert "| — | — | — | — | — | — |" in rows[exp_performance.LEVERS[5][0]]  # the batch-64 encoder: nothing run
+
+
 def test_ablation_pairs_compare_columns_of_the_ablation_table():
     """Each paired comparison of the ablations section names two of its columns, and each A.1-A.3 question
     is asked once: a renamed column would otherwise leave its pair printing '—' without a word."""
