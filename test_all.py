@@ -714,7 +714,7 @@ def test_batched_sampling_equals_one_candidate_at_a_time():
 def test_per_query_generators_make_a_query_independent_of_the_batch(method):
     """With a list of N generators, query n's B candidates come from generator n alone (start noise and
     DDPM's per-step noise): the same as sampling that query by itself from a fresh copy of its generator."""
-    model, sched = small_model(), diffusion.DiffusionSchedule()
+    model = small_model()
     N, B = 3, 2
     obs = torch.randn(N, 4, 6, generator=torch.Generator().manual_seed(1))
     gens = lambda: [torch.Generator().manual_seed(100 + n) for n in range(N)]
@@ -727,7 +727,7 @@ def test_per_query_generators_make_a_query_independent_of_the_batch(method):
 
 
 def test_sampling_masks_padded_past_tokens():
-    model, sched, g = small_model(), diffusion.DiffusionSchedule(), torch.Generator().manual_seed(8)
+    model, g = small_model(), torch.Generator().manual_seed(8)
     obs = torch.randn(2, 4, 6, generator=g)
     past_valid = torch.tensor([[False, True, True], [True, True, True]])
     out = sample(model, obs, 1, g, "ddim", past_valid=past_valid)
@@ -1680,7 +1680,7 @@ def test_past_given_closes_the_gap_only_where_the_past_is_read():
     obs = torch.randn(3, 4, 6, generator=torch.Generator().manual_seed(1))
     given = torch.rand(3, 3, 2, generator=torch.Generator().manual_seed(2)) * 2 - 1
     for zero in (False, True):
-        model, sched = small_model(c=0, zero_unsupervised=zero), diffusion.DiffusionSchedule()
+        model = small_model(c=0, zero_unsupervised=zero)
         a, b = (sample(model, obs, 2, [torch.Generator().manual_seed(n) for n in range(3)], "ddim", past_given=p)
                 for p in (None, given))
         assert torch.equal(a[:, :, 3:], b[:, :, 3:]) == zero
