@@ -143,10 +143,15 @@ def verify_select(candidates, executed_past, past_valid):
     return verify_scores(candidates, executed_past, past_valid).argmin(dim=1)
 
 
+def head_path(cfg: Config) -> str:
+    """--head, or the default head of --history (0: head.py's default) under --runs/--task."""
+    return cfg.head or os.path.join(cfg.runs, cfg.task, f"head_h{cfg.history or head.Config.history}_ptp_s0.pt")
+
+
 def load_policy(cfg: Config, device):
     """Head + the encoder it was trained with; refuses a head of another task, history or encoder."""
     history = cfg.history or head.Config.history  # of the default head
-    path = cfg.head or os.path.join(cfg.runs, cfg.task, f"head_h{history}_ptp_s0.pt")
+    path = head_path(cfg)
     make = f"python head.py --task {cfg.task} " + ("(with the flags it was trained with)" if cfg.head else
                                                     f"--history {history}")
     model, _, ckpt = head.load_head(path, device, make)
@@ -254,6 +259,7 @@ def query(cfg: Config, st, ti, idx, t, model, sched, hc):
     plan = cand[torch.arange(len(idx), device=ti.device), pick, To - 1:]      # (n, F+1, A): from step t on
     st.chosen[ti] = plan[:, :cfg.chunk]
     variants.note_plan(st.run, ti, plan, cfg.chunk)                           # ours: does the pick switch plans?
+    variants.branch(cfg, st, ti, t, cand, pick, To)                           # ours: --branch-at's candidate
 
 
 def step_envs(cfg: Config, st, pool, seeds, ti, idx, t, stats):
@@ -325,7 +331,7 @@ def save_results(cfg: Config, path, head_hash, ckpt, run, quiet=False) -> dict:
                "ci95": [lo, hi], "episodes": result,
                "query_ms_batched": 1000 * run.query_s / max(1, run.n_queries),
                "query_ms_per_episode": 1000 * run.query_s / max(1, run.episode_queries),
-               "plan_change": variants.plan_change(run)}
+               "plan_change": variants.plan_change(run), "branch": variants.branch_record(cfg, run)}
     cli.atomic_write_bytes(stem + ".json", json.dumps(summary, indent=1).encode())
     if not quiet:
         print(f"{cfg.task} {head_name} B={cfg.samples} select={cfg.select} chunk={cfg.chunk}: success "

@@ -8,8 +8,9 @@ seams, and the core names none of them but where it calls this module:
   the zeroed inputs of the tokens without a loss (--zero-unsupervised), every observation read by every
   action token (--no-obs-mask), the given past (infer.py --past-given) and the untrained slots kept
   (repro/mechanism.py).
-Beside them, at test time: noisy execution (infer.py --action-noise, executed), and one measurement of a
-rollout, how far the chosen plan moves between queries (note_plan).
+Beside them, at test time: noisy execution (infer.py --action-noise, executed), the branch that runs one chosen
+candidate for a few steps (--branch-at, branch: repro/branch_headroom.py's closed-loop headroom), and one
+measurement of a rollout, how far the chosen plan moves between queries (note_plan).
 The flags live in HeadVariants and EvalVariants, which head.Config and infer.Config inherit. A head's
 checkpoint stores its denoiser as VariantConfig (the keys it always had); build_denoiser rebuilds it.
 
@@ -30,6 +31,7 @@ import sim
 NUISANCE_STREAM = 7  # episode_nuisance's generator: (this, the episode's seed), apart from the env's and the demos'
 EXEC_NOISE_STREAM = 11  # --action-noise's generator: (this, the episode's seed), apart from the policy's
 EXEC_NOISE_RHO = 0.9    # --action-noise's AR(1) correlation a control step: it drifts over about a second at 10 Hz
+BRANCH_STEPS = 8  # --branch-at commits to its candidate for the card's chunk: long enough to count in closed loop
 
 
 @dataclass
@@ -60,6 +62,11 @@ class EvalVariants:
         "help": "noisy execution: temporally correlated noise (AR(1), correlation 0.9 a step) of this std in "
                 "metres on every executed tool-centre target, so what is done differs from what was planned; "
                 "the verifier compares with what was done (0: off)"})
+    branch_at: int = field(default=-1, metadata={
+        "help": "closed-loop headroom: at this control step (a query's) run candidate --branch-candidate of the "
+                f"query's B for {BRANCH_STEPS} steps instead of the pick, then go on as before; one such run per candidate "
+                "gives each candidate's value (repro/branch_headroom.py; -1: off)"})
+    branch_candidate: int = field(default=0, metadata={"help": "--branch-at's candidate, 0 .. B-1"})
 
 
 def check_head(cfg):
@@ -68,6 +75,14 @@ def check_head(cfg):
 
 def check_eval(cfg):
     cli.check_range("--action-noise", cfg.action_noise, 0.0, 0.05)
+    cli.check_range("--branch-at", cfg.branch_at, -1)
+    if cfg.branch_at >= 0:
+        cli.check_range("--branch-candidate", cfg.branch_candidate, 0, cfg.samples - 1)
+        if cfg.branch_at % cfg.chunk or BRANCH_STEPS % cfg.chunk:
+            raise cli.UserError(f"--branch-at {cfg.branch_at} must fall on a query (a multiple of --chunk "
+                                f"{cfg.chunk}) and --chunk must divide its {BRANCH_STEPS} steps: e.g. --chunk 1")
+        if cfg.select != "ptp":  # the analysis needs the PTP pick the branch replaced; random is the mean over all
+            raise cli.UserError("--branch-at logs the PTP pick it replaces: pass --select ptp")
     if cfg.past_given and cfg.samples > 1:  # every candidate's past slots would be the given actions
         raise cli.UserError(f"--past-given gives every candidate the executed past, so verification has nothing "
                             f"to pick by; pass --samples 1, not --samples {cfg.samples}")
@@ -85,7 +100,8 @@ def head_name_parts(cfg):
 
 def eval_name_part(cfg):  # infer.output_stem's part for our diagnostics: _shuffle, _pastgiven, _actnoise0.005
     extra = "" if cfg.corrupt_history == EvalVariants.corrupt_history else f"_{cfg.corrupt_history}"
-    return extra + ("_pastgiven" if cfg.past_given else "") + (f"_actnoise{cfg.action_noise:g}" if cfg.action_noise else "")
+    extra += ("_pastgiven" if cfg.past_given else "") + (f"_actnoise{cfg.action_noise:g}" if cfg.action_noise else "")
+    return extra + (f"_branch{cfg.branch_at}c{cfg.branch_candidate}" if cfg.branch_at >= 0 else "")
 
 
 # ------------------------------------------------------------------- SEAM 1: THE OBSERVATION FEATURES
@@ -269,3 +285,29 @@ class Probe:
 def eval_model(cfg, model, sched, executed_past):
     """infer.py's head for one query: through a Probe with --past-given, else as it is."""
     return Probe(model, sched, past_given=executed_past) if cfg.past_given else model
+
+
+def branch(cfg, st, ti, t, cand, pick, To):
+    """Ours, the closed-loop headroom (--branch-at): from the query at step branch_at on, the live episodes ti run
+    candidate branch_candidate's plan for BRANCH_STEPS steps, whatever the queries in between pick; then the
+    policy goes on as before. cand (n, B, H, A), pick (n,) the PTP pick at that query, which is logged.
+    Before branch_at every run of the same episode is the same run (its own generators), so B runs, one per
+    candidate, give each candidate's value: did the episode succeed after it?"""
+    at = cfg.branch_at
+    if at < 0 or not at <= t < at + BRANCH_STEPS:
+        return
+    if t == at:
+        st.branch_plan = torch.zeros(st.chosen.shape[0], BRANCH_STEPS, cand.shape[-1], device=cand.device)
+        st.branch_plan[ti] = cand[:, cfg.branch_candidate, To - 1:To - 1 + BRANCH_STEPS]  # (n, K, A) from step t
+        st.run.branch_ptp = {int(i): int(p) for i, p in zip(ti.tolist(), pick.tolist())}
+    st.chosen[ti] = st.branch_plan[ti, t - at:t - at + cfg.chunk]
+
+
+def branch_record(cfg, run):
+    """--branch-at's part of an evaluation's summary: the step, the candidate run, and for each episode the PTP
+    pick it replaced (None: the episode ended before the branch) -> dict, or None when off."""
+    if cfg.branch_at < 0:
+        return None
+    picks = getattr(run, "branch_ptp", {})
+    return {"at": cfg.branch_at, "candidate": cfg.branch_candidate, "steps": BRANCH_STEPS,
+            "ptp_pick": [picks.get(i) for i in range(len(run.result))]}

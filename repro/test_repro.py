@@ -38,7 +38,7 @@ import variants
 from conftest import ROOT, run_script, tiny_table_args
 from repro import bench, diagram, experiments, jobs, mechanism, peers, plots, records, render, report, roofline
 from repro import test_readme
-from repro import (exp_ablations, exp_budget, exp_caching, exp_diagnostic, exp_main, exp_performance,
+from repro import (branch_headroom, exp_ablations, exp_budget, exp_caching, exp_diagnostic, exp_main, exp_performance,
                    exp_predictability, exp_scale, exp_verify)
 
 README = open(os.path.join(ROOT, "README.md")).read()
@@ -249,6 +249,39 @@ def test_pipeline_png_is_what_diagram_py_draws():
     drawn = diagram.draw()
     assert committed.size == drawn.size and committed.tobytes() == drawn.tobytes(), \
         "assets/pipeline.png is stale: redraw it with python -m repro.diagram"
+
+
+def test_branch_runs_share_their_past_and_the_pick_s_own_branch_is_the_rollout(tmp_path, tiny_runs, monkeypatch):
+    """--branch-at: the B branch runs of an episode are one run up to the branch, they log the same PTP pick, and
+    at chunk 8 (BRANCH_STEPS, so the branch runs one chunk) the run of the pick's own candidate IS the plain
+    rollout, while another candidate's departs from it at the branch. repro.branch_headroom's values are the
+    runs' outcomes."""
+    runs, name = str(tmp_path), "head_h4_ptp_w16_l1_nh2_s0.pt"
+    monkeypatch.setattr(envs.LhAloha, "max_steps", 24)  # the branch (steps 8-15) and 8 steps after it
+    os.makedirs(os.path.join(runs, "lh_aloha"))
+    for f in ("encoder.pt", name):
+        shutil.copy(os.path.join(tiny_runs, "lh_aloha", f), os.path.join(runs, "lh_aloha", f))
+    cfg = infer.Config(task="lh_aloha", runs=runs, head=os.path.join(runs, "lh_aloha", name), samples=3, chunk=8,
+                       episodes=2, method="ddim", denoise_steps=2, gifs=0, branch_at=8)
+    assert variants.BRANCH_STEPS == cfg.chunk
+    plain = infer.evaluate(replace(cfg, branch_at=-1), quiet=True)
+    evals = branch_headroom.branch_evals(cfg)
+    def acts(run, summary):  # the executed actions of each episode of a run: [(steps, A)] * episodes
+        npz = np.load(infer.output_stem(run, infer.head_name_of(run.head)) + ".npz")
+        return np.split(npz["action"], np.cumsum([ep["steps"] for ep in summary["episodes"]])[:-1])
+    base, picks = acts(replace(cfg, branch_at=-1), plain), evals[0]["branch"]["ptp_pick"]
+    assert plain["branch"] is None and all(e["branch"]["ptp_pick"] == picks for e in evals) and None not in picks
+    for b, e in enumerate(evals):
+        for i, (mine, theirs) in enumerate(zip(acts(replace(cfg, branch_candidate=b), e), base)):
+            assert np.array_equal(mine[:8], theirs[:8])                           # one run up to the branch
+            assert np.array_equal(mine, theirs) == (b == picks[i]), (b, i)        # the pick's own branch: the rollout
+    res = branch_headroom.headroom(evals)
+    assert res["episodes"] == 2 and res["pick"] == np.mean([ep["success"] for ep in plain["episodes"]])
+    assert res["random"] <= res["oracle"] and np.shape(res["values"]) == (2, 3)
+    with pytest.raises(cli.UserError, match="--chunk"):
+        variants.check_eval(replace(cfg, chunk=3))
+    with pytest.raises(cli.UserError, match="--select ptp"):
+        variants.check_eval(replace(cfg, select="random"))
 
 
 def test_pipeline_diagram_names_the_files_a_run_writes(tiny_runs):
