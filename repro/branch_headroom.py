@@ -26,6 +26,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import sys
 from dataclasses import asdict, replace
 
@@ -33,6 +34,7 @@ import torch
 
 import cli
 import infer
+import variants
 from repro.mechanism import captured
 
 
@@ -67,6 +69,51 @@ def headroom(evals, seed: int = 0) -> dict:
             "decisive": int((values.max(1).values != values.min(1).values).sum()),  # episodes a candidate decides
             "captured": captured(1 - picked, 1 - rand, 1 - best, g) if len(keep) else None,
             "values": values.tolist(), "ptp_pick": pick.tolist()}
+
+
+BRANCH_FILE = re.compile(r"(?P<dir>.*/)eval_(?P<stem>.+)_branch(?P<at>\d+)c(?P<b>\d+)(?P<rest>.*)\.json$")
+
+
+def recorded_groups(records: dict) -> dict:
+    """The records of branch runs (by-hand evaluations, {relpath: record}) -> {(folder, eval stem, step, flags
+    after it): [record of candidate 0, ..., B-1]} for the complete groups, in name order."""
+    groups = {}
+    for rel, rec in sorted(records.items()):
+        m = BRANCH_FILE.match(rel)
+        if m and rec.get("outcome", {}).get("branch"):
+            groups.setdefault((m["dir"], m["stem"], int(m["at"]), m["rest"]), {})[int(m["b"])] = rec
+    complete = lambda g: 0 in g and set(g) == set(range(g[0]["outcome"]["config"]["samples"]))
+    return {k: [g[b] for b in range(len(g))] for k, g in groups.items() if complete(g)}
+
+
+def command_of(cfg: dict) -> str:
+    """An evaluation's config (any of the B) -> the branch_headroom command that makes its group."""
+    return (f"python -m repro.branch_headroom --task {cfg['task']} --head {cfg['head']} --samples {cfg['samples']} "
+            f"--chunk {cfg['chunk']} --method {cfg['method']} --denoise-steps {cfg['denoise_steps']}"
+            + (f" --eta {cfg['eta']:g}" if cfg["eta"] else "") + f" --branch-at {cfg['branch_at']} "
+            f"--episodes {cfg['episodes']} --gifs {cfg['gifs']} --runs {cfg['runs']}")
+
+
+def report_lines(R) -> list:
+    """The results document's lines: one per complete group of branch runs among the records (R.used notes them)."""
+    lines = []
+    for (folder, stem, at, _), recs in recorded_groups(R.store.all).items():
+        res, cfg = headroom([r["outcome"] for r in recs]), recs[0]["outcome"]["config"]
+        R.used += [f"{folder}eval_{stem}_branch{at}c{b}{_}.json" for b in range(len(recs))]
+        share = res["captured"]
+        lines.append(f"- `{stem}`, {infer.sampler_name(cfg['method'], cfg['denoise_steps'], cfg['eta']).upper()}, "
+                     f"chunk {cfg['chunk']}, branch at step {at}: {res['episodes']} episodes still running there, "
+                     f"{res['decisive']} of them decided by the candidate run; success of a random candidate "
+                     f"{res['random']:.3f}, of the pick {res['pick']:.3f}, of the best {res['oracle']:.3f}"
+                     + (f"; the pick captures {share[0]:+.0%} of the headroom (95% CI {share[1]:+.0%} to "
+                        f"{share[2]:+.0%})" if share else "") + f" (`{command_of(cfg)}`)\n")
+    if not lines:
+        return []
+    return ["\nThe closed-loop headroom, by branching (`repro/branch_headroom.py`): at one query of every held-out "
+            f"episode each of the B candidates is run for {variants.BRANCH_STEPS} steps in place of the pick, then "
+            "the policy goes on as before; a candidate's value is whether its episode then succeeded. Random is the "
+            "mean value over the B, the pick the value of the PTP pick's candidate, the best the oracle's (raised by "
+            "the outcomes' own noise):\n\n"] + lines
 
 
 def main(cfg: infer.Config) -> dict:

@@ -6,7 +6,7 @@ import os
 import numpy as np
 
 import infer
-from repro import plots
+from repro import branch_headroom, plots
 from repro.jobs import CLOSED_LOOP_SAMPLER, DEFAULT_SAMPLER, REPORT_SEEDS, TASKS, VERIFY_RUNS
 from repro.render import TASK_TITLE, bench_lines, outcome_table, paired_line, seeded, table, verify_gain_lines
 
@@ -142,7 +142,8 @@ def verification_section(doc) -> list:
               "episodes, which they are not quite: read it as a summary, not an exact test):\n\n"
               + "".join(f"- {setting}: {c}: {groups_line(groups)}\n" for (setting, c), groups in pooled.items()
                         if groups))
-    return md + confirmation_lines(doc) + verify_gain_lines(doc, TASKS, VERIFY_RUNS) + bench_lines(doc.R, "verify")
+    return md + confirmation_lines(doc) + verify_gain_lines(doc, TASKS, VERIFY_RUNS) + \
+        branch_headroom.report_lines(doc.R) + bench_lines(doc.R, "verify")
 
 
 def verification_task(doc, task):

@@ -278,6 +278,15 @@ def test_branch_runs_share_their_past_and_the_pick_s_own_branch_is_the_rollout(t
     res = branch_headroom.headroom(evals)
     assert res["episodes"] == 2 and res["pick"] == np.mean([ep["success"] for ep in plain["episodes"]])
     assert res["random"] <= res["oracle"] and np.shape(res["values"]) == (2, 3)
+    # the report reads the group back from the records of the B by-hand evaluations, and only a complete one
+    recs = {records.record_relpath(runs, f): {"outcome": json.load(open(f))}
+            for f in glob.glob(os.path.join(runs, "lh_aloha", "eval_*_branch8c*.json"))}
+    R = SimpleNamespace(store=SimpleNamespace(all=recs), used=[])
+    line, = branch_headroom.report_lines(R)[1:]
+    assert "chunk 8, branch at step 8: 2 episodes still running there" in line and len(R.used) == 3
+    assert f"of the pick {res['pick']:.3f}" in line and "`python -m repro.branch_headroom --task lh_aloha " in line
+    del recs[min(recs)]
+    assert branch_headroom.report_lines(SimpleNamespace(store=SimpleNamespace(all=recs), used=[])) == []
     with pytest.raises(cli.UserError, match="--chunk"):
         variants.check_eval(replace(cfg, chunk=3))
     with pytest.raises(cli.UserError, match="--select ptp"):
