@@ -1788,9 +1788,10 @@ def test_flags_keep_their_names_and_defaults_and_the_core_names_no_variant():
         assert all(have[f.name] == f.default for f in fields(ours))
     assert {f.name for f in fields(variants.HeadVariants)} == {"no_obs_mask", "zero_unsupervised",
                                                                "hide_past_proprio", "nuisance"}
-    assert {f.name for f in fields(variants.EvalVariants)} == {"corrupt_history", "past_given", "action_noise"}
+    assert {f.name for f in fields(variants.EvalVariants)} == {"corrupt_history", "past_given", "action_noise",
+                                                               "branch_at", "branch_candidate"}
     names = ("hide_past_proprio", "hidden_past", "nuisance", "past_given", "keep_untrained", "zero_unsupervised",
-             "corrupt_history", "obs_mask", "action_noise", "plan_change")
+             "corrupt_history", "obs_mask", "action_noise", "plan_change", "branch(", "branch_")
     for path in ("policy.py", "diffusion.py", "head.py", "infer.py"):
         for k, line in enumerate(open(os.path.join(HERE, path)), 1):
             assert not any(n in line for n in names) or "variants." in line, f"{path}:{k}: {line.strip()}"
