@@ -333,9 +333,11 @@ def convert(plan, records=RECORDS, commit_id=None) -> list:
     bench = os.path.join(runs, "bench.json")
     if os.path.exists(bench):
         rec = from_bench(bench)
-        rec["meta"] = meta(rec["outcome"].get("command", "python -m repro.bench"), rec["outcome"].get("seconds"),
-                           commit_id)  # the command as the bench wrote it (before it did: the bare command)
-        written.append(write(records, "bench.json", rec))
+        if old.get("bench.json", {}).get("outcome") != rec["outcome"]:  # measured before: its record stays as written
+            out = rec["outcome"]  # the command as the bench wrote it (before it did: the bare command)
+            rec["meta"] = meta(out.get("command", "python -m repro.bench"), out.get("seconds"), commit_id,
+                               finished=out.get("finished"))
+            written.append(write(records, "bench.json", rec))
     return written
 
 

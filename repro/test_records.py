@@ -125,3 +125,19 @@ def test_an_evaluation_by_hand_keeps_its_command():
     assert "--head" not in argv and "" not in argv
     assert cli.parse_config(infer.Config, argv[1:]) == cfg
     assert eval_args(replace(cfg, head="runs/x/head_a.pt"))[3:5] == ["--head", "runs/x/head_a.pt"]
+
+
+def test_the_bench_s_record_is_its_own_run_and_stays_as_written(tmp_path):
+    """runs/bench.json -> docs/records/bench.json with the command and finish time the bench wrote; converting
+    again leaves the record as it is (it named its conversion's time once, so every conversion rewrote it)."""
+    runs, recs = tmp_path / "runs", str(tmp_path / "records")
+    runs.mkdir()
+    bench = {"config": {"peer_reps": 36}, "command": "python -m repro.bench --peer-reps 36", "seconds": 760.0,
+             "finished": "2026-12-22 14:38", "table": []}
+    (runs / "bench.json").write_text(json.dumps(bench))
+    plan = SimpleNamespace(jobs={}, evals=[], cfg=SimpleNamespace(runs=str(runs)))
+    assert records.convert(plan, recs, "abc1234") == [os.path.join(recs, "bench.json")]
+    rec = json.load(open(os.path.join(recs, "bench.json")))
+    assert (rec["meta"]["command"], rec["meta"]["finished"], rec["meta"]["commit"]) == (
+        bench["command"], "2026-12-22 14:38", "abc1234") and rec["outcome"] == bench
+    assert records.convert(plan, recs, "abc1234") == []
