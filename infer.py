@@ -5,7 +5,7 @@ also reconstructs the past actions (PTP), and the candidate whose reconstruction
 actions the robot really executed is the one run (paper eq. 3). `--select random` is the control.
 
 Reads   runs/<task>/head_<name>.pt, runs/<task>/encoder.pt (the head records which one it used)
-Writes  runs/<task>/eval_<name>_<B>.json  (config, the hashes of head and encoder; per episode: seed, success, steps,
+Writes  runs/<task>/eval_<name>_<B>.json  (config, hashes of head and encoder, seconds; per episode: seed, success, steps,
                                           outcome (envs: how it ended, e.g. "at the WRONG peg");
                                           flags off their defaults add to the name: _random, _chunk1, _n200, ...)
         runs/<task>/eval_<name>_<B>.npz   (executed actions of every episode, for the diagnostics)
@@ -186,7 +186,7 @@ def head_name_of(path: str) -> str:  # runs/x/head_h16_ptp_s0.pt -> h16_ptp_s0; 
 def evaluate(cfg: Config, quiet: bool = False) -> dict:
     """Roll the head out on cfg.episodes held-out seeds, write the rollouts, GIFs and summary -> the summary."""
     check_config(cfg)
-    device = cli.pick_device(cfg.device)
+    t0, device = time.perf_counter(), cli.pick_device(cfg.device)
     path, model, sched, ckpt, enc = load_policy(cfg, device)
     head_hash = cli.file_hash(path)
     cli.check_writable(os.path.join(cfg.runs, cfg.task))  # now, not after the rollouts
@@ -195,6 +195,7 @@ def evaluate(cfg: Config, quiet: bool = False) -> dict:
     run = rollout(cfg, pool, seeds, model, sched, enc, ckpt, device, desc=f"eval {os.path.basename(path)}", quiet=quiet)
     for env in pool:
         env.close()
+    run.seconds = time.perf_counter() - t0  # the evaluation's own wall time, which its records report
     return save_results(cfg, path, head_hash, ckpt, run, quiet)
 
 
@@ -328,7 +329,7 @@ def save_results(cfg: Config, path, head_hash, ckpt, run, quiet=False) -> dict:
         data.write_gif(f"{stem}_ep{i}_{'success' if result[i]['success'] else 'fail'}.gif", fr)
     summary = {"config": asdict(cfg), "head": path, "head_hash": head_hash, "encoder_hash": ckpt["encoder_hash"],
                "rollouts_hash": cli.file_hash(stem + ".npz"), "head_config": ckpt["config"], "success_rate": k / N,
-               "ci95": [lo, hi], "episodes": result,
+               "ci95": [lo, hi], "episodes": result, "seconds": getattr(run, "seconds", None),
                "query_ms_batched": 1000 * run.query_s / max(1, run.n_queries),
                "query_ms_per_episode": 1000 * run.query_s / max(1, run.episode_queries),
                "plan_change": variants.plan_change(run), "branch": variants.branch_record(cfg, run)}

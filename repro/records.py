@@ -293,7 +293,7 @@ def record_job(plan, key, records=RECORDS, ledger_entry=None, commit_id=None) ->
         return None
     rec = BUILD[job.kind](job.output)
     entry = ledger_entry or {}
-    seconds = entry.get("seconds", rec["outcome"].get("train_seconds"))
+    seconds = entry.get("seconds", rec["outcome"].get("train_seconds", rec["outcome"].get("seconds")))  # eval: its own
     rec["meta"] = meta(job.command, seconds, entry.get("commit") or commit_id or "unknown", entry.get("threads"),
                        entry.get("finished"))
     return write(records, record_relpath(plan.cfg.runs, job.output), rec)
@@ -370,7 +370,7 @@ def record_by_hand(runs, path, records, commit_id=None) -> str:
     from repro.jobs import eval_args
     rec = from_eval(path)
     known = {k: v for k, v in rec["config"].items() if k in {f.name for f in fields(infer.Config)}}
-    rec["meta"] = meta("python " + " ".join(eval_args(infer.Config(**known))), None, commit_id,
+    rec["meta"] = meta("python " + " ".join(eval_args(infer.Config(**known))), rec["outcome"].get("seconds"), commit_id,
                        finished=time.strftime("%Y-%m-%d %H:%M:%S", time.localtime(os.path.getmtime(path))))
     return write(records, record_relpath(runs, path), rec)
 
