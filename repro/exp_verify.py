@@ -229,9 +229,13 @@ def confirmation_lines(doc) -> list:
         changes = "; ".join([f"B = 1: {change('ptp', 0)}"] + [f"B = {b}: {change('ptp', i)} / {change('random', i)}"
                                                               for i, b in enumerate(budgets) if b > 1])
         left = [f"seed {s}" for s, g in got.items() if not all(r for rs in g.values() for r in rs)]
+        ends = {"B=1": [g["ptp"][0] for g in got.values()]}  # which failures a pick removes, the seeds pooled
+        ends.update({f"B={b}, {sel}": [g[sel][i] for g in got.values()] for i, b in enumerate(budgets) if b > 1
+                     for sel in ("ptp", "random")})
         md.append("".join(f"- {c}, head seeds pooled: {groups_line(pooled[c])}\n" for c in VERIFY_COMPARISONS)
                   + f"- plan change (as in the table above), pick / random, the seeds' mean: {changes}\n"
-                  + (f"- not run yet at every B: {', '.join(left)}\n" if left else ""))
+                  + (f"- not run yet at every B: {', '.join(left)}\n" if left else "")
+                  + "\nHow these episodes ended, the head seeds pooled:\n\n" + outcome_table(ends, first="pick") + "\n")
     return md
 
 

@@ -850,7 +850,7 @@ def test_report_confirmation_pools_its_head_seeds_apart_from_the_50_episode_tabl
     for e in plan.evals:
         if e["episodes"] == exp_verify.CONFIRM_EPISODES and not e["name"].endswith("_s2"):
             w = wins[1 if e["samples"] == 1 else e["select"]]
-            eps = [{"seed": i, "success": x, "outcome": "success"} for i, x in enumerate(w)]
+            eps = [{"seed": i, "success": x, "outcome": "success" if x else "at the WRONG peg"} for i, x in enumerate(w)]
             json.dump({"success_rate": float(np.mean(w)), "episodes": eps,
                        "plan_change": 0.1 if e["select"] == "random" else 0.05}, open(e["stem"] + ".json", "w"))
     doc = render.Doc(render.Results(plan), plan, runs)
@@ -862,6 +862,8 @@ def test_report_confirmation_pools_its_head_seeds_apart_from_the_50_episode_tabl
            "episodes 12:0" in md
     assert "B = 10: 2 paired evals, mean gain +25.0 pts, discordant episodes 2:0" in md  # against each seed's B = 1
     assert "pick / random, the seeds' mean: B = 1: 0.050; B = 3: 0.050 / 0.100;" in md
+    assert "| pick | episodes | success | at the WRONG peg |" in md and "| B=3, ptp | 8 | 6 | 2 |" in md
+    assert "| B=1 | 8 | 4 | 4 |" in md and "| B=10, random | 8 | 2 | 6 |" in md
     table = "".join(exp_verify.verification_task(doc, task)[0])
     assert "past proprio hidden, closed loop, DDIM10 | ptp |" not in table  # its 50-episode row: none run here
 
