@@ -113,7 +113,7 @@ def report_lines(R) -> list:
             f"episode each of the B candidates is run for {variants.BRANCH_STEPS} steps in place of the pick, then "
             "the policy goes on as before; a candidate's value is whether its episode then succeeded. Random is the "
             "mean value over the B, the pick the value of the PTP pick's candidate, the best the oracle's (raised by "
-            "the outcomes' own noise):\n\n"] + lines
+            "the outcomes' own noise):\n\n" + "".join(lines)]
 
 
 def main(cfg: infer.Config) -> dict:

@@ -282,7 +282,7 @@ def test_branch_runs_share_their_past_and_the_pick_s_own_branch_is_the_rollout(t
     recs = {records.record_relpath(runs, f): {"outcome": json.load(open(f))}
             for f in glob.glob(os.path.join(runs, "lh_aloha", "eval_*_branch8c*.json"))}
     R = SimpleNamespace(store=SimpleNamespace(all=recs), used=[])
-    line, = branch_headroom.report_lines(R)[1:]
+    line = branch_headroom.report_lines(R)[0].split("\n\n")[1]  # the header, then one line per group
     assert "chunk 8, branch at step 8: 2 episodes still running there" in line and len(R.used) == 3
     assert f"of the pick {res['pick']:.3f}" in line and "`python -m repro.branch_headroom --task lh_aloha " in line
     del recs[min(recs)]
