@@ -123,7 +123,8 @@ def test_bench_quick_writes_every_section(bench_quick):
     runs, stdout = bench_quick
     saved = json.load(open(os.path.join(runs, "bench.json")))
     assert "bench done in" in stdout and (saved["config"]["histories"], saved["config"]["eval_envs"]) == ("16", 4)
-    assert saved["command"].startswith("python -m repro.bench --quick --out ") and "--peer-reps 1" in saved["command"]
+    assert saved["command"].startswith("python -m repro.bench --out ") and " --quick " in saved["command"] \
+        and saved["command"].endswith(" --peer-reps 1 --machine-reps 1")  # the flags given, in Config's order
     assert re.fullmatch(r"\d{4}-\d\d-\d\d \d\d:\d\d", saved["finished"])  # the report dates its rows by it
     assert saved["table"] == json.loads(json.dumps(bench.table_rows(saved, (16,))))   # the table is the JSON's
     tags = {"caching": "caching", "verification": "verify", "rolling_buffer": "rolling", "environment": "env",
