@@ -37,6 +37,7 @@ def _comparable(rec, head_hashes):
     for key in BOOKKEEPING:
         rec["meta"].pop(key)
     rec["outcome"].pop("train_seconds", None)
+    rec["outcome"].pop("seconds", None)  # an evaluation's own wall time
     for key in [k for k in rec["outcome"] if k.startswith("query_ms")]:
         rec["outcome"].pop(key)
     text = json.dumps(rec, sort_keys=True)
