@@ -781,8 +781,9 @@ def main(cfg: Config, given=()) -> dict:
         print(f"  {name}: {time.time() - t1:.1f} s", flush=True)
     rows = table_rows(rep, hs)
     print(format_table(rows))
-    rep = {"config": asdict(cfg), "command": command_line(cfg, given), "machine": {"torch": torch.__version__, "threads": torch.get_num_threads(),
-                                              "cores": cores, "load_at_start": load},
+    rep = {"config": asdict(cfg), "command": command_line(cfg, given),
+           "machine": {"torch": torch.__version__, "threads": torch.get_num_threads(), "cores": cores,
+                       "load_at_start": load},
            "seconds": time.time() - t0, "finished": time.strftime("%Y-%m-%d %H:%M"), **rep,
            "table": [list(r) for r in rows]}
     cli.atomic_write_bytes(cfg.out, (json.dumps(rep, indent=1) + "\n").encode())

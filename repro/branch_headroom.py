@@ -28,13 +28,14 @@ import json
 import os
 import re
 import sys
-from dataclasses import asdict, replace
+from dataclasses import asdict, fields, replace
 
 import torch
 
 import cli
 import infer
 import variants
+from repro import jobs
 from repro.mechanism import captured
 
 
@@ -76,37 +77,42 @@ BRANCH_FILE = re.compile(r"(?P<dir>.*/)eval_(?P<stem>.+)_branch(?P<at>\d+)c(?P<b
 
 def recorded_groups(records: dict) -> dict:
     """The records of branch runs (by-hand evaluations, {relpath: record}) -> {(folder, eval stem, step, flags
-    after it): [record of candidate 0, ..., B-1]} for the complete groups, in name order."""
+    after it): [(relpath, record) of candidate 0, ..., B-1]} for the complete groups, in name order."""
     groups = {}
     for rel, rec in sorted(records.items()):
         m = BRANCH_FILE.match(rel)
         if m and rec.get("outcome", {}).get("branch"):
-            groups.setdefault((m["dir"], m["stem"], int(m["at"]), m["rest"]), {})[int(m["b"])] = rec
-    complete = lambda g: 0 in g and set(g) == set(range(g[0]["outcome"]["config"]["samples"]))
+            groups.setdefault((m["dir"], m["stem"], int(m["at"]), m["rest"]), {})[int(m["b"])] = rel, rec
+    complete = lambda g: 0 in g and set(g) == set(range(g[0][1]["outcome"]["config"]["samples"]))
     return {k: [g[b] for b in range(len(g))] for k, g in groups.items() if complete(g)}
 
 
 def command_of(cfg: dict) -> str:
-    """An evaluation's config (any of the B) -> the branch_headroom command that makes its group."""
-    return (f"python -m repro.branch_headroom --task {cfg['task']} --head {cfg['head']} --samples {cfg['samples']} "
-            f"--chunk {cfg['chunk']} --method {cfg['method']} --denoise-steps {cfg['denoise_steps']}"
-            + (f" --eta {cfg['eta']:g}" if cfg["eta"] else "") + f" --branch-at {cfg['branch_at']} "
-            f"--episodes {cfg['episodes']} --gifs {cfg['gifs']} --runs {cfg['runs']}")
+    """An evaluation's config (any of the B) -> the branch_headroom command that makes its group: infer.py's flags
+    as the records spell them (jobs.eval_args), less the candidate, which this command runs through."""
+    known = {k: v for k, v in cfg.items() if k in {f.name for f in fields(infer.Config)}}
+    argv = jobs.eval_args(replace(infer.Config(**known), branch_candidate=infer.Config.branch_candidate))
+    return " ".join(["python -m repro.branch_headroom", *argv[1:]])
+
+
+def result_text(res) -> str:
+    """headroom's result in words, as the report and main say it."""
+    share = res["captured"]
+    return (f"{res['episodes']} episodes still running there, {res['decisive']} of them decided by the candidate run; "
+            f"success of a random candidate {res['random']:.3f}, of the pick {res['pick']:.3f}, of the best "
+            f"{res['oracle']:.3f}" + (f"; the pick captures {share[0]:+.0%} of the headroom (95% CI {share[1]:+.0%} "
+                                      f"to {share[2]:+.0%})" if share else ""))
 
 
 def report_lines(R) -> list:
     """The results document's lines: one per complete group of branch runs among the records (R.used notes them)."""
     lines = []
-    for (folder, stem, at, _), recs in recorded_groups(R.store.all).items():
+    for (_, stem, at, _), group in recorded_groups(R.store.all).items():
+        rels, recs = zip(*group)
         res, cfg = headroom([r["outcome"] for r in recs]), recs[0]["outcome"]["config"]
-        R.used += [f"{folder}eval_{stem}_branch{at}c{b}{_}.json" for b in range(len(recs))]
-        share = res["captured"]
+        R.used += rels
         lines.append(f"- `{stem}`, {infer.sampler_name(cfg['method'], cfg['denoise_steps'], cfg['eta']).upper()}, "
-                     f"chunk {cfg['chunk']}, branch at step {at}: {res['episodes']} episodes still running there, "
-                     f"{res['decisive']} of them decided by the candidate run; success of a random candidate "
-                     f"{res['random']:.3f}, of the pick {res['pick']:.3f}, of the best {res['oracle']:.3f}"
-                     + (f"; the pick captures {share[0]:+.0%} of the headroom (95% CI {share[1]:+.0%} to "
-                        f"{share[2]:+.0%})" if share else "") + f" (`{command_of(cfg)}`)\n")
+                     f"chunk {cfg['chunk']}, branch at step {at}: {result_text(res)} (`{command_of(cfg)}`)\n")
     if not lines:
         return []
     return ["\nThe closed-loop headroom, by branching (`repro/branch_headroom.py`): at one query of every held-out "
@@ -122,12 +128,7 @@ def main(cfg: infer.Config) -> dict:
     stem = os.path.join(cfg.runs, cfg.task, f"branch_{infer.head_name_of(infer.head_path(cfg))}_{cfg.samples}"
                                            f"_at{cfg.branch_at}")
     cli.atomic_write_bytes(stem + ".json", json.dumps({"config": asdict(cfg), **res}, indent=1).encode())
-    share = res["captured"]
-    print(f"{cfg.task}, branch at step {cfg.branch_at}, B = {cfg.samples}: {res['episodes']} episodes "
-          f"({res['decisive']} where the candidate decides the outcome); success random {res['random']:.3f}, "
-          f"pick {res['pick']:.3f}, oracle {res['oracle']:.3f}"
-          + (f"; the pick captures {share[0]:+.0%} of the headroom (95% CI {share[1]:+.0%} to {share[2]:+.0%})"
-             if share else "") + f" -> {stem}.json")
+    print(f"{cfg.task}, branch at step {cfg.branch_at}, B = {cfg.samples}: {result_text(res)} -> {stem}.json")
     return res
 
 

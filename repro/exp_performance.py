@@ -86,10 +86,11 @@ def levers_table(doc) -> str:
             if label == LEVERS[0][0]:
                 base[seed] = res, mins
                 continue
-            if res and base.get(seed, (None,))[0]:
-                pairs.append((res, base[seed][0]))
-            if mins is not None and base.get(seed, (None, None))[1]:
-                ratios.append(mins / base[seed][1])
+            base_res, base_mins = base[seed]  # today's row comes first
+            if res and base_res:
+                pairs.append((res, base_res))
+            if mins is not None and base_mins:
+                ratios.append(mins / base_mins)
         done = [m for m in minutes if m is not None]
         time_cell = "" if label == LEVERS[0][0] else "—" if not ratios else \
             f"{sum(ratios) / len(ratios):.2f}x ({len(ratios)} seed{'s' * (len(ratios) > 1)})"
