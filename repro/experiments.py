@@ -236,8 +236,11 @@ def run_jobs(cfg: Config, plan: Plan, ledger_path: str) -> list:
     """Run the pending jobs in the pool (job_pool), as many at a time as it has slots, in plan order as their
     dependencies finish. -> failed keys. Ctrl-C or SIGTERM stops the running jobs too (each saves its progress)
     before experiments.py exits."""
-    pending = [k for k, j in plan.jobs.items() if not j.check()]
-    print(f"{len(plan.jobs)} jobs planned, {len(plan.jobs) - len(pending)} already done, {len(pending)} to run")
+    kept = lambda: records.Store(plan, jobs.records_dir(cfg))  # noqa: E731 (re-read: a finished job adds records)
+    pending, on_record = to_run(plan, kept())
+    print(f"{len(plan.jobs)} jobs planned, {len(plan.jobs) - len(pending) - on_record} already done, "
+          + (f"{on_record} done on record (their artefacts are not under {cfg.runs}/), " if on_record else "")
+          + f"{len(pending)} to run")
     below = {k: dependents(plan, k) for k in plan.jobs}  # every job downstream of k
     downstream = set().union(*(below[k] for k in pending)) - set(pending)
     if downstream:
@@ -268,7 +271,7 @@ def run_jobs(cfg: Config, plan: Plan, ledger_path: str) -> list:
                 job = plan.jobs[k]
                 if job.check():  # made since the run started (by hand, say): running it again would redo it
                     done_keys.add(k)
-                    pending = requeue(plan, pending, redo_after(plan, k, done_keys))
+                    pending = requeue(plan, pending, redo_after(plan, k, done_keys, kept()))
                     print(f"[{time.strftime('%H:%M:%S')}] done meanwhile, skipped: {job.command}", flush=True)
                     continue
                 log, argv = log_path(cfg.runs, k), job_argv(job)
@@ -284,8 +287,6 @@ def run_jobs(cfg: Config, plan: Plan, ledger_path: str) -> list:
                 (returncode, seconds), job = ended, plan.jobs[k]
                 ok = returncode == 0 and job.check()
                 (done_keys.add if ok else failed.append)(k)
-                if ok:  # its new artefact may make a done job stale
-                    pending = requeue(plan, pending, redo_after(plan, k, done_keys))
                 n_done += 1
                 entry = {"command": job.command, "experiment": job.experiment, "seconds": round(seconds, 1),
                          "returncode": returncode, "threads": pool.threads, "parallel_jobs": pool.slots,
@@ -293,6 +294,7 @@ def run_jobs(cfg: Config, plan: Plan, ledger_path: str) -> list:
                 record(ledger_path, "jobs", {k: entry})
                 if ok:  # the small record that keeps the job's outcome once runs/ is gone
                     records.record_job(plan, k, jobs.records_dir(cfg), entry, commit_id)
+                    pending = requeue(plan, pending, redo_after(plan, k, done_keys, kept()))  # it may make one stale
                 left = len(pending) + len(running)
                 print(f"[{time.strftime('%H:%M:%S')}] {'done' if ok else 'FAILED'} {job.command} in {seconds:.0f} s "
                       f"({n_done} finished, {left} left, {(time.time() - t_start) / 60:.1f} min so far)"
@@ -339,13 +341,32 @@ def requeue(plan, pending, redo):
     return [j for j in plan.jobs if j in queued]
 
 
-def redo_after(plan, key, done_keys):
+def to_run(plan, store) -> tuple:
+    """-> (the keys to run in plan order, how many count as done on their records alone). A job runs when its
+    artefact under runs/ is missing or stale and it has no current record (the store), or when a job that runs
+    needs its artefact: a fresh clone, which has the records but no runs/, runs only what the records lack, and
+    rebuilds an encoder only for a new head on it (the rebuild keeps the old record: records.with_rebuild)."""
+    stale = {k for k, j in plan.jobs.items() if not j.check()}
+    feeds = {d for j in plan.jobs.values() for d in j.deps}
+    run = {k for k in stale if (store.get(k) is None if store.relpath(k) else k not in feeds)}  # a cache: if needed
+    todo = list(run)
+    while todo:
+        for d in plan.jobs[todo.pop()].deps:
+            if d in stale and d not in run:
+                run.add(d)
+                todo.append(d)
+    return [k for k in plan.jobs if k in run], len(stale - run)
+
+
+def redo_after(plan, key, done_keys, store):
     """After `key` made a new artefact: the jobs that take it as an input and counted as done, but whose check
-    now fails, leave done_keys. -> their keys. PITFALL: a check compares a job's artefact with its inputs as they
-    are on disk, so when a run starts, an evaluation of a head that is about to be retrained (at another
-    --head-steps, say) passes against the OLD head. Checked again once the head is new, it fails and reruns.
-    A rebuilt cache, deterministic, leaves the heads on it done."""
-    redo = [d for d in plan.jobs if key in plan.jobs[d].deps and d in done_keys and not plan.jobs[d].check()]
+    now fails and whose record does not count (the store), leave done_keys. -> their keys. PITFALL: a check
+    compares a job's artefact with its inputs as they are on disk, so when a run starts, an evaluation of a head
+    that is about to be retrained (at another --head-steps, say) passes against the OLD head. Checked again once
+    the head is new, it fails and reruns. A rebuilt cache, deterministic, leaves the heads on it done, and a
+    rebuilt encoder with the same weights the heads on record."""
+    redo = [d for d in plan.jobs if key in plan.jobs[d].deps and d in done_keys and not plan.jobs[d].check()
+            and not (store.relpath(d) and store.get(d))]
     done_keys.difference_update(redo)
     return redo
 

@@ -84,10 +84,30 @@ def _final_loss(curve):
     return float(curve[-1][1]) if curve else None
 
 
+def weights_hash(ck) -> str:
+    """A hash of every tensor of a checkpoint, by key, and of nothing else. The file hash also covers the
+    training's own seconds (train_seconds, the curve's times), so a bit-identical rebuild has a new file hash
+    and the same weights hash."""
+    import hashlib
+    import torch
+    h = hashlib.sha256()
+
+    def walk(prefix, obj):
+        if isinstance(obj, dict):
+            for k in sorted(obj, key=str):
+                walk(f"{prefix}/{k}", obj[k])
+        elif isinstance(obj, torch.Tensor):
+            h.update(f"{prefix}:{obj.dtype}:{tuple(obj.shape)}".encode())
+            h.update(obj.detach().cpu().contiguous().reshape(-1).view(torch.uint8).numpy().tobytes() if obj.numel() else b"")
+    walk("", ck)
+    return h.hexdigest()[:16]
+
+
 def from_encoder(path) -> dict:
     ck = _load_torch(path)
     return {"kind": "encoder", "config": ck["config"], "inputs": {"demos_hash": ck.get("demos_hash")},
-            "outcome": {"file_hash": cli.file_hash(path), "train_seconds": ck.get("train_seconds"),
+            "outcome": {"file_hash": cli.file_hash(path), "weights_hash": weights_hash(ck),
+                        "train_seconds": ck.get("train_seconds"),
                         "torch_threads": ck.get("torch_threads"), "final_loss": _final_loss(ck.get("curve"))}}
 
 
@@ -96,7 +116,8 @@ def from_head(path) -> dict:
     n_params = sum(v.numel() for v in ck["model"].values())
     return {"kind": "head", "config": ck["config"], "model_config": ck["model_config"],
             "inputs": {k: ck.get(k) for k in ("encoder_hash", "cache_hash", "demos_hash")},
-            "outcome": {"file_hash": cli.file_hash(path), "train_seconds": ck.get("train_seconds"),
+            "outcome": {"file_hash": cli.file_hash(path), "weights_hash": weights_hash(ck),
+                        "train_seconds": ck.get("train_seconds"),
                         "final_loss": _final_loss(ck.get("curve")), "params": n_params,
                         "curve": [[int(c[0]), round(float(c[1]), 5)] for c in ck.get("curve", [])]}}  # (step, loss)
 
@@ -260,7 +281,8 @@ class Store:
         if up is None:
             self.stale[rel] = "an input has no current record"
             return None
-        if not {u["outcome"][_FILE_HASH[u["kind"]]] for u in up} <= _hashes(rec["inputs"]):
+        named = _hashes(rec["inputs"])
+        if not all(named & stands_for(u) for u in up):
             self.stale[rel] = "it ran on other inputs than the current records describe"
             return None
         return rec
@@ -272,13 +294,18 @@ class Store:
         if rec is None or head_key is None:
             return rec
         head = self.get(head_key)
-        if head is None or rec["inputs"].get("head_hash") != head["outcome"]["file_hash"]:
+        if head is None or rec["inputs"].get("head_hash") not in stands_for(head):
             self.stale[relpath] = "it measured another head than the current record describes"
             return None
         return rec
 
 
-_FILE_HASH = {"encoder": "file_hash", "head": "file_hash", "eval": "rollouts_hash"}  # what a downstream record names
+def stands_for(rec) -> set:
+    """The hashes by which a downstream record names this one's artefact: a checkpoint's file (or its rebuilds',
+    with_rebuild), an evaluation's rollouts."""
+    if rec["kind"] == "eval":
+        return {rec["outcome"]["rollouts_hash"]}
+    return {rec["outcome"]["file_hash"]} | {r["file_hash"] for r in rec.get("rebuilds", [])}
 
 
 # ------------------------------------------------------------------------------------------ CONVERTING
@@ -296,7 +323,42 @@ def record_job(plan, key, records=RECORDS, ledger_entry=None, commit_id=None) ->
     seconds = entry.get("seconds", rec["outcome"].get("train_seconds", rec["outcome"].get("seconds")))  # eval: its own
     rec["meta"] = meta(job.command, seconds, entry.get("commit") or commit_id or "unknown", entry.get("threads"),
                        entry.get("finished"))
-    return write(records, record_relpath(plan.cfg.runs, job.output), rec)
+    relpath = record_relpath(plan.cfg.runs, job.output)
+    return write(records, relpath, with_rebuild(job, read_json(os.path.join(records, relpath)), rec, records))
+
+
+def same_weights(job, old, new, canon) -> str | None:
+    """How a new checkpoint's record shows that it holds the old record's weights, or None when it may not.
+    Both must be today's recipe for the job on the same inputs (a rebuilt input counting as its original,
+    canon), with equal weights hashes or, for a record written before weights were hashed, the same final loss
+    to the last digit (and, for a head, the same loss curve): a training that differed in any update would not
+    reproduce it."""
+    if old is None or old.get("kind") not in ("encoder", "head") or not matches(job, old):
+        return None
+    if {k: canon.get(v, v) for k, v in old["inputs"].items()} != {k: canon.get(v, v) for k, v in new["inputs"].items()}:
+        return None
+    o, n = old["outcome"], new["outcome"]
+    known = o.get("weights_hash") or next((r["weights_hash"] for r in old.get("rebuilds", [])), None)
+    if known:
+        return "weights hash" if known == n["weights_hash"] else None
+    same = o.get("final_loss") is not None and o["final_loss"] == n["final_loss"] and o.get("curve") == n.get("curve")
+    return "final loss and loss curve" if same else None
+
+
+def with_rebuild(job, old, new, records) -> dict:
+    """The record to write for a new checkpoint: the old record, naming the new file as a rebuild of it, when the
+    two hold the same weights (same_weights); else the new record. So rebuilding an encoder in a fresh clone
+    (runs/ is not committed) keeps current every downstream record that names the old file."""
+    canon = {r["file_hash"]: rec["outcome"]["file_hash"] for rec in load_all(records).values()
+             for r in rec.get("rebuilds", [])}
+    how = same_weights(job, old, new, canon)
+    if how is None or new["outcome"]["file_hash"] in stands_for(old):
+        return old if how else new
+    rebuilt = {"file_hash": new["outcome"]["file_hash"], "weights_hash": new["outcome"]["weights_hash"],
+               "same_by": how, "train_seconds": new["outcome"]["train_seconds"], "meta": new["meta"]}
+    return {**old, "rebuilds": old.get("rebuilds", []) + [rebuilt]}
+
+
 
 
 def convert(plan, records=RECORDS, commit_id=None) -> list:
@@ -357,7 +419,7 @@ def _unchanged(rec, artefact) -> bool:
     if rec is None:
         return False
     if artefact.endswith(".pt"):
-        return rec["outcome"].get("file_hash") == cli.file_hash(artefact)
+        return cli.file_hash(artefact) in stands_for(rec)
     now = read_json(artefact) or {}
     return rec["outcome"].get("rollouts_hash", rec["outcome"]) == now.get("rollouts_hash", now)
 

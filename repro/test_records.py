@@ -76,6 +76,38 @@ def test_hashes_link_each_record_to_its_inputs_records(tmp_path):
     assert records.Store(_plan(tmp_path), root).get("head") is None
 
 
+def test_a_rebuilt_checkpoint_with_the_same_weights_keeps_its_downstream_records(tmp_path):
+    """A checkpoint stores its own training seconds, so a bit-identical rebuild (a fresh clone has no runs/) is a
+    new file: its record names it as a rebuild, and heads on either file count. Other weights replace the record."""
+    import torch
+    plan, root = _plan(tmp_path), str(tmp_path / "records")
+    out = plan.jobs["enc"].output
+    os.makedirs(os.path.dirname(out))
+
+    def train(seconds, w=1.0):  # the checkpoint an encoder run writes, as far as the record reads it
+        torch.save({"config": {"steps": 4000, "lr": 3e-3}, "demos_hash": "D", "train_seconds": seconds,
+                    "curve": [(100, 0.5, seconds)], "model": {"w": torch.full((3,), w)}}, out)
+        records.record_job(plan, "enc", root)
+        return records.read_json(os.path.join(root, "t/encoder.json"))
+
+    first = train(10.0)
+    old_hash = first["outcome"]["file_hash"]
+    _write(root, "t/head_h.json", "head", {"steps": 4000, "lr": 3e-3}, {"encoder_hash": old_hash}, {"file_hash": "H"})
+    rebuilt = train(11.0)
+    assert rebuilt["outcome"] == first["outcome"] and rebuilt["rebuilds"][0]["same_by"] == "weights hash"
+    new_hash = rebuilt["rebuilds"][0]["file_hash"]
+    assert new_hash != old_hash and records.Store(plan, root).get("head") is not None
+    _write(root, "t/head_h.json", "head", {"steps": 4000, "lr": 3e-3}, {"encoder_hash": new_hash}, {"file_hash": "H"})
+    assert records.Store(plan, root).get("head") is not None  # a head trained on the rebuild counts too
+    assert train(11.0) == rebuilt  # the same file again: the record is unchanged
+    # a record from before weights were hashed: the same final loss stands for the same weights
+    del rebuilt["outcome"]["weights_hash"], rebuilt["rebuilds"]
+    records.write(root, "t/encoder.json", rebuilt)
+    assert train(12.0)["rebuilds"][0]["same_by"] == "final loss and loss curve"
+    other = train(13.0, w=2.0)  # other weights: a new encoder, and the head on the old one is stale
+    assert "rebuilds" not in other and records.Store(plan, root).get("head") is None
+
+
 def test_an_eval_counts_only_for_its_own_flags_and_sampler(tmp_path):
     root = str(tmp_path / "records")
     _chain(root)

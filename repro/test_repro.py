@@ -623,8 +623,39 @@ def test_experiments_redo_a_done_job_whose_input_was_just_redone():
     job("eval of eval", ["eval"], lambda: True)
     done = {"eval", "gif", "eval of eval"}
     head_version["on disk"] = 1                                         # the head was retrained
-    assert experiments.redo_after(plan, h, done) == ["eval"]
+    assert experiments.redo_after(plan, h, done, _Records({})) == ["eval"]
     assert done == {"gif", "eval of eval"}                              # rechecked when "eval" is redone
+    done = {"eval", "gif"}
+    assert experiments.redo_after(plan, h, done, _Records({"eval": True})) == []  # its record still counts
+
+
+class _Records:
+    """A stand-in records.Store: the jobs with a record (a cache has none) and whether it counts."""
+    def __init__(self, counts):
+        self.counts = counts
+
+    def relpath(self, key):
+        return None if "cache" in key else key
+
+    def get(self, key):
+        return self.counts.get(key)
+
+
+def test_a_fresh_clone_runs_only_what_its_records_lack():
+    """No artefact is under runs/, the old head and its eval are on record: only the new head runs, with the
+    encoder and the cache it needs; nothing runs when every leaf is on record."""
+    plan = jobs.Plan(jobs.Config())
+    job = lambda key, deps: plan.add(jobs.Job(key, [key], "main", deps, lambda: False))  # noqa: E731
+    job("encoder", [])
+    job("cache", ["encoder"])
+    job("old head", ["cache"])
+    job("old eval", ["old head"])
+    job("new head", ["cache"])
+    job("new eval", ["new head"])
+    on_record = {"encoder": True, "old head": True, "old eval": True}
+    assert experiments.to_run(plan, _Records(on_record)) == (["encoder", "cache", "new head", "new eval"], 2)
+    everything = {**on_record, "new head": True, "new eval": True}
+    assert experiments.to_run(plan, _Records(everything)) == ([], 6)
 
 
 def test_experiments_skip_a_job_made_since_the_run_started(tmp_path):
