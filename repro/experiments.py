@@ -254,6 +254,7 @@ def run_jobs(cfg: Config, plan: Plan, ledger_path: str) -> list:
            "MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl")}
     running, failed, done_keys, t_start = {}, [], set(plan.jobs) - set(pending), time.time()
     commit_id = records.commit()  # the code every job of this run runs (a later edit is the next run's)
+    kernels = records.cpu_kernels()  # the jobs inherit this environment, ATEN_CPU_CAPABILITY included
     waiting = {k: len(below[k]) for k in plan.jobs}
     os.makedirs(os.path.join(cfg.runs, "logs"), exist_ok=True)
     n_done = 0
@@ -290,7 +291,7 @@ def run_jobs(cfg: Config, plan: Plan, ledger_path: str) -> list:
                 n_done += 1
                 entry = {"command": job.command, "experiment": job.experiment, "seconds": round(seconds, 1),
                          "returncode": returncode, "threads": pool.threads, "parallel_jobs": pool.slots,
-                         "finished": time.strftime("%Y-%m-%d %H:%M:%S"), "commit": commit_id}
+                         "finished": time.strftime("%Y-%m-%d %H:%M:%S"), "commit": commit_id, "cpu_kernels": kernels}
                 record(ledger_path, "jobs", {k: entry})
                 if ok:  # the small record that keeps the job's outcome once runs/ is gone
                     records.record_job(plan, k, jobs.records_dir(cfg), entry, commit_id)

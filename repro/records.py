@@ -153,12 +153,21 @@ def from_bench(path) -> dict:
 
 
 # ------------------------------------------------------------------------------------------ WRITING
-def meta(command: str, seconds=None, commit_id=None, threads=None, finished=None) -> dict:
+def meta(command: str, seconds=None, commit_id=None, threads=None, finished=None, kernels=None) -> dict:
     """What every record says of how it was made. The commit is the run's: experiments.py passes its own; an
-    artefact converted afterwards names it with --commit, else 'unknown' (the checkout may be a later one)."""
+    artefact converted afterwards names it with --commit, else 'unknown' (the checkout may be a later one).
+    kernels: torch's CPU kernels the job ran (cpu_kernels), when its runner logged them."""
     return {"command": command, "commit": commit_id or "unknown", "cpu": cpu_model(),
-            "cores": os.cpu_count(), "threads": threads, "seconds": seconds,
+            "cores": os.cpu_count(), "threads": threads, "seconds": seconds, "cpu_kernels": kernels,
             "finished": finished or time.strftime("%Y-%m-%d %H:%M:%S")}
+
+
+def cpu_kernels() -> str:
+    """The SIMD kernels torch runs here (AVX2, AVX512). PITFALL: float sums differ between them, so a training
+    rebuilds its weights bit for bit only on the same kernels: on an AVX-512 CPU, ATEN_CPU_CAPABILITY=avx2 and
+    ONEDNN_MAX_CPU_ISA=AVX2 give an AVX2 CPU's (README, troubleshooting)."""
+    import torch
+    return torch.backends.cpu.get_cpu_capability()
 
 
 def write(records: str, relpath: str, record: dict) -> str:
@@ -322,7 +331,7 @@ def record_job(plan, key, records=RECORDS, ledger_entry=None, commit_id=None) ->
     entry = ledger_entry or {}
     seconds = entry.get("seconds", rec["outcome"].get("train_seconds", rec["outcome"].get("seconds")))  # eval: its own
     rec["meta"] = meta(job.command, seconds, entry.get("commit") or commit_id or "unknown", entry.get("threads"),
-                       entry.get("finished"))
+                       entry.get("finished"), entry.get("cpu_kernels"))
     relpath = record_relpath(plan.cfg.runs, job.output)
     return write(records, relpath, with_rebuild(job, read_json(os.path.join(records, relpath)), rec, records))
 
