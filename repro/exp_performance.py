@@ -64,8 +64,9 @@ def performance_section(doc) -> list:
     md.append("\n**Recipe levers, measured and not taken.** Each changes what is learned or how it samples, so "
               "taking one would make every result above stale. Each lever against today's quickstart with the same "
               f"encoder seed, on the same 50 held-out episodes, B = {SAMPLES}; minutes are the jobs' own recorded "
-              "wall time (encoder + head + evaluation), which also depends on what else shared the cores; a lever's "
-              "minutes over today's are the ratio at the same encoder seed.\n\n")
+              "wall time (encoder + head + evaluation), which also depends on what else shared the cores and on the "
+              "machine, which can differ from one seed to the next (the line under the table): a lever's minutes over "
+              "today's are the ratio at the same encoder seed.\n\n")
     return md + [levers_table(doc) + "\n"]
 
 
@@ -91,13 +92,25 @@ def levers_table(doc) -> str:
                 pairs.append((res, base_res))
             if mins is not None and base_mins:
                 ratios.append(mins / base_mins)
-        done = [m for m in minutes if m is not None]
         time_cell = "" if label == LEVERS[0][0] else "—" if not ratios else \
             f"{sum(ratios) / len(ratios):.2f}x ({len(ratios)} seed{'s' * (len(ratios) > 1)})"
-        rows.append([label] + cells + ["—" if not done else f"{sum(done) / len(done):.1f}", time_cell,
+        rows.append([label] + cells + [" / ".join("—" if m is None else f"{m:.1f}" for m in minutes), time_cell,
                                        "" if label == LEVERS[0][0] else paired_line(pairs)])
-    return table(["recipe", *(f"encoder seed {s}" for s in range(RECIPE_SEEDS)), "minutes (mean)",
-                  "minutes over today's, same seed", "success against today's, paired by encoder seed"], rows)
+    return table(["recipe", *(f"encoder seed {s}" for s in range(RECIPE_SEEDS)), "minutes, seed by seed",
+                  "minutes over today's, same seed", "success against today's, paired by encoder seed"], rows) \
+        + "\n" + seeds_machines(R, doc.cfg.runs, base)
+
+
+def seeds_machines(R, p_runs, base) -> str:
+    """Where each seed's jobs ran (its today's records' CPU and kernels): minutes compare within a seed only."""
+    out = []
+    for seed, (res, _) in base.items():
+        e = R.find(task=PLAN_TASKS[0], exp=NAME, name="h16_ptp_s0", runs=runs_of(p_runs, "today", seed),
+                   samples=SAMPLES)
+        metas = [(R.record(k) or {}).get("meta", {}) for k in ([e["key"], e["head_key"]] if e else [])]
+        got = sorted({f"{m.get('cpu') or 'CPU not recorded'}, {m.get('cpu_kernels') or 'kernels not recorded'}" for m in metas})
+        out.append(f"seed {seed}: {'; '.join(got) or '—'}")
+    return "Today's jobs ran on " + " · ".join(out) + ".\n"
 
 
 def job_minutes(R, e):

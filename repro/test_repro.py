@@ -916,7 +916,7 @@ def test_report_levers_table_sets_each_lever_beside_todays_at_the_same_encoder_s
             return None
         if job.argv[0] != "infer.py":
             return {"outcome": {"file_hash": key, "train_seconds": 1.0}, "meta": {"seconds": secs[job.argv[0]]
-                                                                                  / (2 if "--steps" in job.argv else 1)}}
+                    / (2 if "--steps" in job.argv else 1), "cpu": "Test CPU", "cpu_kernels": "AVX2"}}
         w = wins["today" if "_today_" in key else "enc_half"]
         return {"outcome": {"success_rate": float(np.mean(w)), "ci95": [0.0, 1.0], "episodes": [
             {"seed": i, "success": x} for i, x in enumerate(w)]}, "meta": {"seconds": 6 if "ddim" in job.argv else 60}}
@@ -924,10 +924,12 @@ def test_report_levers_table_sets_each_lever_beside_todays_at_the_same_encoder_s
     rows = {r.split(" | ")[0].lstrip("| "): r for r in exp_performance.levers_table(
         render.Doc(render.Results(plan), plan, runs)).splitlines()}
     assert rows["today's quickstart"].startswith("| today's quickstart | 1.00 (4/4, CI 0.00–1.00) | 1.00 (4/4, CI "
-                                                 "0.00–1.00) | — | 21.0 |  |  |")
+                                                 "0.00–1.00) | — | 21.0 / 21.0 / — |  |  |")
     combined = rows[exp_performance.LEVERS[4][0]]  # (300 + 300 + 6) / (600 + 600 + 60) s, at seeds 0 and 1
-    assert "| 10.1 | 0.48x (2 seeds) | 2 paired evals, mean gain -25.0 pts, discordant episodes 0:2" in combined
-    assert "| — | — | — | — | — | — |" in rows[exp_performance.LEVERS[5][0]]  # the batch-64 encoder: nothing run
+    assert "| 10.1 / 10.1 / — | 0.48x (2 seeds) | 2 paired evals, mean gain -25.0 pts, discordant episodes 0:2" in combined
+    assert "| — | — | — | — / — / — | — | — |" in rows[exp_performance.LEVERS[5][0]]  # the batch-64 encoder: nothing run
+    machines = [r for r in rows if r.startswith("Today's jobs ran on")][0]  # the eval's meta has no CPU: not recorded
+    assert "seed 0: CPU not recorded, kernels not recorded; Test CPU, AVX2 · seed 1:" in machines
 
 
 def test_ablation_pairs_compare_columns_of_the_ablation_table():
