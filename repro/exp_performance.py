@@ -98,7 +98,7 @@ def levers_table(doc) -> str:
                                        "" if label == LEVERS[0][0] else paired_line(pairs)])
     return table(["recipe", *(f"encoder seed {s}" for s in range(RECIPE_SEEDS)), "minutes, seed by seed",
                   "minutes over today's, same seed", "success against today's, paired by encoder seed"], rows) \
-        + "\n" + seeds_machines(R, doc.cfg.runs, base)
+        + "\n\n" + seeds_machines(R, doc.cfg.runs, base)
 
 
 def seeds_machines(R, p_runs, base) -> str:
