@@ -336,6 +336,10 @@ def record_job(plan, key, records=RECORDS, ledger_entry=None, commit_id=None) ->
     return write(records, relpath, with_rebuild(job, read_json(os.path.join(records, relpath)), rec, records))
 
 
+DERIVED = ("cache_hash",)  # inputs with no record of their own: the cache file names its encoder's file hash, so a
+                          # rebuilt encoder's cache differs in bytes, not in embeddings (the encoder is compared)
+
+
 def same_weights(job, old, new, canon) -> str | None:
     """How a new checkpoint's record shows that it holds the old record's weights, or None when it may not.
     Both must be today's recipe for the job on the same inputs (a rebuilt input counting as its original,
@@ -344,7 +348,8 @@ def same_weights(job, old, new, canon) -> str | None:
     reproduce it."""
     if old is None or old.get("kind") not in ("encoder", "head") or not matches(job, old):
         return None
-    if {k: canon.get(v, v) for k, v in old["inputs"].items()} != {k: canon.get(v, v) for k, v in new["inputs"].items()}:
+    named = lambda inputs: {k: canon.get(v, v) for k, v in inputs.items() if k not in DERIVED}  # noqa: E731
+    if named(old["inputs"]) != named(new["inputs"]):
         return None
     o, n = old["outcome"], new["outcome"]
     known = o.get("weights_hash") or next((r["weights_hash"] for r in old.get("rebuilds", [])), None)

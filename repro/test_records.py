@@ -106,6 +106,12 @@ def test_a_rebuilt_checkpoint_with_the_same_weights_keeps_its_downstream_records
     assert train(12.0)["rebuilds"][0]["same_by"] == "final loss and loss curve"
     other = train(13.0, w=2.0)  # other weights: a new encoder, and the head on the old one is stale
     assert "rebuilds" not in other and records.Store(plan, root).get("head") is None
+    # a head rebuilt on a rebuilt encoder names the rebuild and its cache, whose bytes name it: the same inputs
+    head_old = {"kind": "head", "config": {"steps": 4000, "lr": 3e-3}, "inputs": {"encoder_hash": "E", "cache_hash": "C"},
+                "outcome": {"final_loss": 0.1, "curve": [[100, 0.1]], "file_hash": "H", "weights_hash": "W"}}
+    head_new = {**head_old, "inputs": {"encoder_hash": "E2", "cache_hash": "C2"}}
+    assert records.same_weights(plan.jobs["head"], head_old, head_new, {"E2": "E"}) == "weights hash"
+    assert records.same_weights(plan.jobs["head"], head_old, head_new, {}) is None  # E2: another encoder
 
 
 def test_an_eval_counts_only_for_its_own_flags_and_sampler(tmp_path):
