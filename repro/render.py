@@ -354,7 +354,8 @@ def header(doc) -> list:
             f"the files its upstream records describe; each section names its records, and the stale ones it "
             f"passed over. `—` means no such record yet (`python -m repro.experiments --dry-run` lists what is "
             f"missing). Success rates are over {cfg.episodes} held-out episodes, seeds 1,000,000 + i, the SAME "
-            f"seeds for every policy of a task (paired); CI = 95% Wilson interval. {encoders_line(doc)}\n"]
+            f"seeds for every policy of a task (paired); CI = 95% Wilson interval. {encoders_line(doc)}"
+            f"{rebuilds_line(doc)}\n"]
 
 
 def encoders_line(doc) -> str:
@@ -368,6 +369,14 @@ def encoders_line(doc) -> str:
             threads = f"{n} torch thread{'s' * (n != 1)}" if n else "threads not recorded"
             got.append(f"{task} `{rec['outcome']['file_hash']}` ({threads}, {cpu})")
     return f"Encoders (file hash): {', '.join(got)}." if got else "No encoder recorded yet."
+
+
+def rebuilds_line(doc) -> str:
+    """The checkpoints rebuilt with their record's weights (records.with_rebuild): where, on which kernels, and
+    how the weights were shown the same. A record that names rebuilds stands for those files too."""
+    got = [f"`{rel}` ({r['meta'].get('cpu')}, {r['meta'].get('cpu_kernels') or 'kernels not recorded'}, the same "
+           f"{r['same_by']})" for rel, rec in sorted(doc.R.store.all.items()) for r in rec.get("rebuilds", [])]
+    return f" Rebuilt with the weights on record: {', '.join(got)}." if got else ""
 
 
 def wall_times(doc) -> list:

@@ -179,3 +179,11 @@ def test_the_bench_s_record_is_its_own_run_and_stays_as_written(tmp_path):
     assert (rec["meta"]["command"], rec["meta"]["finished"], rec["meta"]["commit"]) == (
         bench["command"], "2026-12-22 14:38", "abc1234") and rec["outcome"] == bench
     assert records.convert(plan, recs, "abc1234") == []
+
+
+def test_the_report_names_each_rebuild_with_its_kernels():
+    from repro import render
+    rebuilt = {"rebuilds": [{"meta": {"cpu": "EPYC", "cpu_kernels": "AVX2"}, "same_by": "weights hash"}]}
+    doc = SimpleNamespace(R=SimpleNamespace(store=SimpleNamespace(all={"t/encoder.json": rebuilt, "t/head.json": {}})))
+    assert render.rebuilds_line(doc) == " Rebuilt with the weights on record: `t/encoder.json` (EPYC, AVX2, the same weights hash)."
+    assert render.rebuilds_line(SimpleNamespace(R=SimpleNamespace(store=SimpleNamespace(all={})))) == ""
