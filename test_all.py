@@ -1925,12 +1925,13 @@ PINNED_SAMPLING = {
 
 
 def test_pinned_numbers_of_the_committed_results(tmp_path, monkeypatch):
-    """The heads and evaluations the committed results were made with give, to 1e-5, the numbers they gave then:
-    a refactor that changes a loss, a drawn candidate or a pick fails here."""
+    """The heads and evaluations the committed results were made with give, to 1e-5 (a sum, to float32's 1e-6 of
+    itself: AVX2 and AVX-512 kernels round it differently), the numbers they gave then: a refactor that changes a
+    loss, a drawn candidate or a pick fails here."""
     got = pinned_runs(tmp_path, monkeypatch)
     assert got.keys() == PINNED.keys()
     for k in PINNED:
-        assert np.allclose(got[k], PINNED[k], rtol=0, atol=1e-5), (k, got[k], PINNED[k])
+        assert np.allclose(got[k], PINNED[k], rtol=1e-6, atol=1e-5), (k, got[k], PINNED[k])
 
 
 def test_pinned_numbers_of_sampling_and_its_diagnostics():

@@ -312,7 +312,7 @@ class Store:
 def stands_for(rec) -> set:
     """The hashes by which a downstream record names this one's artefact: a checkpoint's file (or its rebuilds',
     with_rebuild), an evaluation's rollouts."""
-    if rec["kind"] == "eval":
+    if rec.get("kind") == "eval":
         return {rec["outcome"]["rollouts_hash"]}
     return {rec["outcome"]["file_hash"]} | {r["file_hash"] for r in rec.get("rebuilds", [])}
 
