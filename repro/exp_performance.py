@@ -81,13 +81,14 @@ def levers_table(doc) -> str:
             want = dict(task=task, exp=NAME, name=name, runs=runs, samples=SAMPLES)
             if sampler:
                 want["sampler"] = "ddim10"
-            res, mins = R.get(**want), job_minutes(R, R.find(**want))
+            e = R.find(**want)
+            res, mins = R.get(**want), job_minutes(R, e)
             cells.append(cell(res))
             minutes.append(mins)
             if label == LEVERS[0][0]:
-                base[seed] = res, mins
+                base[seed] = res, mins, e
                 continue
-            base_res, base_mins = base[seed]  # today's row comes first
+            base_res, base_mins, _ = base[seed]  # today's row comes first
             if res and base_res:
                 pairs.append((res, base_res))
             if mins is not None and base_mins:
@@ -98,15 +99,14 @@ def levers_table(doc) -> str:
                                        "" if label == LEVERS[0][0] else paired_line(pairs)])
     return table(["recipe", *(f"encoder seed {s}" for s in range(RECIPE_SEEDS)), "minutes, seed by seed",
                   "minutes over today's, same seed", "success against today's, paired by encoder seed"], rows) \
-        + "\n\n" + seeds_machines(R, doc.cfg.runs, base)
+        + "\n\n" + seeds_machines(R, base)
 
 
-def seeds_machines(R, p_runs, base) -> str:
-    """Where each seed's jobs ran (its today's records' CPU and kernels): minutes compare within a seed only."""
+def seeds_machines(R, base) -> str:
+    """Where each seed's jobs ran (its today's eval and head records' CPU and kernels): minutes compare within a
+    seed only. base: {seed: (today's result, minutes, its eval)}."""
     out = []
-    for seed, (res, _) in base.items():
-        e = R.find(task=PLAN_TASKS[0], exp=NAME, name="h16_ptp_s0", runs=runs_of(p_runs, "today", seed),
-                   samples=SAMPLES)
+    for seed, (_, _, e) in base.items():
         metas = [(R.record(k) or {}).get("meta", {}) for k in ([e["key"], e["head_key"]] if e else [])]
         got = sorted({f"{m.get('cpu') or 'CPU not recorded'}, {m.get('cpu_kernels') or 'kernels not recorded'}" for m in metas})
         out.append(f"seed {seed}: {'; '.join(got) or '—'}")

@@ -165,7 +165,7 @@ def meta(command: str, seconds=None, commit_id=None, threads=None, finished=None
 def cpu_kernels() -> str:
     """The SIMD kernels torch runs here (AVX2, AVX512). PITFALL: float sums differ between them, so a training
     rebuilds its weights bit for bit only on the same kernels: on an AVX-512 CPU, ATEN_CPU_CAPABILITY=avx2 and
-    ONEDNN_MAX_CPU_ISA=AVX2 give an AVX2 CPU's (README, troubleshooting)."""
+    ONEDNN_MAX_CPU_ISA=AVX2 give an AVX2 CPU's (README, Seeds)."""
     import torch
     return torch.backends.cpu.get_cpu_capability()
 
@@ -363,6 +363,8 @@ def with_rebuild(job, old, new, records) -> dict:
     """The record to write for a new checkpoint: the old record, naming the new file as a rebuild of it, when the
     two hold the same weights (same_weights); else the new record. So rebuilding an encoder in a fresh clone
     (runs/ is not committed) keeps current every downstream record that names the old file."""
+    if old is None or old.get("kind") not in ("encoder", "head"):  # no checkpoint on record: nothing to read
+        return new
     canon = {r["file_hash"]: rec["outcome"]["file_hash"] for rec in load_all(records).values()
              for r in rec.get("rebuilds", [])}
     how = same_weights(job, old, new, canon)
@@ -371,8 +373,6 @@ def with_rebuild(job, old, new, records) -> dict:
     rebuilt = {"file_hash": new["outcome"]["file_hash"], "weights_hash": new["outcome"]["weights_hash"],
                "same_by": how, "train_seconds": new["outcome"]["train_seconds"], "meta": new["meta"]}
     return {**old, "rebuilds": old.get("rebuilds", []) + [rebuilt]}
-
-
 
 
 def convert(plan, records=RECORDS, commit_id=None) -> list:
