@@ -23,6 +23,7 @@ STOCHASTIC = (*CLOSED_LOOP_SAMPLER, 1.0)  # DDIM-10 with eta = 1: DDPM-like stoc
 NOISE = 0.005  # infer.py --action-noise (m): what is done drifts from the plan; a few times the expert's own
                # route noise, under the nut's 6.75 mm hole slack
 HIDDEN_CLOSED = ("past proprio hidden, closed loop", HIDDEN, 1, CLOSED_LOOP_SAMPLER, SAMPLES, 0.0)
+HIDDEN_CARD = ("past proprio hidden", HIDDEN, 8, DEFAULT_SAMPLER, SAMPLES, 0.0)  # the card's own chunk and sampler
 VERIFY_SETTINGS = (  # verify's evals, in the report's order: (label, head, chunk, sampler, budgets B, action noise)
     ("closed loop", "h16_ptp_s0", 1, CLOSED_LOOP_SAMPLER, SAMPLES, 0.0),
     ("closed loop, no obs mask", "h16_ptp_nomask_s0", 1, CLOSED_LOOP_SAMPLER, SAMPLES, 0.0),  # --no-obs-mask
@@ -30,7 +31,7 @@ VERIFY_SETTINGS = (  # verify's evals, in the report's order: (label, head, chun
        0.0) for n in (*CONSTRAINED_STEPS, UNDER_TRAINED_STEPS)),
     HIDDEN_CLOSED,
     ("past proprio hidden, closed loop", HIDDEN, 1, STOCHASTIC, SAMPLES, 0.0),
-    ("past proprio hidden", HIDDEN, 8, DEFAULT_SAMPLER, SAMPLES, 0.0),  # the card's own chunk and sampler
+    HIDDEN_CARD,
     ("noisy execution", "h16_ptp_s0", 8, DEFAULT_SAMPLER, SAMPLES, NOISE),
     ("noisy execution, closed loop", "h16_ptp_s0", 1, CLOSED_LOOP_SAMPLER, SAMPLES, NOISE),
     ("the paper code's verifier: s = 1, closed loop", STRIDE1, 1, STOCHASTIC, SAMPLES, 0.0))
@@ -38,7 +39,8 @@ VERIFY_SEEDED = ("h16_ptp_s0", "h16_ptp_nomask_s0")  # the closed-loop pair take
                                      # other heads stay seed 0's
 CONFIRM_SEEDS, CONFIRM_EPISODES = 3, 200  # where a pick leads or trails random by more than a few of 50 episodes
                                           # at one head seed: 3 head seeds x 200 paired episodes, so 5 points show
-CONFIRMED = (("lh_square", HIDDEN_CLOSED),)  # (task, setting): fixed by its 50 episodes, the pick 10:1 at B = 10
+CONFIRMED = (("lh_square", HIDDEN_CLOSED),  # (task, setting), each fixed by its 50 episodes: the pick 10:1 at B = 10
+             ("lh_square", HIDDEN_CARD))    # and 22:9 over B = 3, 5, 10
 HEADS = {"h16_ptp_s0": {}, "h16_ptp_nomask_s0": dict(no_obs_mask=True),  # a setting's head -> head.Config fields
          **{f"h16_ptp_s0_{n}steps": dict(steps=n, name=f"h16_ptp_s0_{n}steps")
             for n in (*CONSTRAINED_STEPS, UNDER_TRAINED_STEPS)},

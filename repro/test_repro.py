@@ -314,12 +314,12 @@ def test_experiments_plan_pairs_every_policy_and_shares_jobs(monkeypatch):
     own = {"verify": "runs/verify/lh_aloha head h16_ptp_s0",                     # folders of their own
            "performance": "runs/recipe_today_e0/lh_aloha head h16_ptp_s0"}
     assert all(any(e["exp"] == x and e["head_key"] == k for e in plan.evals) for x, k in own.items())
-    confirmed = {(t, s[1]) for t, s in exp_verify.CONFIRMED}
+    confirmed = {(t, s[1], s[2]) for t, s in exp_verify.CONFIRMED}  # (task, head, chunk)
     for e in plan.evals:  # every eval: the same held-out seeds, the first 50 of them where a result is confirmed
         argv, confirming = plan.jobs[e["key"]].argv, e["episodes"] != 50
         assert argv[argv.index("--episodes") + 1] == str(e["episodes"]) and "--seed" not in argv
         assert not confirming or (e["episodes"] == exp_verify.CONFIRM_EPISODES and e["exp"] == "verify"
-                                  and (e["task"], e["name"][:-3] + "_s0") in confirmed)
+                                  and (e["task"], e["name"][:-3] + "_s0", e["chunk"]) in confirmed)
         assert e["head_key"] in plan.jobs[e["key"]].deps
     confirming = [e for e in plan.evals if e["episodes"] == exp_verify.CONFIRM_EPISODES]  # each B, both picks
     assert len(confirming) == len(confirmed) * exp_verify.CONFIRM_SEEDS * (2 * len(exp_verify.SAMPLES) - 1)
