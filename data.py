@@ -6,9 +6,11 @@ training sample is just a handful of integer indices into those flat arrays (win
 
 Reads   nothing
 Writes  runs/<task>/demos.npz = {image (N, S, S, 3) uint8, proprio (N, P), action (N, A), episode_ends (E,),
-        seeds (E,), task, settings}, byte-identical for the same settings; runs/<task>/demo.gif
+        seeds (E,), task, settings, and with --styles 2 styles (E,)}, byte-identical for the same settings;
+        runs/<task>/demo.gif
 
     python data.py --task lh_aloha --episodes 100      # encoder.py runs it when demos.npz is missing
+    python data.py --task lh_square --styles 2 --runs runs/verify_modes   # two ways onto the peg: several modes
 
 The window of one sample at time t (history To, subsample s, F future tokens, H = To + F):
 
@@ -21,6 +23,7 @@ The window of one sample at time t (history To, subsample s, F future tokens, H 
 from __future__ import annotations
 
 import io
+import json
 import os
 import time
 import zipfile
@@ -163,6 +166,12 @@ def load_demos(path: str, images: bool = False, task: str | None = None) -> dict
     return out
 
 
+def demo_settings(path: str) -> dict:
+    """The settings data.py wrote into a demos file (how it was collected: image size, styles, ...)."""
+    with np.load(path, allow_pickle=False) as z:
+        return json.loads(str(z["settings"]))
+
+
 def first_episodes(demos: dict, n: int) -> dict:
     """The first n episodes of a demos dict (n = 0: all of them), sliced frame for frame: a smaller dataset
     as if only n demos had been collected (the paper's LH ALOHA has 50). Its hash stays the file's."""
@@ -209,11 +218,13 @@ class DataConfig:
     image_size: int = field(default=64, metadata={"help": "policy image size in pixels"})
     runs: str = field(default="runs", metadata={"help": "root folder of all artefacts"})
     gif_size: int = field(default=192, metadata={"help": "size of the demo GIF frames"})
+    styles: int = field(default=1, metadata={"help": "the expert's styles, one drawn per demo: 2 mixes two ways "
+                                                     "onto the goal, from above and from the side (lh_aloha, "
+                                                     "lh_square: demos with several modes)"})
 
 
 def collect(cfg: DataConfig, quiet: bool = False) -> str:
     """Roll the expert on seeds DEMO_SEED_BASE, +1, ... keeping successes; write demos.npz."""
-    import json
     import envs  # here, not at the top: the training stages import data.py and never need MuJoCo
     import sim
     from tqdm import tqdm
@@ -221,6 +232,9 @@ def collect(cfg: DataConfig, quiet: bool = False) -> str:
     cli.check_range("--episodes", cfg.episodes, 1, 10_000)
     cli.check_range("--image-size", cfg.image_size, 16, 256)
     cli.check_range("--gif-size", cfg.gif_size, 16, 1024)
+    if not 1 <= cfg.styles <= envs.TASKS[cfg.task].STYLES:
+        raise cli.UserError(f"--styles must be between 1 and {envs.TASKS[cfg.task].STYLES} for {cfg.task}, got "
+                            f"{cfg.styles} (two styles: {', '.join(t for t, c in envs.TASKS.items() if c.STYLES > 1)})")
     cli.check_writable(task_dir(cfg.runs, cfg.task))
     path = demos_path(cfg.runs, cfg.task)
     env = envs.make(cfg.task, image_size=cfg.image_size)
@@ -232,7 +246,7 @@ def collect(cfg: DataConfig, quiet: bool = False) -> str:
             raise cli.UserError(f"only {len(episodes)} of {tried} expert episodes succeeded; the expert is broken")
         seed = DEMO_SEED_BASE + tried
         tried += 1
-        ok, arrays = envs.run_expert(env, seed)
+        ok, arrays = envs.run_expert(env, seed, styles=cfg.styles)
         if ok:
             episodes.append(arrays)
             seeds.append(seed)
@@ -242,8 +256,10 @@ def collect(cfg: DataConfig, quiet: bool = False) -> str:
     settings = {"image_size": cfg.image_size, "control_dt": sim.CONTROL_DT, "tried": tried,
                 "kept": len(episodes), "action_low": env.action_low.tolist(),
                 "action_high": env.action_high.tolist(), "max_steps": env.max_steps}
+    mixed = {"styles": np.array([e["style"] for e in episodes])} if cfg.styles > 1 else {}  # one-style files
+    settings.update({"styles": cfg.styles} if mixed else {})                                 # stay as they were
     cat = {k: np.concatenate([e[k] for e in episodes]) for k in ("image", "proprio", "action")}
-    cli.atomic_savez(path, **cat, episode_ends=np.cumsum([len(e["action"]) for e in episodes]),
+    cli.atomic_savez(path, **cat, **mixed, episode_ends=np.cumsum([len(e["action"]) for e in episodes]),
                  seeds=np.array(seeds, dtype=np.int64), task=np.array(cfg.task),
                  settings=np.array(json.dumps(settings)))
     elapsed = time.time() - t0

@@ -46,6 +46,8 @@ class LhAloha(Env):
     MEET = np.array([0.0, 0.0, 0.12])   # the meeting point (cube centre while held there)
     TOL = 0.03                          # success: cube within 3 cm of its start, on the table, released
     CENTRE_R = 0.05                     # the cube "visited the centre" within 5 cm of MEET (in x, y)
+    STYLES = 2                          # the expert's ways to put the cube back (data.py --styles): above, side
+    SIDE_IN, SIDE_Z = 0.06, 0.02        # the side way: 6 cm short of the spot, the cube 2 cm above the table
     OUTCOMES = ("success", "never at the centre", "cube still up", "put down on the WRONG side",
                 "put back, not let go", "put down off its start", "put down mid-way")  # see outcome
 
@@ -108,7 +110,8 @@ class LhAloha(Env):
         """Where the cube must go back to: its own start."""
         return self.cube_start[:2]
 
-    def expert(self, rng):
+    def expert(self, rng, style=0):
+        """style (data.py --styles 2): how the cube goes back down, 0 from above, 1 from the side."""
         home_a, home_b = self._home_poses()
         home_a = home_a + rng.uniform(-0.01, 0.01, 3)
         cx, cy = self.cube_start[:2] + rng.uniform(-0.004, 0.004, 2)    # grasp point, few mm off
@@ -125,7 +128,12 @@ class LhAloha(Env):
         b_meet = meet + np.array([0.075, 0.0, 0.0]) + rng.uniform(-0.008, 0.008, 3)
         p.move(1, b_meet, 6).sync().wait(2 + int(rng.integers(0, 3)))    # B meets the cube ...
         p.move(1, home_b + rng.uniform(-0.01, 0.01, 3), 6).sync()        # ... and leaves
-        p.move(0, [back[0], back[1], meet[2]], 9 + int(rng.integers(0, 3)))
+        if style == 0:                                                   # from above: over the spot, down
+            p.move(0, [back[0], back[1], meet[2]], 9 + int(rng.integers(0, 3)))
+        else:                                                            # from the side: low, then outwards
+            inside = back[1] - np.sign(back[1]) * self.SIDE_IN                # nearer the centre in y
+            p.move(0, [back[0], inside, CUBE_HALF + self.SIDE_Z], 9 + int(rng.integers(0, 3)))
+            p.move(0, [back[0], back[1], CUBE_HALF + self.SIDE_Z], 5)
         p.move(0, [back[0], back[1], CUBE_HALF + 0.003], 5).sync()
         p.move(0, [back[0], back[1], CUBE_HALF + 0.003], 3, grip=1.0)    # release
         p.move(0, [back[0], back[1], 0.11], 5)
@@ -247,6 +255,7 @@ class Square(Env):
     OUTCOMES = ("success", "at the WRONG peg", "on the goal peg, not let go", "jammed high on the goal peg",
                 "nut still up", "dropped on the table", "never lifted")  # see outcome
     JITTER = np.array([0.0006, 0.0006, 0.0004])   # smooth route noise, small: 6.75 mm hole slack, 2 cm handle
+    SIDE_IN = 0.06                                # _place's style 1: 6 cm short of the peg in x, just above its top
 
     def xml(self):
         # slow fingers (damping 8: ~50 ms to close): with fast ones a pad can ride over the 2 cm handle
@@ -313,22 +322,26 @@ class Square(Env):
         p.move(0, [g[0], g[1], CARRY_Z], 6)
         return along
 
-    def _place(self, p, rng, peg, along):
+    def _place(self, p, rng, peg, along, style=0):
         """Carry the nut over `peg`, slide it down, release, go up. Closing turns the handle parallel
         to the fingers (nut yaw ~ 0), so the nut's centre hangs `along` metres from the TCP in -x. The
-        hole leaves 6.75 mm per side around the peg."""
+        hole leaves 6.75 mm per side around the peg. style 1 comes in from the side, just above the peg top."""
         x, y = self.PEGS[peg] + np.array([along, 0.0]) + rng.uniform(-0.0015, 0.0015, 2)
-        p.move(0, [x, y, CARRY_Z], 13 + int(rng.integers(0, 3)))
-        p.move(0, [x, y, GRASP_Z + PEG_H + 0.01], 4)                       # nut just above the peg top
+        if style == 0:                                                     # from above: over the peg, down
+            p.move(0, [x, y, CARRY_Z], 13 + int(rng.integers(0, 3)))
+            p.move(0, [x, y, GRASP_Z + PEG_H + 0.01], 4)                   # nut just above the peg top
+        else:                                                              # from the side: low, then over
+            p.move(0, [x - self.SIDE_IN, y, GRASP_Z + PEG_H + 0.01], 13 + int(rng.integers(0, 3)))
+            p.move(0, [x, y, GRASP_Z + PEG_H + 0.01], 5)
         p.move(0, [x, y, GRASP_Z + 0.01], 8)                               # slide down the peg
         p.move(0, [x, y, GRASP_Z + 0.01], 3, grip=1.0)                     # release
         p.move(0, [x, y, 0.10], 5)
 
-    def expert(self, rng):
+    def expert(self, rng, style=0):
         p = Plan([self.HOME + rng.uniform(-0.01, 0.01, 3)], [1.0], rng)
         p.wait(2)
         along = self._pick(p, rng)
-        self._place(p, rng, self.goal, along)
+        self._place(p, rng, self.goal, along, style)
         return p.actions(jitter=self.JITTER)
 
 
@@ -345,6 +358,7 @@ class LhSquare(Square):
     STAGE_NOISE = 0.015                           # +- per axis, drawn independently of the goal
     LINGER = (4, 12)                              # control steps held at the staging pose (+-1)
     STAGE_DROP = 0.03                             # the last leg to the staging pose: straight down
+    STYLES = 2                                    # the expert's ways onto the peg (data.py --styles): above, side
 
     def _sample_start(self, rng):
         side = rng.choice([-1.0, 1.0])
@@ -354,7 +368,8 @@ class LhSquare(Square):
         super()._reset_objects(rng)
         self.goal = int(np.argmax(np.linalg.norm(self.PEGS - self.nut_start[:2], axis=1)))
 
-    def expert(self, rng):
+    def expert(self, rng, style=0):
+        """style (data.py --styles 2): how the nut comes onto the peg, 0 from above, 1 from the side."""
         p = Plan([self.HOME + rng.uniform(-0.01, 0.01, 3)], [1.0], rng)
         p.wait(2)
         along = self._pick(p, rng)
@@ -367,7 +382,7 @@ class LhSquare(Square):
         p.move(0, [x, y, z + self.STAGE_DROP], 10 + int(rng.integers(0, 3)))
         p.move(0, [x, y, z], 4)
         p.wait(int(rng.integers(self.LINGER[0], self.LINGER[1] + 1))).sync()     # hold there
-        self._place(p, rng, self.goal, along)
+        self._place(p, rng, self.goal, along, style)
         return p.actions(jitter=self.JITTER)
 
 
@@ -381,11 +396,13 @@ def make(task: str, **options) -> Env:
     return TASKS[task](**options)
 
 
-def run_expert(env: Env, seed: int, record: bool = True):
+def run_expert(env: Env, seed: int, record: bool = True, styles: int = 1):
     """Reset with `seed`, play the expert's plan until success or the plan/time runs out -> (success, dict of
-    stacked image / proprio / action arrays, one row per control step)."""
+    stacked image / proprio / action arrays, one row per control step, and the plan's "style"). styles > 1:
+    the expert's style is drawn from its own stream, so the rest of the plan is the one-style expert's."""
     obs, _ = env.reset(seed=seed)
-    plan = env.expert(np.random.default_rng([seed, 1]))
+    style = int(np.random.default_rng([seed, 2]).integers(styles)) if styles > 1 else 0
+    plan = env.expert(np.random.default_rng([seed, 1]), style)
     images, proprio, actions = [], [], []
     for a in plan[:env.max_steps]:
         if record:
@@ -395,5 +412,5 @@ def run_expert(env: Env, seed: int, record: bool = True):
         obs, _, terminated, truncated, _ = env.step(a)
         if terminated or truncated:
             break
-    arrays = {"proprio": np.stack(proprio), "action": np.stack(actions)}
+    arrays = {"proprio": np.stack(proprio), "action": np.stack(actions), "style": style}
     return env.success, {**arrays, "image": np.stack(images)} if record else arrays

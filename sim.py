@@ -114,6 +114,7 @@ class Env:
     hands: tuple = ()
     max_steps = 200
     name = "env"
+    STYLES = 1                                                # ways the expert knows to do the task (expert's style)
     metadata = {"render_modes": ["rgb_array"], "render_fps": round(1 / CONTROL_DT)}   # gymnasium's
     _np_random = None                                         # the reset distribution's generator (reset)
     _np_random_seed = None

@@ -95,6 +95,23 @@ def test_expert_succeeds(env_of, task):
         assert arrays["action"].shape == (T, env.action_dim)
 
 
+@pytest.mark.parametrize("task", [t for t in TASK_NAMES if envs.TASKS[t].STYLES > 1])
+def test_expert_styles_both_succeed_and_style_0_is_the_one_style_expert(env_of, task):
+    """data.py --styles 2: the style is drawn from its own stream, so a style-0 demo is the default demo step for
+    step; the side way reaches the goal's height away from the goal, which the way from above never does."""
+    env = env_of(task)
+    for seed in range(5):  # styles drawn: 1, 1, 1, 1, 0
+        ok, two = envs.run_expert(env, seed, record=False, styles=2)
+        _, one = envs.run_expert(env, seed, record=False)
+        assert ok and two["style"] == (seed < 4) and one["style"] == 0
+        assert np.array_equal(two["action"], one["action"]) == (two["style"] == 0)
+        a = two["action"][:, :3]                               # arm A's targets; it ends over the goal
+        low = 0.135 if task == "lh_square" else 0.06           # the peg's top, or a cube's height over the table
+        late = np.arange(len(a)) > len(a) // 2                 # after the pick
+        low_far = late & (a[:, 2] < low) & (np.linalg.norm(a[:, :2] - a[-1, :2], axis=1) > 0.04)
+        assert low_far.any() == (two["style"] == 1), (task, seed)
+
+
 @pytest.mark.parametrize("task", TASK_NAMES)
 def test_doing_nothing_fails(env_of, task):
     env = env_of(task)
@@ -1128,9 +1145,23 @@ def test_collect_demos_replays_bit_identically(tmp_path):
     assert cli.file_hash(path) == cli.file_hash(path2)
 
 
+def test_collect_two_styles_records_each_demos_style(tmp_path):
+    """--styles 2 stores the style of every demo and says so in its settings; one style stores neither."""
+    path = data.collect(data.DataConfig(task="lh_square", episodes=5, runs=str(tmp_path), gif_size=32, styles=2),
+                        quiet=True)
+    with np.load(path) as z:
+        assert z["styles"].tolist() == [1, 1, 1, 1, 0]  # seeds 0..4 (none fails)
+    assert data.demo_settings(path)["styles"] == 2
+    one = data.collect(data.DataConfig(task="lh_square", episodes=1, runs=str(tmp_path / "one"), gif_size=32),
+                       quiet=True)
+    with np.load(one) as z:
+        assert "styles" not in z.files and "styles" not in data.demo_settings(one)
+
+
 @pytest.mark.parametrize("args, needle", [
     (["--task", "nope"], "unknown --task"),
     (["--episodes", "0"], "--episodes"),
+    (["--task", "square", "--styles", "2"], "--styles must be between 1 and 1 for square"),
 ])
 def test_data_cli_bad_input(tmp_path, args, needle):
     r = subprocess.run([sys.executable, os.path.join(HERE, "data.py"), "--runs", str(tmp_path)] + args,

@@ -5,9 +5,10 @@ import os
 
 import numpy as np
 
+import envs
 import infer
 from repro import branch_headroom, plots
-from repro.jobs import CLOSED_LOOP_SAMPLER, DEFAULT_SAMPLER, REPORT_SEEDS, TASKS, VERIFY_RUNS
+from repro.jobs import CLOSED_LOOP_SAMPLER, DEFAULT_SAMPLER, REPORT_SEEDS, TASKS, VERIFY_MODES_RUNS, VERIFY_RUNS
 from repro.render import TASK_TITLE, bench_lines, outcome_table, paired_line, seeded, table, verify_gain_lines
 
 NAME = "verify"
@@ -19,6 +20,7 @@ UNDER_TRAINED = f"h16_ptp_s0_{UNDER_TRAINED_STEPS}steps"
 CONSTRAINED_STEPS = (200, 400)       # constrained compute: 5% and 10% of the head's steps besides the 25% above
 HIDDEN = "h16_ptp_hideprop_s0"       # head.py --hide-past-proprio: a past the observations cannot show
 STRIDE1 = "h16_ptp_st1_s0"           # head.py --subsample 1: past tokens at consecutive steps, as the paper's code
+MODES = "h16_ptp_modes_s0"           # the PTP head on demos whose expert has two styles (data.py --styles 2)
 STOCHASTIC = (*CLOSED_LOOP_SAMPLER, 1.0)  # DDIM-10 with eta = 1: DDPM-like stochastic candidates in 10 steps
 NOISE = 0.005  # infer.py --action-noise (m): what is done drifts from the plan; a few times the expert's own
                # route noise, under the nut's 6.75 mm hole slack
@@ -32,6 +34,8 @@ VERIFY_SETTINGS = (  # verify's evals, in the report's order: (label, head, chun
     HIDDEN_CLOSED,
     ("past proprio hidden, closed loop", HIDDEN, 1, STOCHASTIC, SAMPLES, 0.0),
     HIDDEN_CARD,
+    ("several modes: two ways onto the goal", MODES, 8, DEFAULT_SAMPLER, SAMPLES, 0.0),
+    ("several modes: two ways onto the goal, closed loop", MODES, 1, CLOSED_LOOP_SAMPLER, SAMPLES, 0.0),
     ("noisy execution", "h16_ptp_s0", 8, DEFAULT_SAMPLER, SAMPLES, NOISE),
     ("noisy execution, closed loop", "h16_ptp_s0", 1, CLOSED_LOOP_SAMPLER, SAMPLES, NOISE),
     ("the paper code's verifier: s = 1, closed loop", STRIDE1, 1, STOCHASTIC, SAMPLES, 0.0))
@@ -44,19 +48,31 @@ CONFIRMED = (("lh_square", HIDDEN_CLOSED),  # (task, setting), each fixed by its
 HEADS = {"h16_ptp_s0": {}, "h16_ptp_nomask_s0": dict(no_obs_mask=True),  # a setting's head -> head.Config fields
          **{f"h16_ptp_s0_{n}steps": dict(steps=n, name=f"h16_ptp_s0_{n}steps")
             for n in (*CONSTRAINED_STEPS, UNDER_TRAINED_STEPS)},
-         HIDDEN: dict(hide_past_proprio=True), STRIDE1: dict(subsample=1)}
+         HIDDEN: dict(hide_past_proprio=True), STRIDE1: dict(subsample=1), MODES: dict(name=MODES)}
+HEAD_RUNS = {MODES: VERIFY_MODES_RUNS}  # a setting's head -> its folder under --runs, where not VERIFY_RUNS
+
+
+def setting_runs(root, name) -> str:
+    """The folder of a setting's head (and its encoder and demos) under the root --runs."""
+    return os.path.join(root, HEAD_RUNS.get(name, VERIFY_RUNS))
+
+
+def task_settings(task, settings):
+    """The settings that a task has: the several-mode ones only where its expert knows two styles."""
+    return [s for s in settings if s[1] != MODES or envs.TASKS[task].STYLES > 1]
 
 def plan(p, task):
     """Each setting of VERIFY_SETTINGS at each budget B, the PTP pick and (B > 1) the random one; the closed-loop
     pair at each of --seeds; each CONFIRMED setting of the task at CONFIRM_SEEDS x CONFIRM_EPISODES."""
     runs = os.path.join(p.cfg.runs, VERIFY_RUNS)  # its own encoder: rebuilding it never touches main's files
     p.head(task, NAME, 16, runs=runs)  # its PTP h16 head first
-    for _, name, chunk, sampler, budgets, noise in VERIFY_SETTINGS:
+    for _, name, chunk, sampler, budgets, noise in task_settings(task, VERIFY_SETTINGS):
         for seed in range(p.cfg.seeds if name in VERIFY_SEEDED and not noise else 1):
-            setting_evals(p, task, runs, seed, name, chunk, sampler, budgets, noise)
+            setting_evals(p, task, setting_runs(p.cfg.runs, name), seed, name, chunk, sampler, budgets, noise)
     for _, name, chunk, sampler, budgets, noise in (s for t, s in CONFIRMED if t == task):
         for seed in range(CONFIRM_SEEDS):
-            setting_evals(p, task, runs, seed, name, chunk, sampler, budgets, noise, episodes=CONFIRM_EPISODES)
+            setting_evals(p, task, setting_runs(p.cfg.runs, name), seed, name, chunk, sampler, budgets, noise,
+                          episodes=CONFIRM_EPISODES)
 
 
 def setting_evals(p, task, runs, seed, name, chunk, sampler, budgets, noise, episodes=None):
@@ -154,9 +170,8 @@ def verification_task(doc, task):
     stay within a seed, and the episodes of every seed count in the outcomes."""
     rows, changes, series, outcomes, pairs, lines, missing = [], [], {}, {}, {}, [], []
     picked = {}  # head name -> {seed: its PTP pick at each B}: the mask's own comparison, at the same seed and B
-    runs = os.path.join(doc.cfg.runs, VERIFY_RUNS)
-    for setting, name, chunk, sampler, budgets, noise in verify_settings():
-        seeds = range(REPORT_SEEDS if name in VERIFY_SEEDED and not noise else 1)
+    for setting, name, chunk, sampler, budgets, noise in task_settings(task, verify_settings()):
+        seeds, runs = range(REPORT_SEEDS if name in VERIFY_SEEDED and not noise else 1), setting_runs(doc.cfg.runs, name)
         got = {s: {sel: [doc.R.get(task=task, exp="verify", name=seeded(name, s), chunk=chunk, samples=b,
                                    sampler=sampler, select="ptp" if b == 1 else sel, action_noise=noise, runs=runs)
                          for b in budgets]
@@ -204,8 +219,9 @@ def verification_task(doc, task):
 def confirmation_lines(doc) -> list:
     """CONFIRMED's settings at CONFIRM_SEEDS head seeds x CONFIRM_EPISODES episodes: one row per seed (B = 1, then
     the pick / random at each B), the pairs pooled over the seeds, and what is not run yet."""
-    md, runs = [], os.path.join(doc.cfg.runs, VERIFY_RUNS)
+    md = []
     for task, (label, name, chunk, sampler, budgets, noise) in CONFIRMED:
+        runs = setting_runs(doc.cfg.runs, name)
         setting = next(v[0] for v in verify_settings() if v[0].startswith(label) and v[1:3] == (name, chunk)
                        and v[3] == infer.sampler_name(*sampler))
         get = lambda s, b, sel: doc.R.get(task=task, exp="verify", name=seeded(name, s), chunk=chunk, samples=b,

@@ -59,6 +59,8 @@ RECIPE_ENCODERS = {"today": {},  # performance: the quickstart's stage 1 as it i
                    "enc_half": {"step_fraction": 0.5}}
 RECIPE_SEEDS = 3  # encoder seeds of each, today's recipe included: its pairs never touch the main table's files
 VERIFY_RUNS = "verify"  # verification's folder (under --runs): its own encoder and heads, apart from main's
+VERIFY_MODES_RUNS = "verify_modes"  # verification's several-mode demos, their encoder and heads
+OWN_DEMOS = {VERIFY_MODES_RUNS: {"styles": 2}}  # such a folder -> the data.DataConfig fields its demos change
 
 
 def recipe_runs(lever: str, seed: int) -> str:
@@ -234,6 +236,20 @@ class Plan:
         self.jobs.setdefault(job.key, job)
         return job.key
 
+    def demos(self, task, exp, runs):
+        """A data.py job where the folder's demos are not the defaults (OWN_DEMOS) -> [its key], else [] (the
+        encoder collects default demos itself when they are missing)."""
+        own = OWN_DEMOS.get(os.path.basename(os.path.normpath(runs)))
+        if not own:
+            return []
+        dcfg = data.DataConfig(task=task, runs=runs, **own)
+
+        def check():
+            path = data.demos_path(runs, task)
+            return os.path.exists(path) and all(data.demo_settings(path).get(k, 1) == v for k, v in own.items())
+        argv = config_argv("data.py", dcfg, ("task", *own), ("runs",), always=("task", "runs"))
+        return [self.add(Job(f"{runs}/{task} demos", argv, exp, [], check, config=dcfg, want=dcfg))]
+
     def encoder(self, task, exp, runs=None):
         runs = runs or self.cfg.runs
         path = os.path.join(runs, task, "encoder.pt")
@@ -246,7 +262,8 @@ class Plan:
             return bool(ck) and os.path.exists(demos) and ck.get("demos_hash") == cli.file_hash(demos) \
                 and same_config(ck["config"], ecfg)
         argv = config_argv("encoder.py", ecfg, ("task", *own), ("steps", "runs"), always=("task", "runs"))
-        return self.add(Job(f"{runs}/{task} encoder", argv, exp, [], check, path, config=ecfg, want=ecfg, output=path))
+        return self.add(Job(f"{runs}/{task} encoder", argv, exp, self.demos(task, exp, runs), check, path,
+                            config=ecfg, want=ecfg, output=path))
 
     def cache(self, task, exp, runs=None):
         runs = runs or self.cfg.runs

@@ -342,15 +342,21 @@ def test_experiments_plan_pairs_every_policy_and_shares_jobs(monkeypatch):
     # verify: closed loop (chunk 1) samples with DDIM-10 for its cost, in its own files, for the PTP head and its
     # no-mask twin; the under-trained head at chunk 8 keeps DDPM
     verify = [e for e in plan.evals if e["exp"] == "verify" and e["task"] == "lh_aloha"]
-    assert len(verify) == 77 and {e["sampler"] for e in verify if e["chunk"] == 1} == {"ddim10", "ddim10_eta1"}
+    assert len(verify) == 91 and {e["sampler"] for e in verify if e["chunk"] == 1} == {"ddim10", "ddim10_eta1"}
     assert sorted((e["name"], e["chunk"], e["sampler"], e["action_noise"]) for e in verify) == sorted(
         [("h16_ptp_s0", 1, "ddim10", 0.0)] * 7 + [("h16_ptp_nomask_s0", 1, "ddim10", 0.0)] * 7
         + [(f"h16_ptp_s0_{n}steps", 8, "ddpm", 0.0) for n in (200, 400, 1000)] * 7
         + [("h16_ptp_hideprop_s0", 1, "ddim10", 0.0)] * 7
         + [("h16_ptp_hideprop_s0", 1, "ddim10_eta1", 0.0)] * 7 + [("h16_ptp_hideprop_s0", 8, "ddpm", 0.0)] * 7
         + [("h16_ptp_s0", 8, "ddpm", exp_verify.NOISE)] * 7 + [("h16_ptp_s0", 1, "ddim10", exp_verify.NOISE)] * 7
+        + [("h16_ptp_modes_s0", 8, "ddpm", 0.0)] * 7 + [("h16_ptp_modes_s0", 1, "ddim10", 0.0)] * 7
         + [("h16_ptp_st1_s0", 1, "ddim10_eta1", 0.0)] * 7)
-    assert {e["runs"] for e in verify} == {os.path.join("runs", jobs.VERIFY_RUNS)}   # apart from main's files
+    assert {e["runs"] for e in verify if e["name"] != exp_verify.MODES} == {os.path.join("runs", jobs.VERIFY_RUNS)}
+    modes = plan.jobs[plan.jobs[next(e["head_key"] for e in verify if e["name"] == exp_verify.MODES)].deps[0]]
+    assert plan.jobs[modes.deps[0]].deps[0].endswith("lh_aloha demos")  # head <- cache <- encoder <- two-style demos
+    assert plan.jobs[plan.jobs[modes.deps[0]].deps[0]].command == \
+        f"python data.py --task lh_aloha --styles 2 --runs {os.path.join('runs', jobs.VERIFY_MODES_RUNS)}"
+    assert not [e for e in plan.evals if e["task"] == "square" and e["name"] == exp_verify.MODES]  # one style
     nomask = plan.jobs[next(e["head_key"] for e in verify if e["name"] == "h16_ptp_nomask_s0")].argv
     assert "--no-obs-mask" in nomask and "--past-tokens" not in nomask
     for e in verify:
@@ -840,14 +846,14 @@ def test_report_verification_pools_the_closed_loop_head_seeds(tmp_path, monkeypa
             ("h16_ptp_nomask", "random"): [0, 0, 0, 0]}                      # 4 episodes, the same at every seed
     os.makedirs(os.path.join(runs, jobs.VERIFY_RUNS, "lh_aloha"))
     verify = [e for e in plan.evals if e["exp"] == "verify" and e["task"] == "lh_aloha"]
-    assert sorted({e["name"] for e in verify}) == ["h16_ptp_hideprop_s0", "h16_ptp_nomask_s0", "h16_ptp_nomask_s1",
+    assert sorted({e["name"] for e in verify}) == ["h16_ptp_hideprop_s0", "h16_ptp_modes_s0", "h16_ptp_nomask_s0", "h16_ptp_nomask_s1",
                                                    "h16_ptp_nomask_s2", "h16_ptp_s0", "h16_ptp_s0_1000steps",
                                                    "h16_ptp_s0_200steps", "h16_ptp_s0_400steps", "h16_ptp_s1",
                                                    "h16_ptp_s2", "h16_ptp_st1_s0"]
     for e in verify:
         kind, seed = e["name"].rsplit("_s", 1)
         if seed.endswith("steps") or e["action_noise"] or e["name"] in ("h16_ptp_nomask_s2", exp_verify.HIDDEN,
-                                                                         exp_verify.STRIDE1):
+                                                                         exp_verify.STRIDE1, exp_verify.MODES):
             continue                                                          # not run
         w = wins[kind, 1 if e["samples"] == 1 else e["select"]]
         eps = [{"seed": i, "success": x, "outcome": "success" if x else "never at the centre"} for i, x in enumerate(w)]
