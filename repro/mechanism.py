@@ -63,11 +63,12 @@ class Config:
                                                                "(1: skip)"})
 
 
-def held_out_demos(task, n, image_size):
-    """n successful expert episodes from seeds HELD_OUT_SEED_BASE + i -> dict like a demos.npz."""
+def held_out_demos(task, n, image_size, styles=1):
+    """n successful expert episodes from seeds HELD_OUT_SEED_BASE + i, with the training demos' styles -> dict
+    like a demos.npz."""
     env, eps, seeds, seed = envs.make(task, image_size=image_size), [], [], HELD_OUT_SEED_BASE
     while len(eps) < n:
-        ok, arrays = envs.run_expert(env, seed)
+        ok, arrays = envs.run_expert(env, seed, styles=styles)
         if ok:
             eps.append(arrays)
             seeds.append(seed)
@@ -179,7 +180,9 @@ def main(cfg: Config):
         raise cli.UserError(f"no head at {missing[0] if missing else tdir + '/head_*.pt'}; train one with: "
                             f"python head.py --task {cfg.task}")
     enc, _ = encoder_lib.load_encoder(os.path.join(tdir, "encoder.pt"), "cpu", cfg.task)
-    demos = held_out_demos(cfg.task, cfg.episodes, enc.cfg.image_size)
+    trained = data.demos_path(cfg.runs, cfg.task)
+    styles = data.demo_settings(trained).get("styles", 1) if os.path.exists(trained) else 1  # as the heads learnt
+    demos = held_out_demos(cfg.task, cfg.episodes, enc.cfg.image_size, styles)
     emb = torch.from_numpy(cache.embed_frames(enc, demos["image"])).float()  # (N, E)
     out = os.path.join(tdir, "mechanism.json")
     old = read_json(out)
