@@ -275,8 +275,7 @@ def step_envs(cfg: Config, st, pool, seeds, ti, idx, t, stats):
             st.run.frames[i].append(pool[i].render(cfg.gif_size))
         if terminated or truncated:
             st.live[i] = False
-            st.run.result[i] = {"seed": seeds[i], "success": bool(info["success"]), "steps": t + 1,
-                                "outcome": pool[i].outcome()}
+            st.run.result[i] = episode_result(pool[i], seeds[i], info["success"], t + 1)
 
 
 def rollout(cfg: Config, pool, seeds, model, sched, enc, ckpt, device, desc="eval", quiet=False):
@@ -298,8 +297,15 @@ def rollout(cfg: Config, pool, seeds, model, sched, enc, ckpt, device, desc="eva
         k = sum(r["success"] for r in result if r)
         bar.set_postfix(success=f"{k}/{sum(r is not None for r in result)}", live=int(st.live.sum()))
     for i in np.flatnonzero(st.live):                                   # the time limit ends the rest
-        result[i] = {"seed": seeds[i], "success": bool(pool[i].success), "steps": st.T, "outcome": pool[i].outcome()}
+        result[i] = episode_result(pool[i], seeds[i], pool[i].success, st.T)
     return st.run
+
+
+def episode_result(env, seed, success, steps) -> dict:
+    """One episode's entry of the results: how it ended, and which of the expert's ways it took (data.py --styles)."""
+    route = env.route()
+    return {"seed": seed, "success": bool(success), "steps": steps, "outcome": env.outcome(),
+            **({"route": route} if route else {})}
 
 
 def query_policy(cfg: Config, model, sched, tokens, valid, executed_past, noise_gens, pick_gens):

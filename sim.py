@@ -142,6 +142,10 @@ class Env:
     def _reset_objects(self, rng): raise NotImplementedError
     def _check_success(self) -> bool: raise NotImplementedError
     def _track(self): pass                                   # per-step bookkeeping (e.g. "visited centre")
+
+    def route(self):
+        """Which of the expert's ways onto the goal the episode took (a task whose expert has STYLES > 1), or None."""
+        return None
     def outcome(self) -> str: return "success" if self.success else "failure"  # how it ended (report)
     def expert(self, rng) -> np.ndarray: raise NotImplementedError
 

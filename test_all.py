@@ -98,10 +98,12 @@ def test_expert_succeeds(env_of, task):
 @pytest.mark.parametrize("task", [t for t in TASK_NAMES if envs.TASKS[t].STYLES > 1])
 def test_expert_styles_both_succeed_and_style_0_is_the_one_style_expert(env_of, task):
     """data.py --styles 2: the style is drawn from its own stream, so a style-0 demo is the default demo step for
-    step; the side way reaches the goal's height away from the goal, which the way from above never does."""
+    step; the side way reaches the goal's height away from the goal, which the way from above never does, and
+    the env's route() tells the two apart from the object's path alone."""
     env = env_of(task)
     for seed in range(5):  # styles drawn: 1, 1, 1, 1, 0
         ok, two = envs.run_expert(env, seed, record=False, styles=2)
+        assert env.route() == ("side" if two["style"] else "above")  # what infer.py records of each episode
         _, one = envs.run_expert(env, seed, record=False)
         assert ok and two["style"] == (seed < 4) and one["style"] == 0
         assert np.array_equal(two["action"], one["action"]) == (two["style"] == 0)

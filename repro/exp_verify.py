@@ -171,7 +171,7 @@ def verification_task(doc, task):
     """One task's verification table, pairs, outcomes and figure -> (markdown lines, {(setting, comparison): pairs}).
     A closed-loop setting's head seeds (VERIFY_SEEDED) pool: a cell is the mean over the seeds that exist, pairs
     stay within a seed, and the episodes of every seed count in the outcomes."""
-    rows, changes, series, outcomes, pairs, lines, missing = [], [], {}, {}, {}, [], []
+    rows, changes, series, outcomes, pairs, lines, missing, routes = [], [], {}, {}, {}, [], [], []
     picked = {}  # head name -> {seed: its PTP pick at each B}: the mask's own comparison, at the same seed and B
     for setting, name, chunk, sampler, budgets, noise in task_settings(task, verify_settings()):
         seeds, runs = range(REPORT_SEEDS if name in VERIFY_SEEDED and not noise else 1), setting_runs(doc.cfg.runs, name)
@@ -190,6 +190,7 @@ def verification_task(doc, task):
         outcomes.update({f"{setting}, {sel} pick, {budgets_label(budgets[1:])}": [r for g in got.values()
                                                                                   for r in g[sel][1:]]
                          for sel in ("ptp", "random")})
+        routes += route_rows(setting, got, budgets)
         n = max(sum(g["ptp"][0] is not None for g in got.values()), 1)
         for sel in ("ptp", "random"):
             rates = {b: [g[sel][i]["success_rate"] for g in got.values() if g[sel][i]] for i, b in enumerate(budgets)}
@@ -213,6 +214,10 @@ def verification_task(doc, task):
     if any(r for rs in outcomes.values() for r in rs):
         md.append("\nHow the episodes ended, each pick's B > 1 pooled (does a pick remove the memory failures, "
                   "WRONG ..., or the manipulation ones?):\n\n" + outcome_table(outcomes, first="setting") + "\n")
+    if routes:
+        md.append("\nWhich of the expert's two ways each episode took (`route`: the object held low away from the goal "
+                  "is the way from the side), and how many of those succeeded:\n\n"
+                  + table(["setting", "pick", "B", "from above", "from the side"], routes) + "\n")
     if any(y is not None for pts in series.values() for _, y in pts):
         plots.lines(doc.fig(f"verify_{task}"), f"Verification budget: {TASK_TITLE[task]}", series, "samples B")
         md.append(f"![verify {task}](fig_verify_{task}.png)\n")
@@ -258,6 +263,18 @@ def confirmation_lines(doc) -> list:
                   + (f"- not run yet at every B: {', '.join(left)}\n" if left else "")
                   + "\nHow these episodes ended, the head seeds pooled:\n\n" + outcome_table(ends, first="pick") + "\n")
     return md
+
+
+def route_rows(setting, got, budgets) -> list:
+    """A setting's evals whose episodes name their route -> [setting, pick, B, 'n (k succeed)' per way] rows."""
+    rows = []
+    for sel in ("ptp", "random"):
+        for i, b in enumerate(budgets):
+            eps = [e for g in got.values() if g[sel][i] for e in g[sel][i]["episodes"] if "route" in e]
+            if eps and (sel == "ptp" or b > 1):
+                ways = [[e["success"] for e in eps if e["route"] == w] for w in ("above", "side")]
+                rows.append([setting, sel, b] + [f"{len(w)} ({sum(w)} succeed)" for w in ways])
+    return rows
 
 
 def change_cell(results) -> str:

@@ -1291,3 +1291,15 @@ def test_mechanism_swaps_the_past_actions_of_a_past_action_head(readme_run):
     swapped = got[test_readme.PAST_ACTION_HEAD]["chunk_mse_past_actions_swapped"]  # an untrained head reads its
     assert math.isfinite(swapped) and swapped > 0 and swapped != got[test_readme.PAST_ACTION_HEAD]["chunk_mse"], got
     assert "another window's" in out[1]["stdout"] and "h16_ptp_s0" in got   # inputs: other inputs, other chunk
+
+
+def test_route_rows_count_each_way_and_its_successes():
+    """The several-mode setting's table: per pick and B, the episodes that took each way and how many succeeded;
+    B = 1 once (it is the PTP row's), evals without routes add nothing."""
+    ep = lambda route, ok: {"route": route, "success": ok}
+    got = {0: {"ptp": [{"episodes": [ep("side", True), ep("above", False)]}, {"episodes": [ep("side", True)]}],
+               "random": [{"episodes": [ep("side", True), ep("above", False)]}, {"episodes": [ep("above", True)]}]},
+           1: {"ptp": [None, {"episodes": [ep("above", True)]}], "random": [None, {"episodes": [{"success": True}]}]}}
+    rows = exp_verify.route_rows("modes", got, (1, 3))
+    assert rows == [["modes", "ptp", 1, "1 (0 succeed)", "1 (1 succeed)"], ["modes", "ptp", 3, "1 (1 succeed)", "1 (1 succeed)"],
+                    ["modes", "random", 3, "1 (1 succeed)", "0 (0 succeed)"]]
