@@ -71,17 +71,18 @@ class LhAloha(Env):
         self.cube_start = np.array([self.START_X + j[0], side * self.START_Y + j[1], CUBE_HALF])
         self.side = side
         self.set_object_pose("cube", self.cube_start)
-        self.visited_centre = self.came_low = False
+        self.visited_centre, self.low_steps = False, 0
 
     def _track(self):
         c = self.body_pos("cube")
         if np.linalg.norm(c[:2] - self.MEET[:2]) < self.CENTRE_R:
             self.visited_centre = True
-        low = CUBE_HALF + 0.01 < c[2] < CUBE_HALF + self.SIDE_Z + 0.01   # held, lower than the way from above
-        self.came_low |= self.visited_centre and low and np.linalg.norm(c[:2] - self.goal_xy()) > 0.04
+        hand = self.tcp(0)  # the hand, not the cube: a dropped cube falls through any height
+        far = np.linalg.norm(hand[:2] - self.goal_xy()) > 0.04
+        self.low_steps += self.visited_centre and far and hand[2] < CUBE_HALF + self.SIDE_Z + 0.015  # lower than above
 
     def route(self):
-        return "side" if self.came_low else "above"
+        return "side" if self.low_steps >= 2 else "above"
 
     def outcome(self) -> str:
         """How the episode ended, read once at its end (infer.py records it; the report counts them).
@@ -374,17 +375,18 @@ class LhSquare(Square):
     def _reset_objects(self, rng):
         super()._reset_objects(rng)
         self.goal = int(np.argmax(np.linalg.norm(self.PEGS - self.nut_start[:2], axis=1)))
-        self.came_high = self.came_low = False
+        self.came_high, self.low_steps = False, 0
 
     def _track(self):
         super()._track()
-        c = self.body_pos("nut")
-        self.came_high |= c[2] > PEG_H + 0.04             # carried over the peg tops (staging): the lift is done
-        low = 0.06 < c[2] < PEG_H + 0.03                  # then held lower than the way from above carries it
-        self.came_low |= self.came_high and low and bool(np.min(np.linalg.norm(self.PEGS - c[:2], axis=1)) > 0.04)
+        hand = self.tcp(0)  # the hand, not the nut: a dropped nut falls through any height
+        self.came_high |= self.lifted and hand[2] > CARRY_Z - 0.02     # over the peg tops: the lift is done
+        over = self.PEGS + np.array([GRASP_D, 0.0])                     # the hand's place with the nut on a peg
+        far = np.min(np.linalg.norm(over - hand[:2], axis=1)) > 0.04
+        self.low_steps += self.came_high and far and hand[2] < GRASP_Z + PEG_H + 0.02  # lower than from above
 
     def route(self):
-        return "side" if self.came_low else "above"
+        return "side" if self.low_steps >= 2 else "above"
 
     def expert(self, rng, style=0):
         """style (data.py --styles 2): how the nut comes onto the peg, 0 from above, 1 from the side."""

@@ -215,8 +215,8 @@ def verification_task(doc, task):
         md.append("\nHow the episodes ended, each pick's B > 1 pooled (does a pick remove the memory failures, "
                   "WRONG ..., or the manipulation ones?):\n\n" + outcome_table(outcomes, first="setting") + "\n")
     if routes:
-        md.append("\nWhich of the expert's two ways each episode took (`route`: the object held low away from the goal "
-                  "is the way from the side), and how many of those succeeded:\n\n"
+        md.append("\nWhich of the expert's two ways each episode took (`route`: the hand held under the goal's height "
+                  "away from it, after the carry, is the way from the side), and how many of those succeeded:\n\n"
                   + table(["setting", "pick", "B", "from above", "from the side"], routes) + "\n")
     if any(y is not None for pts in series.values() for _, y in pts):
         plots.lines(doc.fig(f"verify_{task}"), f"Verification budget: {TASK_TITLE[task]}", series, "samples B")
