@@ -2053,6 +2053,9 @@ class FakeEnv:
     def outcome(self):
         return "fake"
 
+    def route(self):
+        return None
+
 
 def test_every_stage_creates_its_tensors_on_the_chosen_device(tmp_path, monkeypatch):
     """Each stage's own code (encoder.main, the cache, head.main with each feature path, train.fit with a
