@@ -163,7 +163,7 @@ def verification_section(doc) -> list:
               "episodes, which they are not quite: read it as a summary, not an exact test):\n\n"
               + "".join(f"- {setting}: {c}: {groups_line(groups)}\n" for (setting, c), groups in pooled.items()
                         if groups))
-    return md + confirmation_lines(doc) + verify_gain_lines(doc, TASKS, VERIFY_RUNS) + \
+    return md + confirmation_lines(doc) + verify_gain_lines(doc, TASKS, (VERIFY_RUNS, VERIFY_MODES_RUNS)) + \
         branch_headroom.report_lines(doc.R) + bench_lines(doc.R, "verify")
 
 

@@ -404,11 +404,12 @@ def wall_times(doc) -> list:
     return md
 
 
-def verify_gain_lines(doc, tasks, folder="") -> list:
+def verify_gain_lines(doc, tasks, folders=("",)) -> list:
     """What verification can pick among B candidates on the mechanism's held-out windows, for every head measured
-    under --runs/<folder>/<task>/ (folder "": the main table's heads)."""
-    rows, runs = [], os.path.join(doc.cfg.runs, folder) if folder else doc.cfg.runs
-    for task in tasks:
+    under --runs/<folder>/<task>/ of each folder (folder "": the main table's heads)."""
+    rows = []
+    for folder, task in ((f, t) for f in folders for t in tasks):
+        runs = os.path.join(doc.cfg.runs, folder) if folder else doc.cfg.runs
         prefix = os.path.join(folder, task, "mechanism_")
         names = sorted(rel[len(prefix):-len(".json")] for rel in doc.R.store.all if rel.startswith(prefix))
         for name in names:
