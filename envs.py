@@ -29,6 +29,14 @@ import numpy as np
 from sim import Env, Plan, hand_extras, hand_xml, register_tasks, scene_xml
 
 
+SIDE_STEPS = 2  # route(): control steps the hand must be held low away from the goal to count as the side way
+
+
+def side_or_above(low_steps) -> str:
+    """A two-style task's route() from its count of steps with the hand held low away from the goal."""
+    return "side" if low_steps >= SIDE_STEPS else "above"
+
+
 # ----------------------------------------------------------------------------------------------
 # lh_aloha
 CUBE_HALF = 0.02
@@ -82,7 +90,7 @@ class LhAloha(Env):
         self.low_steps += self.visited_centre and far and hand[2] < CUBE_HALF + self.SIDE_Z + 0.015  # lower than above
 
     def route(self):
-        return "side" if self.low_steps >= 2 else "above"
+        return side_or_above(self.low_steps) if self.STYLES > 1 else None  # lh_aloha_region tracks no route
 
     def outcome(self) -> str:
         """How the episode ended, read once at its end (infer.py records it; the report counts them).
@@ -159,7 +167,6 @@ class LhAlohaRegion(LhAloha):
 
     name = "lh_aloha_region"
     STYLES = 1                          # the main table's task only: no several-mode demos
-    route = Env.route
     REGION_LO, REGION_HI = np.array([-0.20, -0.10]), np.array([0.0, 0.10])
     TARGETS = np.array([[-0.10, -0.10], [-0.10, 0.10]])
     TOL = 0.05                          # success: within 5 cm of the target
@@ -386,7 +393,7 @@ class LhSquare(Square):
         self.low_steps += self.came_high and far and hand[2] < GRASP_Z + PEG_H + 0.02  # lower than from above
 
     def route(self):
-        return "side" if self.low_steps >= 2 else "above"
+        return side_or_above(self.low_steps)
 
     def expert(self, rng, style=0):
         """style (data.py --styles 2): how the nut comes onto the peg, 0 from above, 1 from the side."""

@@ -144,7 +144,8 @@ def verification_section(doc) -> list:
           f"card's chunk 8 with {default_sampler.upper()}. Then several modes: the PTP head trained on demos "
           f"whose expert takes one of two ways onto the goal, drawn demo by demo (`data.py --styles 2`, "
           f"`runs/{VERIFY_MODES_RUNS}/`: from above, or low from the side, just over the goal's height), at "
-          f"chunk 8 and in closed loop: the executed past shows which way the robot took. Then noisy execution (`infer.py --action-noise {NOISE:g}`: "
+          f"chunk 8 and in closed loop: the executed past shows which way the robot took. Then noisy execution "
+          f"(`infer.py --action-noise {NOISE:g}`: "
           f"AR(1) noise of {1000 * NOISE:g} mm on every executed target, so what was done is not what was "
           f"planned, and the verifier compares with what was done), at chunk 8 and in closed loop. Last, the "
           f"verifier as the paper's code runs it: a head trained at s = 1 (`head.py --subsample 1`), whose past "
@@ -174,7 +175,8 @@ def verification_task(doc, task):
     rows, changes, series, outcomes, pairs, lines, missing, routes = [], [], {}, {}, {}, [], [], []
     picked = {}  # head name -> {seed: its PTP pick at each B}: the mask's own comparison, at the same seed and B
     for setting, name, chunk, sampler, budgets, noise in task_settings(task, verify_settings()):
-        seeds, runs = range(REPORT_SEEDS if name in VERIFY_SEEDED and not noise else 1), setting_runs(doc.cfg.runs, name)
+        seeds = range(REPORT_SEEDS if name in VERIFY_SEEDED and not noise else 1)
+        runs = setting_runs(doc.cfg.runs, name)
         got = {s: {sel: [doc.R.get(task=task, exp="verify", name=seeded(name, s), chunk=chunk, samples=b,
                                    sampler=sampler, select="ptp" if b == 1 else sel, action_noise=noise, runs=runs)
                          for b in budgets]
